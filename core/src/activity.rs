@@ -1,0 +1,201 @@
+//! Object activity (paper eq. 3, DESIGN 2.2).
+//!
+//! `active_{t,i} = 1[‖c_t − c_{t−k}‖ / diag_t > τ]`, compared with the object's first frame
+//! while it has fewer than `k` frames of history; an object turns active only after the
+//! criterion held for `m` consecutive frames, and then stays active for the episode.
+//! Per object the state is a ring of its last `k` centres, allocated once.
+
+use std::collections::HashMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::ObjectBox;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActivityConfig {
+    /// Temporal window `k` in frames.
+    pub window: usize,
+    /// Threshold `τ` on displacement / box diagonal.
+    pub threshold: f32,
+    /// Consecutive frames `m` the criterion must hold before an object turns active.
+    pub smoothing: usize,
+    /// Pooling weight `α` of active objects.
+    pub alpha: f32,
+}
+
+impl Default for ActivityConfig {
+    fn default() -> Self {
+        Self { window: 40, threshold: 0.005, smoothing: 3, alpha: 2.0 }
+    }
+}
+
+/// History of one object id.
+#[derive(Debug, Clone)]
+struct Track {
+    ring: Box<[[f32; 3]]>,
+    /// Frames observed so far.
+    seen: usize,
+    /// Consecutive frames the criterion held.
+    run: usize,
+    active: bool,
+}
+
+impl Track {
+    fn new(window: usize) -> Self {
+        Self { ring: vec![[0.0; 3]; window.max(1)].into_boxed_slice(), seen: 0, run: 0, active: false }
+    }
+
+    fn observe(&mut self, cfg: &ActivityConfig, center: [f32; 3], diag: f32) -> bool {
+        let k = self.ring.len();
+        let moved = if self.seen == 0 {
+            false
+        } else {
+            // Before k frames of history, ring[0] still holds the first frame; after, the
+            // slot about to be overwritten holds c_{t−k}.
+            let reference = if self.seen < k { self.ring[0] } else { self.ring[self.seen % k] };
+            let disp = ((center[0] - reference[0]).powi(2) + (center[1] - reference[1]).powi(2) + (center[2] - reference[2]).powi(2)).sqrt();
+            disp / diag.max(1e-9) > cfg.threshold
+        };
+        self.ring[self.seen % k] = center;
+        self.seen += 1;
+        self.run = if moved { self.run + 1 } else { 0 };
+        if self.run >= cfg.smoothing.max(1) {
+            self.active = true;
+        }
+        self.active
+    }
+}
+
+/// Activity state of one episode, keyed by object id.
+#[derive(Debug, Clone)]
+pub struct EpisodeActivity {
+    cfg: ActivityConfig,
+    tracks: HashMap<String, Track>,
+}
+
+impl EpisodeActivity {
+    pub fn new(cfg: ActivityConfig) -> Self {
+        Self { cfg, tracks: HashMap::new() }
+    }
+
+    pub fn config(&self) -> &ActivityConfig {
+        &self.cfg
+    }
+
+    /// Feeds one frame (objects already validated); writes each object's activity to `out`.
+    /// Robot objects are reported inactive (their pooling weight is 0 regardless).
+    pub fn observe(&mut self, objects: &[ObjectBox], out: &mut Vec<bool>) {
+        out.clear();
+        for o in objects {
+            if o.robot {
+                out.push(false);
+                continue;
+            }
+            let mut c = [0.0f32; 3];
+            let mut h2 = 0.0f32;
+            for (k, v) in o.center.iter().take(3).enumerate() {
+                c[k] = *v;
+                h2 += o.half_extents[k] * o.half_extents[k];
+            }
+            let diag = 2.0 * h2.sqrt();
+            let window = self.cfg.window;
+            let track = match self.tracks.get_mut(&o.id) {
+                Some(t) => t,
+                None => self.tracks.entry(o.id.clone()).or_insert_with(|| Track::new(window)),
+            };
+            out.push(track.observe(&self.cfg, c, diag));
+        }
+    }
+
+    /// Activity flags for a whole trajectory (training and evaluation use the same code
+    /// path as the server).
+    pub fn for_trajectory<'a>(cfg: ActivityConfig, frames: impl Iterator<Item = &'a [ObjectBox]>) -> Vec<Vec<bool>> {
+        let mut ep = Self::new(cfg);
+        frames
+            .map(|objects| {
+                let mut out = Vec::with_capacity(objects.len());
+                ep.observe(objects, &mut out);
+                out
+            })
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn block(x: f32) -> Vec<ObjectBox> {
+        // diag = 2·‖(0.5, 0.5)‖ ≈ 1.414
+        vec![ObjectBox { id: "b".into(), class: "block".into(), robot: false, center: vec![x, 0.0], half_extents: vec![0.5, 0.5] }]
+    }
+
+    fn run(cfg: ActivityConfig, xs: &[f32]) -> Vec<bool> {
+        let frames: Vec<_> = xs.iter().map(|x| block(*x)).collect();
+        EpisodeActivity::for_trajectory(cfg, frames.iter().map(|f| f.as_slice())).into_iter().map(|v| v[0]).collect()
+    }
+
+    fn cfg(window: usize, threshold: f32, smoothing: usize) -> ActivityConfig {
+        ActivityConfig { window, threshold, smoothing, alpha: 2.0 }
+    }
+
+    #[test]
+    fn static_object_stays_inactive() {
+        assert!(run(cfg(3, 0.01, 1), &[1.0; 10]).iter().all(|a| !a));
+    }
+
+    #[test]
+    fn threshold_is_relative_to_the_diagonal() {
+        // Displacement 0.1 over diag 1.414 = 0.0707.
+        assert_eq!(run(cfg(1, 0.07, 1), &[0.0, 0.1]), vec![false, true]);
+        assert_eq!(run(cfg(1, 0.071, 1), &[0.0, 0.1]), vec![false, false]);
+    }
+
+    #[test]
+    fn window_compares_with_k_frames_back() {
+        // Moves 0.05 per frame: over k=1 that is 0.035 < τ=0.06, over k=2 it is 0.071 > τ.
+        let xs: Vec<f32> = (0..6).map(|t| 0.05 * t as f32).collect();
+        assert!(run(cfg(1, 0.06, 1), &xs).iter().all(|a| !a));
+        let k2 = run(cfg(2, 0.06, 1), &xs);
+        // t=1 compares with the first frame (t<k): 0.035; t=2 compares with t=0: 0.071.
+        assert_eq!(k2, vec![false, false, true, true, true, true]);
+    }
+
+    #[test]
+    fn before_k_frames_compares_with_the_first_frame() {
+        // One jump at t=1 then still: with k=10 every later frame still differs from frame 0.
+        let xs = [0.0, 1.0, 1.0, 1.0];
+        assert_eq!(run(cfg(10, 0.1, 3), &xs), vec![false, false, false, true]);
+        // With k=1 only the jump frame moved; smoothing m=3 never triggers.
+        assert_eq!(run(cfg(1, 0.1, 3), &xs), vec![false; 4]);
+    }
+
+    #[test]
+    fn smoothing_needs_m_consecutive_frames() {
+        // Jitter: moves, stays, moves, stays — never 2 in a row with k=1.
+        let xs = [0.0, 1.0, 1.0, 2.0, 2.0, 3.0, 3.0];
+        assert!(run(cfg(1, 0.1, 2), &xs).iter().all(|a| !a));
+        let steady = [0.0, 1.0, 2.0, 3.0];
+        assert_eq!(run(cfg(1, 0.1, 2), &steady), vec![false, false, true, true]);
+    }
+
+    #[test]
+    fn active_persists_after_the_object_stops() {
+        let xs = [0.0, 1.0, 2.0, 3.0, 3.0, 3.0, 3.0, 3.0];
+        let a = run(cfg(1, 0.1, 2), &xs);
+        assert_eq!(a, vec![false, false, true, true, true, true, true, true]);
+    }
+
+    #[test]
+    fn robot_objects_are_never_active() {
+        let mut ep = EpisodeActivity::new(cfg(1, 0.0001, 1));
+        let mut out = Vec::new();
+        for x in [0.0, 1.0, 2.0] {
+            let mut f = block(x);
+            f[0].robot = true;
+            ep.observe(&f, &mut out);
+            assert_eq!(out, vec![false]);
+        }
+    }
+}

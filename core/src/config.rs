@@ -1,0 +1,134 @@
+//! Training configuration (`gordon train --config FILE`, JSON). Every field has the
+//! DESIGN default; a file overrides any subset.
+
+use serde::{Deserialize, Serialize};
+
+use crate::activity::ActivityConfig;
+use crate::loss::{ReconWeights, TccVariant};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EncoderSettings {
+    pub layers: usize,
+    pub hidden: usize,
+    pub heads: usize,
+    pub class_embedding: usize,
+    pub embedding: usize,
+}
+
+impl Default for EncoderSettings {
+    fn default() -> Self {
+        Self { layers: 3, hidden: 128, heads: 4, class_embedding: 32, embedding: 32 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ClassifierSettings {
+    pub hidden: usize,
+    pub steps: usize,
+    pub learning_rate: f64,
+    /// Final fraction `q` of each (time-normalised) demo labelled as goal.
+    pub goal_fraction: f32,
+    /// Demo frames in the final `ignore_fraction` (but outside the goal fraction) are
+    /// near-goal states of ambiguous label: left out when choosing `τ_c`.
+    pub ignore_fraction: f32,
+}
+
+impl Default for ClassifierSettings {
+    fn default() -> Self {
+        Self { hidden: 64, steps: 400, learning_rate: 1e-3, goal_fraction: 0.03, ignore_fraction: 0.15 }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub seed: u64,
+    pub steps: usize,
+    pub learning_rate: f64,
+    pub weight_decay: f32,
+    /// Demos per batch `B`.
+    pub batch_demos: usize,
+    /// Frames sampled per demo `F`.
+    pub frames_per_demo: usize,
+    /// TCC temperature `T`.
+    pub temperature: f32,
+    pub tcc: TccVariant,
+    pub lambda_rec: f32,
+    pub recon: ReconWeights,
+    pub activity: ActivityConfig,
+    pub encoder: EncoderSettings,
+    pub classifier: ClassifierSettings,
+    /// Terminal bonus `β`.
+    pub beta: f32,
+    /// Fraction of successful demos held out for validation (`τ_c`, ρ).
+    pub validation_fraction: f32,
+    /// Loss log interval in steps.
+    pub log_every: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            steps: 2000,
+            learning_rate: 1e-4,
+            weight_decay: 1e-4,
+            batch_demos: 4,
+            frames_per_demo: 40,
+            temperature: 0.1,
+            tcc: TccVariant::RegressionMse,
+            lambda_rec: 0.5,
+            recon: ReconWeights::default(),
+            activity: ActivityConfig::default(),
+            encoder: EncoderSettings::default(),
+            classifier: ClassifierSettings::default(),
+            beta: 5.0,
+            validation_fraction: 0.2,
+            log_every: 100,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn from_json(text: &str) -> Result<Self, serde_json::Error> {
+        serde_json::from_str(text)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let e = &self.encoder;
+        if e.heads == 0 || e.hidden % e.heads != 0 {
+            return Err(format!("encoder.hidden ({}) must be a positive multiple of encoder.heads ({})", e.hidden, e.heads));
+        }
+        if self.batch_demos < 2 {
+            return Err("batch_demos must be at least 2 (TCC aligns pairs of demos)".into());
+        }
+        if self.frames_per_demo < 2 || self.steps == 0 {
+            return Err("frames_per_demo must be >= 2 and steps >= 1".into());
+        }
+        if !(0.0..1.0).contains(&self.validation_fraction) {
+            return Err("validation_fraction must be in [0, 1)".into());
+        }
+        if self.temperature <= 0.0 {
+            return Err("temperature must be > 0".into());
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn partial_file_overrides_defaults() {
+        let c = TrainConfig::from_json(r#"{"steps": 10, "encoder": {"hidden": 64}, "tcc": {"regression_mse_var": {"lambda": 0.001}}}"#).unwrap();
+        assert_eq!(c.steps, 10);
+        assert_eq!(c.encoder.hidden, 64);
+        assert_eq!(c.encoder.layers, 3);
+        assert_eq!(c.lambda_rec, 0.5);
+        assert!(matches!(c.tcc, TccVariant::RegressionMseVar { .. }));
+        assert!(TrainConfig::from_json(r#"{"stepz": 1}"#).is_err());
+    }
+}

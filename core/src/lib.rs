@@ -1,0 +1,25 @@
+#![allow(deprecated)] // TensorData::to_vec: one call site style across the crate
+//! GORDON method library.
+//!
+//! Scene graphs of detected objects, activity-weighted pooling with robot masking, the
+//! GraphTransformer encoder, TCC + reconstruction training, the learned reward and the
+//! versioned model bundle. Nothing here knows about gRPC; the service crate builds on it.
+
+pub mod activity;
+pub mod bundle;
+pub mod config;
+pub mod dataset;
+pub mod device;
+pub mod loss;
+pub mod metrics;
+pub mod model;
+pub mod reward;
+pub mod scene;
+pub mod train;
+
+pub use activity::{ActivityConfig, EpisodeActivity};
+pub use bundle::{Bundle, BundleError, Manifest};
+pub use config::TrainConfig;
+pub use dataset::{Dataset, DatasetError, DatasetFrame, Episode, ObjectBox};
+pub use reward::{FrameScore, RewardModel};
+pub use scene::{FieldError, GraphBatch, SceneSpec};

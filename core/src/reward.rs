@@ -1,0 +1,110 @@
+//! The learned reward (DESIGN 2.5): `r = −s·‖φ(G) − z_g‖ + β·1[σ(c(φ(G))) ≥ τ_c]`.
+
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Device, Tensor};
+
+use crate::activity::{ActivityConfig, EpisodeActivity};
+use crate::dataset::ObjectBox;
+use crate::model::{GoalClassifier, GraphEncoder, GraphInput};
+use crate::scene::{GraphBatch, SceneSpec};
+
+/// Scoring parameters stored in the bundle.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RewardParams {
+    /// `s = 1 / mean_k ‖φ(G_k¹) − z_g‖`
+    pub distance_scale: f32,
+    /// Terminal bonus `β`.
+    pub beta: f32,
+    /// Goal threshold `τ_c`.
+    pub goal_threshold: f32,
+    /// How `τ_c` was chosen.
+    pub threshold_rule: String,
+    /// Goal fraction `q` used to label the classifier.
+    pub goal_fraction: f32,
+}
+
+/// One frame's scores.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameScore {
+    pub reward: f32,
+    /// `‖z − z_g‖` (unscaled).
+    pub distance: f32,
+    pub goal_prob: f32,
+    pub goal: bool,
+}
+
+/// A frozen encoder, goal embedding and classifier on the inference device.
+#[derive(Debug, Clone)]
+pub struct RewardModel {
+    pub scene: SceneSpec,
+    pub activity: ActivityConfig,
+    pub params: RewardParams,
+    pub goal_embedding: Vec<f32>,
+    encoder: GraphEncoder,
+    classifier: GoalClassifier,
+    device: Device,
+}
+
+impl RewardModel {
+    pub fn new(
+        scene: SceneSpec,
+        activity: ActivityConfig,
+        params: RewardParams,
+        goal_embedding: Vec<f32>,
+        encoder: GraphEncoder,
+        classifier: GoalClassifier,
+        device: Device,
+    ) -> Self {
+        Self { scene, activity, params, goal_embedding, encoder, classifier, device }
+    }
+
+    pub fn encoder(&self) -> &GraphEncoder {
+        &self.encoder
+    }
+
+    /// Embeddings `[B][D]` of a batch.
+    pub fn embed(&self, batch: &GraphBatch) -> Vec<Vec<f32>> {
+        if batch.len == 0 {
+            return Vec::new();
+        }
+        let z = self.encoder.forward(GraphInput::from_batch(batch, &self.device)).embedding;
+        let d = z.dims()[1];
+        let flat = z.into_data().to_vec::<f32>().expect("f32 embeddings");
+        flat.chunks(d).map(|c| c.to_vec()).collect()
+    }
+
+    /// Scores a batch in one forward pass.
+    pub fn score(&self, batch: &GraphBatch) -> Vec<FrameScore> {
+        if batch.len == 0 {
+            return Vec::new();
+        }
+        let z = self.encoder.forward(GraphInput::from_batch(batch, &self.device)).embedding;
+        let d = z.dims()[1];
+        let probs = sigmoid(self.classifier.forward(z.clone())).into_data().to_vec::<f32>().expect("f32 probs");
+        let flat = z.into_data().to_vec::<f32>().expect("f32 embeddings");
+        flat.chunks(d)
+            .zip(probs)
+            .map(|(z, goal_prob)| {
+                let distance = z.iter().zip(&self.goal_embedding).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
+                let goal = goal_prob >= self.params.goal_threshold;
+                let reward = -self.params.distance_scale * distance + if goal { self.params.beta } else { 0.0 };
+                FrameScore { reward, distance, goal_prob, goal }
+            })
+            .collect()
+    }
+
+    /// Scores whole trajectories offline with the same activity code as the server.
+    pub fn score_trajectory(&self, frames: &[&[ObjectBox]]) -> Vec<FrameScore> {
+        let activity = EpisodeActivity::for_trajectory(self.activity, frames.iter().copied());
+        let mut batch = GraphBatch::new(&self.scene);
+        for (objects, active) in frames.iter().zip(&activity) {
+            batch.push(&self.scene, objects, active, self.activity.alpha);
+        }
+        self.score(&batch)
+    }
+}
+
+/// Tensor helper used by training: embeddings as a `[B, D]` tensor.
+pub fn embed_tensor(encoder: &GraphEncoder, batch: &GraphBatch, device: &Device) -> Tensor<2> {
+    encoder.forward(GraphInput::from_batch(batch, device)).embedding
+}

@@ -1,0 +1,441 @@
+//! `gordon train`: self-supervised encoder training (TCC + reconstruction), then the goal
+//! embedding, distance scale, goal classifier and its threshold, then a bundle
+//! (DESIGN 2.4–2.5, 3.3). Deterministic for a seed.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::activation::log_sigmoid;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::{index, SliceRandom};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use serde_json::json;
+
+use crate::activity::EpisodeActivity;
+use crate::bundle::{goal_head, Bundle, BundleError, Manifest, FORMAT_VERSION};
+use crate::config::TrainConfig;
+use crate::dataset::{Dataset, Episode};
+use crate::device;
+use crate::loss::{reconstruction_loss, tcc_loss, ReconTargets};
+use crate::metrics::{discrimination, precision_recall, spearman_with_time, PrecisionRecall};
+use crate::model::{
+    GoalClassifier, GoalClassifierConfig, GraphEncoder, GraphEncoderConfig, GraphInput, ReconstructionDecoder,
+    ReconstructionDecoderConfig,
+};
+use crate::reward::{RewardModel, RewardParams};
+use crate::scene::{GraphBatch, SceneSpec};
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("invalid config: {0}")]
+    Config(String),
+    #[error("not enough data: {0}")]
+    Data(String),
+    #[error(transparent)]
+    Bundle(#[from] BundleError),
+}
+
+/// Encoder and decoder trained together.
+#[derive(Module, Debug)]
+struct Pretrainer {
+    encoder: GraphEncoder,
+    decoder: ReconstructionDecoder,
+}
+
+/// One demo's graphs and reconstruction targets, computed once.
+struct Prepared {
+    graphs: GraphBatch,
+    /// `[T, S, 2·dim]`, `[T, S]`, `[T, S]`
+    target_boxes: Vec<f32>,
+    target_classes: Vec<i64>,
+    present: Vec<f32>,
+}
+
+impl Prepared {
+    fn new(ep: &Episode, spec: &SceneSpec, cfg: &TrainConfig) -> Self {
+        let frames: Vec<&[_]> = ep.frames.iter().map(|f| f.objects.as_slice()).collect();
+        let activity = EpisodeActivity::for_trajectory(cfg.activity, frames.iter().copied());
+        let mut graphs = GraphBatch::new(spec);
+        let (s, g) = (spec.slots.len().max(1), spec.geometry_width());
+        let mut p = Self { graphs: GraphBatch::new(spec), target_boxes: vec![], target_classes: vec![], present: vec![] };
+        for (objects, active) in frames.iter().zip(&activity) {
+            graphs.push(spec, objects, active, cfg.activity.alpha);
+            let row = graphs.len - 1;
+            let (tb, tc, tp) = (p.target_boxes.len(), p.target_classes.len(), p.present.len());
+            p.target_boxes.resize(tb + s * g, 0.0);
+            p.target_classes.resize(tc + s, 0);
+            p.present.resize(tp + s, 0.0);
+            for i in 0..objects.len() {
+                let node = row * graphs.nodes + i;
+                let slot = graphs.slots[node];
+                if slot < 0 {
+                    continue;
+                }
+                let slot = slot as usize;
+                p.target_boxes[tb + slot * g..tb + (slot + 1) * g].copy_from_slice(&graphs.geometry[node * g..(node + 1) * g]);
+                p.target_classes[tc + slot] = graphs.class_ids[node];
+                p.present[tp + slot] = 1.0;
+            }
+        }
+        p.graphs = graphs;
+        p
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LossLog {
+    pub step: usize,
+    pub loss: f32,
+    pub tcc: f32,
+    pub rec: f32,
+    pub l1: f32,
+    pub centroid: f32,
+    pub giou: f32,
+    pub cls: f32,
+}
+
+/// What training measured, stored in the manifest.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainReport {
+    pub train_demos: usize,
+    pub validation_demos: usize,
+    pub failures: usize,
+    pub steps: usize,
+    pub encoder_seconds: f64,
+    pub seconds_per_step: f64,
+    pub total_seconds: f64,
+    pub losses: Vec<LossLog>,
+    /// ρ = R̄⁺/R̄⁻ of the dense reward on validation demos vs failures.
+    pub rho: Option<f64>,
+    pub validation_spearman_mean: Option<f64>,
+    pub validation_spearman_min: Option<f64>,
+    pub train_spearman_mean: f64,
+    /// Goal flag on validation: positives = final `q` of each validation demo,
+    /// negatives = every other validation frame and every failure frame.
+    pub goal_validation: Option<PrecisionRecall>,
+    pub goal_threshold: f32,
+    pub threshold_rule: String,
+    pub distance_scale: f32,
+}
+
+pub struct TrainOutcome {
+    pub bundle_dir: PathBuf,
+    pub report: TrainReport,
+}
+
+fn goal_frames(len: usize, fraction: f32) -> usize {
+    ((fraction * len as f32).ceil() as usize).clamp(1, len)
+}
+
+/// Trains a task model on `dataset` and writes `out/<version>/`.
+pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progress: bool) -> Result<TrainOutcome, TrainError> {
+    cfg.validate().map_err(TrainError::Config)?;
+    let started = Instant::now();
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut successes: Vec<&Episode> = dataset.successes().filter(|e| e.len() >= 2).collect();
+    let failures: Vec<&Episode> = dataset.failures().filter(|e| !e.is_empty()).collect();
+    successes.shuffle(&mut rng);
+    let n_val = if successes.len() >= 4 { ((cfg.validation_fraction * successes.len() as f32).round() as usize).max(usize::from(cfg.validation_fraction > 0.0)) } else { 0 };
+    let (val, train): (Vec<&Episode>, Vec<&Episode>) = (successes[..n_val].to_vec(), successes[n_val..].to_vec());
+    if train.len() < 2 {
+        return Err(TrainError::Data(format!("{} successful demos with >= 2 frames; need at least 2 for training", train.len())));
+    }
+    let spec = SceneSpec::fit(dataset.box_dim, dataset.episodes.iter().flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice())));
+    let prepared: Vec<Prepared> = train.iter().map(|e| Prepared::new(e, &spec, cfg)).collect();
+    tracing::info!(train = train.len(), validation = val.len(), failures = failures.len(), classes = spec.classes.len(), slots = spec.slots.len(), nodes = spec.max_objects, "training on {dataset}");
+
+    // --- encoder + decoder, TCC + reconstruction ---
+    let dev = device::training();
+    dev.seed(cfg.seed);
+    let enc_cfg = GraphEncoderConfig::new(spec.classes.len().max(1), spec.box_dim)
+        .with_layers(cfg.encoder.layers)
+        .with_hidden(cfg.encoder.hidden)
+        .with_heads(cfg.encoder.heads)
+        .with_class_embedding(cfg.encoder.class_embedding)
+        .with_embedding(cfg.encoder.embedding);
+    let dec_cfg = ReconstructionDecoderConfig::new(spec.slots.len().max(1), cfg.encoder.hidden, cfg.encoder.heads, spec.box_dim, spec.classes.len().max(1));
+    let mut model = Pretrainer { encoder: enc_cfg.init(&dev), decoder: dec_cfg.init(&dev) };
+    let mut optim = AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay))).init();
+    let b = cfg.batch_demos.min(prepared.len());
+    let f = cfg.frames_per_demo;
+    let bar = if progress { ProgressBar::new(cfg.steps as u64) } else { ProgressBar::hidden() };
+    bar.set_style(ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:40} {pos}/{len} steps {msg}").unwrap());
+    bar.set_prefix(format!("train {task}"));
+    let mut losses = Vec::new();
+    let mut acc = [0.0f32; 8];
+    let mut acc_n = 0usize;
+    let mut batch = GraphBatch::new(&spec);
+    let encoder_started = Instant::now();
+    for step in 1..=cfg.steps {
+        batch.clear();
+        let (mut times, mut tb, mut tc, mut tp) = (Vec::with_capacity(b * f), vec![], vec![], vec![]);
+        for demo in index::sample(&mut rng, prepared.len(), b) {
+            let p = &prepared[demo];
+            let len = p.graphs.len;
+            let mut idx: Vec<usize> = if len >= f { index::sample(&mut rng, len, f).into_vec() } else { (0..f).map(|_| rng.random_range(0..len)).collect() };
+            idx.sort_unstable();
+            let (s, g) = (spec.slots.len().max(1), spec.geometry_width());
+            for &i in &idx {
+                batch.extend_from(&p.graphs, i);
+                times.push(i as f32 / len as f32);
+                tb.extend_from_slice(&p.target_boxes[i * s * g..(i + 1) * s * g]);
+                tc.extend_from_slice(&p.target_classes[i * s..(i + 1) * s]);
+                tp.extend_from_slice(&p.present[i * s..(i + 1) * s]);
+            }
+        }
+        let s = spec.slots.len().max(1);
+        let input = GraphInput::from_batch(&batch, &dev);
+        let node_mask = input.node_mask.clone();
+        let enc = model.encoder.forward(input);
+        let d = cfg.encoder.embedding;
+        let z = enc.embedding.clone().reshape([b, f, d]);
+        let t = Tensor::<2>::from_data(TensorData::new(times, [b, f]), &dev);
+        let l_tcc = tcc_loss(z, t, cfg.temperature, cfg.tcc);
+        let rec = model.decoder.forward(&enc, node_mask);
+        let targets = ReconTargets {
+            boxes: Tensor::from_data(TensorData::new(tb, [b * f, s, spec.geometry_width()]), &dev),
+            classes: Tensor::<2, Int>::from_data(TensorData::new(tc, [b * f, s]), &dev),
+            present: Tensor::from_data(TensorData::new(tp, [b * f, s]), &dev),
+        };
+        let (l_rec, parts) = reconstruction_loss(&rec, &targets, spec.box_dim, cfg.recon);
+        let loss = l_tcc.clone() + l_rec.clone().mul_scalar(cfg.lambda_rec);
+        let scalars: Vec<f32> = Tensor::cat(vec![loss.clone(), l_tcc, l_rec, parts[0].clone(), parts[1].clone(), parts[2].clone(), parts[3].clone()], 0)
+            .into_data()
+            .to_vec::<f32>()
+            .expect("f32 losses");
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(cfg.learning_rate, model, grads);
+        for (a, v) in acc.iter_mut().zip(&scalars) {
+            *a += v;
+        }
+        acc_n += 1;
+        if step % cfg.log_every.max(1) == 0 || step == cfg.steps {
+            let m = |i: usize| acc[i] / acc_n as f32;
+            let log = LossLog { step, loss: m(0), tcc: m(1), rec: m(2), l1: m(3), centroid: m(4), giou: m(5), cls: m(6) };
+            tracing::info!(step, loss = log.loss, tcc = log.tcc, rec = log.rec, l1 = log.l1, centroid = log.centroid, giou = log.giou, cls = log.cls, "train");
+            bar.set_message(format!("loss {:.4} (tcc {:.4}, rec {:.4})", log.loss, log.tcc, log.rec));
+            losses.push(log);
+            acc = [0.0; 8];
+            acc_n = 0;
+        }
+        bar.inc(1);
+    }
+    bar.finish();
+    let encoder_seconds = encoder_started.elapsed().as_secs_f64();
+
+    // --- frozen encoder: reload the exact bytes the bundle will hold ---
+    let inf = device::inference();
+    let encoder = reload(&model.encoder, &enc_cfg, &inf);
+    let cls_cfg = GoalClassifierConfig::new(cfg.encoder.embedding).with_hidden(cfg.classifier.hidden);
+    let mut scorer = RewardModel::new(
+        spec.clone(),
+        cfg.activity,
+        RewardParams { distance_scale: 1.0, beta: cfg.beta, goal_threshold: 1.0, threshold_rule: String::new(), goal_fraction: cfg.classifier.goal_fraction },
+        vec![0.0; cfg.encoder.embedding],
+        encoder.clone(),
+        cls_cfg.init(&inf),
+        inf.clone(),
+    );
+    let embed = |m: &RewardModel, ep: &Episode| {
+        let frames: Vec<&[_]> = ep.frames.iter().map(|f| f.objects.as_slice()).collect();
+        let act = EpisodeActivity::for_trajectory(m.activity, frames.iter().copied());
+        let mut gb = GraphBatch::new(&m.scene);
+        for (o, a) in frames.iter().zip(&act) {
+            gb.push(&m.scene, o, a, m.activity.alpha);
+        }
+        m.embed(&gb)
+    };
+    let train_z: Vec<Vec<Vec<f32>>> = train.iter().map(|e| embed(&scorer, e)).collect();
+    let d = cfg.encoder.embedding;
+    let mut goal = vec![0.0f32; d];
+    for z in &train_z {
+        for (g, v) in goal.iter_mut().zip(z.last().unwrap()) {
+            *g += v / train_z.len() as f32;
+        }
+    }
+    let dist = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt();
+    let start_dist = train_z.iter().map(|z| dist(&z[0], &goal)).sum::<f32>() / train_z.len() as f32;
+    let distance_scale = 1.0 / start_dist.max(1e-6);
+
+    // --- goal classifier on frozen embeddings ---
+    let classifier = train_classifier(&train_z, cfg, &cls_cfg, &mut rng);
+    scorer = RewardModel::new(
+        spec.clone(),
+        cfg.activity,
+        RewardParams { distance_scale, beta: cfg.beta, goal_threshold: 1.0, threshold_rule: String::new(), goal_fraction: cfg.classifier.goal_fraction },
+        goal.clone(),
+        encoder.clone(),
+        classifier.clone(),
+        inf.clone(),
+    );
+
+    // --- τ_c on held-out demos (and failures as negatives) ---
+    let trajectories = |m: &RewardModel, eps: &[&Episode]| -> Vec<Vec<crate::reward::FrameScore>> {
+        eps.iter().map(|e| m.score_trajectory(&e.frames.iter().map(|f| f.objects.as_slice()).collect::<Vec<_>>())).collect()
+    };
+    let val_scores = trajectories(&scorer, &val);
+    let fail_scores = trajectories(&scorer, &failures);
+    let (select_demos, rule_set) = if val.is_empty() { (trajectories(&scorer, &train), "training demos") } else { (val_scores.clone(), "validation demos") };
+    let q = cfg.classifier.goal_fraction;
+    let mut neg_max = f32::NEG_INFINITY;
+    let mut pos_max = f32::NEG_INFINITY;
+    for sc in &select_demos {
+        let len = sc.len();
+        let pos_from = len - goal_frames(len, q);
+        let ignore_from = len - goal_frames(len, cfg.classifier.ignore_fraction.max(q));
+        for (i, s) in sc.iter().enumerate() {
+            if i >= pos_from {
+                pos_max = pos_max.max(s.goal_prob);
+            } else if i < ignore_from {
+                neg_max = neg_max.max(s.goal_prob);
+            }
+        }
+    }
+    for s in fail_scores.iter().flatten() {
+        neg_max = neg_max.max(s.goal_prob);
+    }
+    let goal_threshold = if neg_max.is_finite() { next_up(neg_max).max(0.5) } else { 0.5 };
+    let threshold_rule = format!(
+        "smallest threshold >= 0.5 with zero false positives on negatives: {rule_set} frames before their final {:.0}% and {} failure trajectories",
+        cfg.classifier.ignore_fraction * 100.0,
+        failures.len()
+    );
+    if goal_threshold > pos_max {
+        tracing::warn!(goal_threshold, pos_max, "no validation goal frame reaches the zero-false-positive threshold: the goal bonus will rarely fire");
+    }
+    let params = RewardParams { distance_scale, beta: cfg.beta, goal_threshold, threshold_rule: threshold_rule.clone(), goal_fraction: q };
+    let scorer = RewardModel::new(spec.clone(), cfg.activity, params.clone(), goal.clone(), encoder.clone(), classifier.clone(), inf.clone());
+
+    // --- validation metrics with the final threshold ---
+    let val_scores = trajectories(&scorer, &val);
+    let fail_scores = trajectories(&scorer, &failures);
+    let dense = |scores: &[Vec<crate::reward::FrameScore>]| -> Vec<Vec<f64>> {
+        scores.iter().map(|s| s.iter().map(|x| -(distance_scale * x.distance) as f64).collect()).collect()
+    };
+    let rho = discrimination(&dense(&val_scores), &dense(&fail_scores));
+    let val_sp: Vec<f64> = dense(&val_scores).iter().map(|r| spearman_with_time(r)).collect();
+    let train_sp: Vec<f64> = train_z.iter().map(|z| spearman_with_time(&z.iter().map(|v| -dist(v, &goal) as f64).collect::<Vec<_>>())).collect();
+    let goal_validation = (!val.is_empty()).then(|| {
+        let (mut pred, mut actual) = (vec![], vec![]);
+        for sc in &val_scores {
+            let pos_from = sc.len() - goal_frames(sc.len(), q);
+            for (i, s) in sc.iter().enumerate() {
+                pred.push(s.goal);
+                actual.push(i >= pos_from);
+            }
+        }
+        for s in fail_scores.iter().flatten() {
+            pred.push(s.goal);
+            actual.push(false);
+        }
+        precision_recall(&pred, &actual)
+    });
+    let report = TrainReport {
+        train_demos: train.len(),
+        validation_demos: val.len(),
+        failures: failures.len(),
+        steps: cfg.steps,
+        encoder_seconds,
+        seconds_per_step: encoder_seconds / cfg.steps as f64,
+        total_seconds: started.elapsed().as_secs_f64(),
+        losses,
+        rho,
+        validation_spearman_mean: (!val_sp.is_empty()).then(|| val_sp.iter().sum::<f64>() / val_sp.len() as f64),
+        validation_spearman_min: val_sp.iter().cloned().reduce(f64::min),
+        train_spearman_mean: train_sp.iter().sum::<f64>() / train_sp.len() as f64,
+        goal_validation,
+        goal_threshold,
+        threshold_rule,
+        distance_scale,
+    };
+    tracing::info!(rho = ?report.rho, val_spearman = ?report.validation_spearman_mean, goal = ?report.goal_validation, goal_threshold, seconds = report.total_seconds, "trained");
+
+    let manifest = Manifest {
+        format_version: FORMAT_VERSION,
+        task: task.to_string(),
+        version: String::new(),
+        scene: spec,
+        activity: cfg.activity,
+        encoder: enc_cfg,
+        classifier: cls_cfg,
+        reward: params,
+        subtasks: vec![],
+        training: json!({
+            "seed": cfg.seed,
+            "config": cfg,
+            "data": {"train_demos": report.train_demos, "validation_demos": report.validation_demos, "failures": report.failures,
+                     "train_episode_ids": train.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(),
+                     "validation_episode_ids": val.iter().map(|e| e.id.as_str()).collect::<Vec<_>>()},
+            "metrics": &report,
+        }),
+        files: Default::default(),
+    };
+    let head = goal_head(classifier, &goal, &inf);
+    let bundle_dir = Bundle::write(out, manifest, &encoder, &head)?;
+    Ok(TrainOutcome { bundle_dir, report })
+}
+
+fn next_up(x: f32) -> f32 {
+    if x >= 1.0 {
+        1.0
+    } else {
+        f32::from_bits(if x >= 0.0 { x.to_bits() + 1 } else { 0 })
+    }
+}
+
+/// Copies trained weights to the inference device through the bundle's own byte format.
+fn reload(trained: &GraphEncoder, cfg: &GraphEncoderConfig, inf: &Device) -> GraphEncoder {
+    use burn::store::{ModuleSnapshot, SafetensorsStore};
+    let mut store = SafetensorsStore::from_bytes(None).clear_metadata();
+    trained.valid().save_into(&mut store).expect("in-memory safetensors");
+    let mut fresh = cfg.init(inf);
+    let mut load = SafetensorsStore::from_bytes(Some(store.get_bytes().expect("bytes")));
+    let res = fresh.load_from(&mut load).expect("reload trained encoder");
+    assert!(res.errors.is_empty() && res.missing.is_empty(), "reload: {res:?}");
+    fresh
+}
+
+/// Class-balanced BCE on frozen embeddings: the final `q` of each demo are positives.
+fn train_classifier(train_z: &[Vec<Vec<f32>>], cfg: &TrainConfig, cls_cfg: &GoalClassifierConfig, rng: &mut ChaCha8Rng) -> GoalClassifier {
+    let dev = device::training();
+    dev.seed(rng.random());
+    let d = cls_cfg.embedding;
+    let (mut xs, mut ys) = (vec![], vec![]);
+    for z in train_z {
+        let pos_from = z.len() - goal_frames(z.len(), cfg.classifier.goal_fraction);
+        for (i, v) in z.iter().enumerate() {
+            xs.extend_from_slice(v);
+            ys.push(if i >= pos_from { 1.0f32 } else { 0.0 });
+        }
+    }
+    let n = ys.len();
+    let n_pos = ys.iter().filter(|y| **y > 0.5).count().max(1);
+    let n_neg = (n - n_pos).max(1);
+    let (w_pos, w_neg) = (n as f32 / (2.0 * n_pos as f32), n as f32 / (2.0 * n_neg as f32));
+    let weights: Vec<f32> = ys.iter().map(|y| if *y > 0.5 { w_pos } else { w_neg }).collect();
+    let x = Tensor::<2>::from_data(TensorData::new(xs, [n, d]), &dev);
+    let y = Tensor::<1>::from_data(TensorData::new(ys, [n]), &dev);
+    let w = Tensor::<1>::from_data(TensorData::new(weights, [n]), &dev);
+    let mut model = cls_cfg.init(&dev);
+    let mut optim = AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay))).init();
+    for _ in 0..cfg.classifier.steps {
+        let logits = model.forward(x.clone());
+        let ll = y.clone() * log_sigmoid(logits.clone()) + y.clone().neg().add_scalar(1.0) * log_sigmoid(logits.neg());
+        let loss = (ll * w.clone()).mean().neg();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(cfg.classifier.learning_rate, model, grads);
+    }
+    let inf = device::inference();
+    let mut store = burn::store::SafetensorsStore::from_bytes(None).clear_metadata();
+    use burn::store::ModuleSnapshot;
+    model.valid().save_into(&mut store).expect("in-memory safetensors");
+    let mut fresh = cls_cfg.init(&inf);
+    fresh.load_from(&mut burn::store::SafetensorsStore::from_bytes(Some(store.get_bytes().expect("bytes")))).expect("reload classifier");
+    fresh
+}
