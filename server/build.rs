@@ -1,0 +1,14 @@
+//! Generates the gRPC code from `proto/` (one place for protos, as Qdrant does) and the
+//! descriptor set that server reflection serves.
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let protoc = protoc_bin_vendored::protoc_bin_path()?;
+    std::env::set_var("PROTOC", protoc);
+    let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../proto");
+    let file = root.join("gordon/v1/reward.proto");
+    println!("cargo:rerun-if-changed={}", file.display());
+    tonic_prost_build::configure()
+        .file_descriptor_set_path(out.join("gordon_descriptor.bin"))
+        .compile_protos(&[file], &[root])?;
+    Ok(())
+}

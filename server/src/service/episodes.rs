@@ -1,0 +1,50 @@
+//! Per-episode state keyed by `(task, episode_id)`: the activity history, the last step,
+//! the current subtask and the model version the episode started on.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use gordon_core::EpisodeActivity;
+
+use super::registry::LoadedModel;
+
+#[derive(Debug)]
+pub struct EpisodeState {
+    pub activity: EpisodeActivity,
+    pub last_step: u64,
+    pub subtask: u32,
+    /// The model this episode started on; it finishes on it.
+    pub model: Arc<LoadedModel>,
+}
+
+/// Task → episode id → state (nested so lookups borrow `&str` keys).
+#[derive(Debug, Default)]
+pub struct EpisodeStore {
+    tasks: HashMap<String, HashMap<String, EpisodeState>>,
+}
+
+impl EpisodeStore {
+    pub fn get_mut(&mut self, task: &str, episode: &str) -> Option<&mut EpisodeState> {
+        self.tasks.get_mut(task)?.get_mut(episode)
+    }
+
+    pub fn insert(&mut self, task: &str, episode: &str, state: EpisodeState) {
+        let eps = match self.tasks.get_mut(task) {
+            Some(e) => e,
+            None => self.tasks.entry(task.to_string()).or_default(),
+        };
+        eps.insert(episode.to_string(), state);
+    }
+
+    pub fn remove(&mut self, task: &str, episode: &str) -> Option<EpisodeState> {
+        self.tasks.get_mut(task)?.remove(episode)
+    }
+
+    pub fn len(&self) -> usize {
+        self.tasks.values().map(HashMap::len).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
