@@ -171,7 +171,7 @@ impl Bundle {
             goal_embedding: Param::from_tensor(Tensor::zeros([manifest.encoder.embedding], device)),
         };
         load_into(&mut head, weights.remove(GOAL_FILE).unwrap(), &dir.join(GOAL_FILE))?;
-        let goal = head.goal_embedding.val().into_data().to_vec::<f32>().map_err(|e| BundleError::Shape {
+        let goal = head.goal_embedding.val().into_data().try_to_vec::<f32>().map_err(|e| BundleError::Shape {
             path: dir.join(GOAL_FILE),
             reason: format!("goal_embedding: {e:?}"),
         })?;

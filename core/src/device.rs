@@ -2,11 +2,14 @@
 use burn::tensor::Device;
 
 /// Inference device: ndarray, no autodiff.
+// ndarray is the CPU backend measured to work here (DEVELOPERS.md); burn 0.22 marks it deprecated.
+#[allow(deprecated)]
 pub fn inference() -> Device {
     Device::ndarray()
 }
 
 /// Training device: ndarray wrapped in autodiff.
+#[allow(deprecated)]
 pub fn training() -> Device {
     Device::ndarray().autodiff()
 }

@@ -1,4 +1,3 @@
-#![allow(deprecated)] // TensorData::to_vec: one call site style across the crate
 //! GORDON method library.
 //!
 //! Scene graphs of detected objects, activity-weighted pooling with robot masking, the

@@ -69,7 +69,7 @@ impl RewardModel {
         }
         let z = self.encoder.forward(GraphInput::from_batch(batch, &self.device)).embedding;
         let d = z.dims()[1];
-        let flat = z.into_data().to_vec::<f32>().expect("f32 embeddings");
+        let flat = z.into_data().try_to_vec::<f32>().expect("f32 embeddings");
         flat.chunks(d).map(|c| c.to_vec()).collect()
     }
 
@@ -80,8 +80,8 @@ impl RewardModel {
         }
         let z = self.encoder.forward(GraphInput::from_batch(batch, &self.device)).embedding;
         let d = z.dims()[1];
-        let probs = sigmoid(self.classifier.forward(z.clone())).into_data().to_vec::<f32>().expect("f32 probs");
-        let flat = z.into_data().to_vec::<f32>().expect("f32 embeddings");
+        let probs = sigmoid(self.classifier.forward(z.clone())).into_data().try_to_vec::<f32>().expect("f32 probs");
+        let flat = z.into_data().try_to_vec::<f32>().expect("f32 embeddings");
         flat.chunks(d)
             .zip(probs)
             .map(|(z, goal_prob)| {

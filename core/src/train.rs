@@ -207,7 +207,7 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
         let loss = l_tcc.clone() + l_rec.clone().mul_scalar(cfg.lambda_rec);
         let scalars: Vec<f32> = Tensor::cat(vec![loss.clone(), l_tcc, l_rec, parts[0].clone(), parts[1].clone(), parts[2].clone(), parts[3].clone()], 0)
             .into_data()
-            .to_vec::<f32>()
+            .try_to_vec::<f32>()
             .expect("f32 losses");
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(cfg.learning_rate, model, grads);

@@ -1,0 +1,26 @@
+"""Stub environments registered with gymnasium (on ``import gordon_client``)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from .stub import StubPlaceEnv
+
+STUB_ENVS = {
+    "gordon/StubPlace1-v0": {"n_blocks": 1, "max_episode_steps": 100},
+    "gordon/StubPlace3-v0": {"n_blocks": 3, "max_episode_steps": 300},
+}
+
+
+def register_envs() -> None:
+    for env_id, spec in STUB_ENVS.items():
+        if env_id not in gym.registry:
+            gym.register(
+                id=env_id,
+                entry_point="gordon_client.envs.stub:StubPlaceEnv",
+                kwargs={"n_blocks": spec["n_blocks"]},
+                max_episode_steps=spec["max_episode_steps"],
+            )
+
+
+__all__ = ["STUB_ENVS", "StubPlaceEnv", "register_envs"]

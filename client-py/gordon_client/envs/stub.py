@@ -1,0 +1,143 @@
+"""A planar arena in the spirit of MAGICAL's MatchRegions (pure numpy, no physics engine).
+
+A robot gripper (a box labelled robot) moves continuously; coloured blocks must be placed
+into the matching coloured target regions, in order; a distractor block belongs nowhere.
+A block under a closed gripper moves with it. Every step exposes the scene (objects with id,
+class, robot flag and 2D box), each stage's simulator predicate and success in ``info``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+COLOURS = ("red", "green", "blue")
+DISTRACTOR_COLOUR = {1: "blue", 2: "blue", 3: "yellow"}
+
+GRIPPER_HALF = 0.04
+BLOCK_HALF = 0.03
+REGION_HALF = 0.08
+MAX_SPEED = 0.03
+# A block is placed when it lies fully inside its region and is released.
+INSIDE = REGION_HALF - BLOCK_HALF
+
+
+class StubPlaceEnv(gym.Env):
+    """``n_blocks`` blocks to ``n_blocks`` matching regions, in order, plus a distractor.
+
+    Action: ``[dx, dy, grip]`` in [-1, 1]; ``grip > 0`` closes the gripper. Closing over a
+    block (centre within the gripper box) grasps it; opening releases it.
+    Observation: gripper xy, gripper closed, every block's xy, every region's xy.
+    Reward: the simulator's own dense reward (stages done minus distances), the oracle.
+    Terminates on success: every block released inside its region, the distractor in none.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, n_blocks: int = 1, start_stage: int = 0) -> None:
+        if not 1 <= n_blocks <= len(COLOURS):
+            raise ValueError(f"n_blocks must be in 1..{len(COLOURS)}")
+        self.n_blocks = n_blocks
+        self.start_stage = start_stage
+        self.colours = COLOURS[:n_blocks]
+        self.block_ids = [f"{c}_block" for c in self.colours] + [f"{DISTRACTOR_COLOUR[n_blocks]}_block"]
+        self.region_ids = [f"{c}_region" for c in self.colours]
+        self.stage_names = [f"{c}_block_in_{c}_region" for c in self.colours]
+        n_obs = 3 + 2 * len(self.block_ids) + 2 * n_blocks
+        self.observation_space = spaces.Box(-1.0, 2.0, shape=(n_obs,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+        self.gripper = np.zeros(2)
+        self.closed = False
+        self.held: int | None = None
+        self.blocks = np.zeros((len(self.block_ids), 2))
+        self.regions = np.zeros((n_blocks, 2))
+
+    # --- simulator state -------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        xs = np.linspace(0.2, 0.8, self.n_blocks) if self.n_blocks > 1 else np.array([rng.uniform(0.3, 0.7)])
+        self.regions = np.stack([xs + rng.uniform(-0.04, 0.04, self.n_blocks), rng.uniform(0.72, 0.85, self.n_blocks)], axis=1)
+        placed: list[np.ndarray] = []
+        for _ in self.block_ids:
+            for _try in range(1000):
+                p = np.array([rng.uniform(0.1, 0.9), rng.uniform(0.12, 0.5)])
+                if all(np.abs(p - q).max() > 3 * BLOCK_HALF for q in placed):
+                    break
+            placed.append(p)
+        self.blocks = np.stack(placed)
+        self.gripper = np.array([rng.uniform(0.2, 0.8), rng.uniform(0.4, 0.6)])
+        self.closed = False
+        self.held = None
+        stage = (options or {}).get("start_stage", self.start_stage)
+        # Start of stage m: the first m blocks already placed (perturbed inside their regions).
+        for i in range(min(stage, self.n_blocks)):
+            self.blocks[i] = self.regions[i] + rng.uniform(-0.6 * INSIDE, 0.6 * INSIDE, 2)
+        return self._obs(), self._info()
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        self.gripper = np.clip(self.gripper + a[:2] * MAX_SPEED, GRIPPER_HALF, 1.0 - GRIPPER_HALF)
+        grip = bool(a[2] > 0.0)
+        if grip and not self.closed:
+            self.held = self._block_under_gripper()
+        elif not grip:
+            self.held = None
+        self.closed = grip
+        if self.held is not None:
+            self.blocks[self.held] = self.gripper
+        info = self._info()
+        return self._obs(), self._dense_reward(info), bool(info["success"]), False, info
+
+    def _block_under_gripper(self) -> int | None:
+        d = np.abs(self.blocks - self.gripper).max(axis=1)
+        i = int(np.argmin(d))
+        return i if d[i] <= GRIPPER_HALF else None
+
+    # --- predicates ------------------------------------------------------------------
+    def block_in_region(self, block: int, region: int) -> bool:
+        return bool(np.abs(self.blocks[block] - self.regions[region]).max() <= INSIDE and self.held != block)
+
+    def stages(self) -> dict[str, bool]:
+        return {name: self.block_in_region(i, i) for i, name in enumerate(self.stage_names)}
+
+    def success(self) -> bool:
+        distractor = len(self.block_ids) - 1
+        in_any = any(np.abs(self.blocks[distractor] - r).max() <= REGION_HALF + BLOCK_HALF for r in self.regions)
+        return all(self.stages().values()) and not in_any
+
+    def stage_index(self) -> int:
+        """Index of the first stage not yet achieved (n_blocks when all are)."""
+        for i, done in enumerate(self.stages().values()):
+            if not done:
+                return i
+        return self.n_blocks
+
+    def _dense_reward(self, info: dict[str, Any]) -> float:
+        m = info["stage_index"]
+        if m >= self.n_blocks:
+            return float(self.n_blocks + 1.0 * info["success"])
+        to_region = float(np.linalg.norm(self.blocks[m] - self.regions[m]))
+        to_block = 0.0 if self.held == m else float(np.linalg.norm(self.gripper - self.blocks[m]))
+        return m - to_region - 0.5 * to_block
+
+    # --- observation / scene ---------------------------------------------------------
+    def _obs(self) -> np.ndarray:
+        return np.concatenate([self.gripper, [float(self.closed)], self.blocks.ravel(), self.regions.ravel()]).astype(np.float32)
+
+    def scene(self) -> list[dict[str, Any]]:
+        """Detected objects: the gripper (robot), blocks and regions as 2D boxes."""
+        objs = [_box("gripper", "gripper", True, self.gripper, GRIPPER_HALF)]
+        objs += [_box(i, i, False, p, BLOCK_HALF) for i, p in zip(self.block_ids, self.blocks)]
+        objs += [_box(i, i, False, p, REGION_HALF) for i, p in zip(self.region_ids, self.regions)]
+        return objs
+
+    def _info(self) -> dict[str, Any]:
+        return {"scene": self.scene(), "stages": self.stages(), "success": self.success(), "stage_index": self.stage_index()}
+
+
+def _box(obj_id: str, cls: str, robot: bool, centre: np.ndarray, half: float) -> dict[str, Any]:
+    return {"id": obj_id, "class": cls, "robot": robot, "center": [float(centre[0]), float(centre[1])], "half_extents": [half, half]}

@@ -1,0 +1,170 @@
+"""``LearnedReward``: replaces an env's reward with the GORDON service's.
+
+Follows gymnasium's wrapper conventions. The env's own reward, the goal probability, the
+distance, the goal flag and the model version go to ``info``. A vector env is scored in
+one call per step (all its sub-envs batched).
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import VectorEnv, VectorWrapper
+
+from .client import RewardClient, Result
+from .scene import SceneObjects, info_scene
+
+
+class FrameRefused(RuntimeError):
+    """The service refused a frame the env produced (a scene-extraction bug, not bad luck)."""
+
+
+def _check(res: Result) -> Result:
+    if res.error is not None:
+        raise FrameRefused(res.error)
+    return res
+
+
+class LearnedReward(gym.Wrapper):
+    """Single-env wrapper. ``LearnedReward(vector_env, ...)`` returns a :class:`LearnedRewardVector`."""
+
+    def __new__(cls, env: Any, *args: Any, **kwargs: Any) -> Any:
+        if cls is LearnedReward and isinstance(env, VectorEnv):
+            return LearnedRewardVector(env, *args, **kwargs)
+        return super().__new__(cls)
+
+    def __init__(
+        self,
+        env: gym.Env,
+        target: str | RewardClient,
+        task: str,
+        *,
+        scene_fn: Callable[[dict[str, Any]], SceneObjects] = info_scene,
+        episode_prefix: str | None = None,
+    ) -> None:
+        super().__init__(env)
+        self.client = target if isinstance(target, RewardClient) else RewardClient(target)
+        self.task = task
+        self.scene_fn = scene_fn
+        self._prefix = episode_prefix or uuid.uuid4().hex[:12]
+        self._episodes = 0
+        self._episode = ""
+        self._step = 0
+
+    def _score(self, info: dict[str, Any], *, reset: bool, end: bool) -> Result:
+        frame = {"episode": self._episode, "step": self._step, "objects": self.scene_fn(info), "reset": reset, "end": end}
+        return _check(self.client.score(self.task, [frame])[0])
+
+    @staticmethod
+    def _annotate(info: dict[str, Any], res: Result) -> None:
+        info["learned_reward"] = res.reward
+        info["goal_prob"] = res.goal_prob
+        info["distance"] = res.distance
+        info["goal"] = res.goal
+        info["subtask"] = res.subtask
+        info["subtask_done"] = res.subtask_done
+        info["task_done"] = res.task_done
+        info["model_version"] = res.version
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._episode = f"{self._prefix}-{self._episodes}"
+        self._episodes += 1
+        self._step = 0
+        self._annotate(info, self._score(info, reset=True, end=False))
+        return obs, info
+
+    def step(self, action):
+        obs, env_reward, terminated, truncated, info = self.env.step(action)
+        self._step += 1
+        res = self._score(info, reset=False, end=bool(terminated or truncated))
+        info["env_reward"] = env_reward
+        self._annotate(info, res)
+        return obs, res.reward, terminated, truncated, info
+
+
+class LearnedRewardVector(VectorWrapper):
+    """Vector-env wrapper: one ``Score`` call per step for every sub-env.
+
+    Handles gymnasium's default next-step autoreset: the step after an episode ends is the
+    first frame of the next episode (sent with ``reset``), and its reward is 0.
+    """
+
+    def __init__(
+        self,
+        env: VectorEnv,
+        target: str | RewardClient,
+        task: str,
+        *,
+        scene_fn: Callable[[dict[str, Any]], SceneObjects] = info_scene,
+        episode_prefix: str | None = None,
+    ) -> None:
+        super().__init__(env)
+        self.client = target if isinstance(target, RewardClient) else RewardClient(target)
+        self.task = task
+        self.scene_fn = scene_fn
+        self._prefix = episode_prefix or uuid.uuid4().hex[:12]
+        self._next_episode = 0
+        n = self.num_envs
+        self._episode = [""] * n
+        self._step = np.zeros(n, dtype=np.int64)
+        self._autoreset = np.zeros(n, dtype=bool)
+
+    def _new_episode(self, i: int) -> None:
+        self._episode[i] = f"{self._prefix}-{self._next_episode}"
+        self._next_episode += 1
+        self._step[i] = 0
+
+    def _scenes(self, infos: dict[str, Any]) -> list[SceneObjects]:
+        scenes = infos.get("scene")
+        if scenes is None:
+            raise KeyError("vector infos have no 'scene': pass scene_fn= or use envs that publish it")
+        return [self.scene_fn({"scene": scenes[i]}) for i in range(self.num_envs)]
+
+    def _score_all(self, infos: dict[str, Any], resets: np.ndarray, ends: np.ndarray) -> list[Result]:
+        scenes = self._scenes(infos)
+        frames = [
+            {"episode": self._episode[i], "step": int(self._step[i]), "objects": scenes[i], "reset": bool(resets[i]), "end": bool(ends[i])}
+            for i in range(self.num_envs)
+        ]
+        return [_check(r) for r in self.client.score(self.task, frames)]
+
+    @staticmethod
+    def _annotate(infos: dict[str, Any], results: list[Result]) -> None:
+        infos["learned_reward"] = np.array([r.reward for r in results], dtype=np.float32)
+        infos["goal_prob"] = np.array([r.goal_prob for r in results], dtype=np.float32)
+        infos["distance"] = np.array([r.distance for r in results], dtype=np.float32)
+        infos["goal"] = np.array([r.goal for r in results], dtype=bool)
+        infos["subtask"] = np.array([r.subtask for r in results], dtype=np.int64)
+        infos["subtask_done"] = np.array([r.subtask_done for r in results], dtype=bool)
+        infos["task_done"] = np.array([r.task_done for r in results], dtype=bool)
+        infos["model_version"] = np.array([r.version for r in results], dtype=object)
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        for i in range(self.num_envs):
+            self._new_episode(i)
+        self._autoreset[:] = False
+        n = self.num_envs
+        self._annotate(infos, self._score_all(infos, np.ones(n, dtype=bool), np.zeros(n, dtype=bool)))
+        return obs, infos
+
+    def step(self, actions):
+        obs, env_rewards, terminated, truncated, infos = self.env.step(actions)
+        resets = self._autoreset.copy()
+        for i in range(self.num_envs):
+            if resets[i]:
+                self._new_episode(i)
+            else:
+                self._step[i] += 1
+        ends = np.logical_or(terminated, truncated) & ~resets
+        results = self._score_all(infos, resets, ends)
+        rewards = np.array([0.0 if resets[i] else r.reward for i, r in enumerate(results)], dtype=np.float32)
+        infos["env_reward"] = np.asarray(env_rewards)
+        self._annotate(infos, results)
+        self._autoreset = np.logical_or(terminated, truncated)
+        return obs, rewards, terminated, truncated, infos

@@ -1,0 +1,36 @@
+"""Regenerates gordon_client/proto/ from ../proto (run after editing the .proto).
+
+The generated modules are committed so that ``pip install -e client-py`` needs no protoc;
+tests/test_proto_up_to_date.py fails when they drift from the .proto.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+import tempfile
+
+from grpc_tools import protoc
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+PROTO_ROOT = ROOT / "proto"
+PROTO = "gordon/v1/reward.proto"
+OUT = ROOT / "client-py" / "gordon_client" / "proto"
+
+
+def generate(out_dir: pathlib.Path) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        rc = protoc.main(["protoc", f"-I{PROTO_ROOT}", f"--python_out={tmp}", f"--pyi_out={tmp}", f"--grpc_python_out={tmp}", PROTO])
+        if rc != 0:
+            sys.exit(f"protoc failed ({rc})")
+        gen = pathlib.Path(tmp) / "gordon" / "v1"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for name in ("reward_pb2.py", "reward_pb2.pyi", "reward_pb2_grpc.py"):
+            text = (gen / name).read_text()
+            # grpc_tools writes absolute imports rooted at the proto path; make them package-relative.
+            text = text.replace("from gordon.v1 import reward_pb2 as", "from . import reward_pb2 as")
+            (out_dir / name).write_text(text)
+
+
+if __name__ == "__main__":
+    generate(pathlib.Path(sys.argv[1]) if len(sys.argv) > 1 else OUT)
