@@ -30,14 +30,18 @@ pub struct ClassifierSettings {
     pub learning_rate: f64,
     /// Final fraction `q` of each (time-normalised) demo labelled as goal.
     pub goal_fraction: f32,
-    /// Demo frames in the final `ignore_fraction` (but outside the goal fraction) are
-    /// near-goal states of ambiguous label: left out when choosing `τ_c`.
-    pub ignore_fraction: f32,
+    /// Validation-demo frames before this fraction of their demo are negatives when
+    /// choosing `τ_c` (with every failure frame); later frames approach the goal and their
+    /// label is ambiguous, so they are left out.
+    pub negative_fraction: f32,
+    /// `τ_c` never goes below this (the classifier is class-balanced, so 0.5 is its
+    /// natural decision boundary).
+    pub min_threshold: f32,
 }
 
 impl Default for ClassifierSettings {
     fn default() -> Self {
-        Self { hidden: 64, steps: 400, learning_rate: 1e-3, goal_fraction: 0.03, ignore_fraction: 0.15 }
+        Self { hidden: 64, steps: 400, learning_rate: 1e-3, goal_fraction: 0.03, negative_fraction: 0.5, min_threshold: 0.5 }
     }
 }
 

@@ -288,11 +288,11 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
     for sc in &select_demos {
         let len = sc.len();
         let pos_from = len - goal_frames(len, q);
-        let ignore_from = len - goal_frames(len, cfg.classifier.ignore_fraction.max(q));
+        let neg_until = ((cfg.classifier.negative_fraction * len as f32).floor() as usize).min(pos_from);
         for (i, s) in sc.iter().enumerate() {
             if i >= pos_from {
                 pos_max = pos_max.max(s.goal_prob);
-            } else if i < ignore_from {
+            } else if i < neg_until {
                 neg_max = neg_max.max(s.goal_prob);
             }
         }
@@ -300,10 +300,11 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
     for s in fail_scores.iter().flatten() {
         neg_max = neg_max.max(s.goal_prob);
     }
-    let goal_threshold = if neg_max.is_finite() { next_up(neg_max).max(0.5) } else { 0.5 };
+    let floor = cfg.classifier.min_threshold;
+    let goal_threshold = if neg_max.is_finite() { next_up(neg_max).max(floor) } else { floor };
     let threshold_rule = format!(
-        "smallest threshold >= 0.5 with zero false positives on negatives: {rule_set} frames before their final {:.0}% and {} failure trajectories",
-        cfg.classifier.ignore_fraction * 100.0,
+        "smallest threshold >= {floor} with zero false positives on validation negatives: the first {:.0}% of {rule_set} and every frame of {} failure trajectories",
+        cfg.classifier.negative_fraction * 100.0,
         failures.len()
     );
     if goal_threshold > pos_max {

@@ -1,0 +1,106 @@
+"""Shared fixtures: the real `gordon` binary, fresh stub demos, a trained model and a
+server on an ephemeral loopback port."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" / "gordon"))
+CONFIGS = ROOT / "tests" / "configs"
+
+
+def gordon(*args: str, check: bool = True, timeout: float = 600) -> subprocess.CompletedProcess:
+    if not GORDON.is_file():
+        pytest.fail(f"{GORDON} missing: build it with `cargo build --release` (scripts/test.sh does)")
+    return subprocess.run([str(GORDON), *args], capture_output=True, text=True, check=check, timeout=timeout)
+
+
+def collect(out: pathlib.Path, env: str = "gordon/StubPlace1-v0", episodes: int = 24, failures: int = 12, seed: int = 0) -> pathlib.Path:
+    subprocess.run(
+        [sys.executable, "-m", "gordon_client.collect", "--env", env, "--episodes", str(episodes), "--failures", str(failures), "--seed", str(seed), "--out", str(out), "--no-progress"],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    return out
+
+
+def train(demos: pathlib.Path, out: pathlib.Path, task: str = "stub-place1", config: pathlib.Path = CONFIGS / "small.json", *extra: str) -> dict:
+    res = gordon("train", "--demos", str(demos), "--task", task, "--out", str(out), "--config", str(config), *extra)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+class Server:
+    """A `gordon serve` process on 127.0.0.1 with a kernel-chosen port."""
+
+    def __init__(self, models_dir: pathlib.Path) -> None:
+        self.proc = subprocess.Popen(
+            [str(GORDON), "serve", "--models-dir", str(models_dir), "--listen", "127.0.0.1:0"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.stderr_lines: list[str] = []
+        line = self.proc.stdout.readline()
+        if not line.startswith("listening on "):
+            self.proc.kill()
+            raise RuntimeError(f"server did not start: {line!r} {self.proc.stderr.read()}")
+        self.target = line.split()[-1]
+        self._reader = threading.Thread(target=self._drain, daemon=True)
+        self._reader.start()
+
+    def _drain(self) -> None:
+        for line in self.proc.stderr:
+            self.stderr_lines.append(line)
+
+    @property
+    def log(self) -> str:
+        return "".join(self.stderr_lines)
+
+    def stop(self) -> int:
+        """SIGTERM and wait: the server drains and exits 0."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._reader.join(timeout=5)
+        return self.proc.returncode
+
+
+@contextlib.contextmanager
+def serve(models_dir: pathlib.Path) -> Iterator[Server]:
+    server = Server(models_dir)
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+@pytest.fixture(scope="session")
+def trained(tmp_path_factory) -> dict:
+    """Fresh stub demos (seed 0), a small model trained on them, and its models dir."""
+    base = tmp_path_factory.mktemp("slice")
+    demos = collect(base / "demos")
+    models = base / "models"
+    summary = train(demos, models / "stub-place1")
+    return {"demos": demos, "models": models, "summary": summary, "bundle": pathlib.Path(summary["bundle"])}
+
+
+@pytest.fixture(scope="session")
+def server(trained) -> Iterator[Server]:
+    with serve(trained["models"]) as s:
+        yield s
