@@ -12,7 +12,7 @@ setup_rust() {
 
 setup_python() {
   if [ ! -x "$PY" ]; then
-    python3 -m venv "$VENV"
+    python3 -m venv "$VENV" || { python3 -m pip install --quiet virtualenv && python3 -m virtualenv "$VENV"; }
     "$PY" -m pip install --quiet --upgrade pip
   fi
   "$PY" -m pip install --quiet -e "$ROOT/client-py[dev]"

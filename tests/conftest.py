@@ -28,7 +28,22 @@ def gordon(*args: str, check: bool = True, timeout: float = 600) -> subprocess.C
 
 def collect(out: pathlib.Path, env: str = "gordon/StubPlace1-v0", episodes: int = 24, failures: int = 12, seed: int = 0) -> pathlib.Path:
     subprocess.run(
-        [sys.executable, "-m", "gordon_client.collect", "--env", env, "--episodes", str(episodes), "--failures", str(failures), "--seed", str(seed), "--out", str(out), "--no-progress"],
+        [
+            sys.executable,
+            "-m",
+            "gordon_client.collect",
+            "--env",
+            env,
+            "--episodes",
+            str(episodes),
+            "--failures",
+            str(failures),
+            "--seed",
+            str(seed),
+            "--out",
+            str(out),
+            "--no-progress",
+        ],
         check=True,
         capture_output=True,
         timeout=300,
@@ -36,7 +51,9 @@ def collect(out: pathlib.Path, env: str = "gordon/StubPlace1-v0", episodes: int 
     return out
 
 
-def train(demos: pathlib.Path, out: pathlib.Path, task: str = "stub-place1", config: pathlib.Path = CONFIGS / "small.json", *extra: str) -> dict:
+def train(
+    demos: pathlib.Path, out: pathlib.Path, task: str = "stub-place1", config: pathlib.Path = CONFIGS / "small.json", *extra: str
+) -> dict:
     res = gordon("train", "--demos", str(demos), "--task", task, "--out", str(out), "--config", str(config), *extra)
     return json.loads(res.stdout.strip().splitlines()[-1])
 

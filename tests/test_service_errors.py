@@ -58,11 +58,21 @@ def test_episode_rules(client, scene):
     r = client.score(TASK, [frame(scene, "never-reset", reset=False)])[0]
     assert r.error.startswith("episode_id: unknown episode")
     # Steps must increase; a refused frame leaves the episode usable.
-    rs = client.score(TASK, [frame(scene, "steps", 0), frame(scene, "steps", 5, reset=False), frame(scene, "steps", 5, reset=False), frame(scene, "steps", 6, reset=False)])
+    rs = client.score(
+        TASK,
+        [
+            frame(scene, "steps", 0),
+            frame(scene, "steps", 5, reset=False),
+            frame(scene, "steps", 5, reset=False),
+            frame(scene, "steps", 6, reset=False),
+        ],
+    )
     assert [x.error is None for x in rs] == [True, True, False, True]
     assert rs[2].error.startswith("step:")
     # An explicit end releases the episode: the next frame without reset is unknown again.
-    rs = client.score(TASK, [frame(scene, "ended", 0), frame(scene, "ended", 1, reset=False, end=True), frame(scene, "ended", 2, reset=False)])
+    rs = client.score(
+        TASK, [frame(scene, "ended", 0), frame(scene, "ended", 1, reset=False, end=True), frame(scene, "ended", 2, reset=False)]
+    )
     assert rs[1].error is None and rs[2].error.startswith("episode_id")
     assert client.score(TASK, [frame(scene, "", 0)])[0].error.startswith("episode_id")
     assert client.score(TASK, [frame(scene, "sub", 0, subtask=3)])[0].error.startswith("subtask")

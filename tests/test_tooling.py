@@ -10,11 +10,18 @@ import shutil
 import sys
 
 import pytest
-from conftest import ROOT, collect, gordon, serve, train
 
 from gordon_client import RewardClient
 
-TINY = {"seed": 3, "steps": 15, "log_every": 5, "encoder": {"layers": 1, "hidden": 16, "heads": 2, "class_embedding": 8, "embedding": 8}, "classifier": {"steps": 20}}
+from conftest import ROOT, collect, gordon, serve, train
+
+TINY = {
+    "seed": 3,
+    "steps": 15,
+    "log_every": 5,
+    "encoder": {"layers": 1, "hidden": 16, "heads": 2, "class_embedding": 8, "embedding": 8},
+    "classifier": {"steps": 20},
+}
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,12 @@ import math
 import gymnasium as gym
 import numpy as np
 import pytest
-from stats import spearman_with_time
 
 from gordon_client import RewardClient
 from gordon_client.envs.scripted import FAILURE_MODES, ScriptedPlacer, demo_episode, failure_plan, success_plan
 from gordon_client.wrappers import LearnedReward
+
+from stats import spearman_with_time
 
 ENV = "gordon/StubPlace1-v0"
 TASK = "stub-place1"

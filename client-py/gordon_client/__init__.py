@@ -1,7 +1,7 @@
 """GORDON client: the reward-service gRPC client, the ``LearnedReward`` gymnasium wrapper,
 stub environments (registered on import) and demo collection."""
 
-from .client import RewardClient, Result, ScoreStream
+from .client import Result, RewardClient, ScoreStream
 from .envs import register_envs
 
 register_envs()

@@ -71,7 +71,13 @@ def frame_to_proto(frame: Mapping[str, Any]) -> pb.Frame:
         )
         for o in frame.get("objects", ())
     ]
-    msg = pb.Frame(episode_id=str(episode), step=int(frame.get("step", 0)), reset=bool(frame.get("reset", False)), objects=objects, end=bool(frame.get("end", False)))
+    msg = pb.Frame(
+        episode_id=str(episode),
+        step=int(frame.get("step", 0)),
+        reset=bool(frame.get("reset", False)),
+        objects=objects,
+        end=bool(frame.get("end", False)),
+    )
     if frame.get("subtask") is not None:
         msg.subtask = int(frame["subtask"])
     return msg
@@ -84,7 +90,9 @@ class RewardClient:
     >>> results = client.score("stub-place1", frames)
     """
 
-    def __init__(self, target: str, *, timeout: float = 10.0, wait_ready: float | None = 10.0, options: Sequence[tuple[str, Any]] = ()) -> None:
+    def __init__(
+        self, target: str, *, timeout: float = 10.0, wait_ready: float | None = 10.0, options: Sequence[tuple[str, Any]] = ()
+    ) -> None:
         self.target = target
         self.timeout = timeout
         opts = [

@@ -38,7 +38,9 @@ def collect(env_id: str, episodes: int, failures: int, out: pathlib.Path, seed: 
     fails, modes = [], collections.Counter()
     for j in tqdm(range(failures), desc="failures", disable=not progress):
         s = seed + FAILURE_SEED_OFFSET + j
-        frames, mode = failure_episode(env, s, f"fail-{s:07d}", FAILURE_MODES[env.unwrapped.n_blocks][j % len(FAILURE_MODES[env.unwrapped.n_blocks])])
+        frames, mode = failure_episode(
+            env, s, f"fail-{s:07d}", FAILURE_MODES[env.unwrapped.n_blocks][j % len(FAILURE_MODES[env.unwrapped.n_blocks])]
+        )
         fails.append(frames)
         modes[mode] += 1
     write_jsonl(out / "demos.jsonl", demos)
@@ -57,7 +59,9 @@ def collect(env_id: str, episodes: int, failures: int, out: pathlib.Path, seed: 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m gordon_client.collect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m gordon_client.collect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--env", required=True, choices=sorted(STUB_ENVS))
     p.add_argument("--episodes", type=int, required=True, help="successful demonstrations")
     p.add_argument("--out", type=pathlib.Path, required=True)

@@ -21,7 +21,9 @@ from .wrappers import LearnedReward
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m gordon_client.worker", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m gordon_client.worker", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--target", default="127.0.0.1:50051")
     p.add_argument("--env", default="gordon/StubPlace1-v0", choices=sorted(STUB_ENVS))
     p.add_argument("--task", default="stub-place1")

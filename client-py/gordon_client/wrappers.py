@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import VectorEnv, VectorWrapper
 
-from .client import RewardClient, Result
+from .client import Result, RewardClient
 from .scene import SceneObjects, info_scene
 
 

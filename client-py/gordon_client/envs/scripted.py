@@ -34,7 +34,16 @@ class Move:
 class ScriptedPlacer:
     """A noisy pick-and-place controller executing a list of moves on a ``StubPlaceEnv``."""
 
-    def __init__(self, env: StubPlaceEnv, plan: list[Move], rng: np.random.Generator, *, speed: float | None = None, noise: float = 0.12, max_pause: int = 4) -> None:
+    def __init__(
+        self,
+        env: StubPlaceEnv,
+        plan: list[Move],
+        rng: np.random.Generator,
+        *,
+        speed: float | None = None,
+        noise: float = 0.12,
+        max_pause: int = 4,
+    ) -> None:
         self.env, self.plan, self.rng = env, list(plan), rng
         self.speed = float(rng.uniform(0.55, 1.0)) if speed is None else speed
         self.noise, self.max_pause = noise, max_pause

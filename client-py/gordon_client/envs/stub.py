@@ -131,8 +131,8 @@ class StubPlaceEnv(gym.Env):
     def scene(self) -> list[dict[str, Any]]:
         """Detected objects: the gripper (robot), blocks and regions as 2D boxes."""
         objs = [_box("gripper", "gripper", True, self.gripper, GRIPPER_HALF)]
-        objs += [_box(i, i, False, p, BLOCK_HALF) for i, p in zip(self.block_ids, self.blocks)]
-        objs += [_box(i, i, False, p, REGION_HALF) for i, p in zip(self.region_ids, self.regions)]
+        objs += [_box(i, i, False, p, BLOCK_HALF) for i, p in zip(self.block_ids, self.blocks, strict=True)]
+        objs += [_box(i, i, False, p, REGION_HALF) for i, p in zip(self.region_ids, self.regions, strict=True)]
         return objs
 
     def _info(self) -> dict[str, Any]:
