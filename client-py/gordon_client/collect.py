@@ -18,7 +18,7 @@ import gymnasium as gym
 from tqdm import tqdm
 
 from .envs import STUB_ENVS, register_envs
-from .envs.scripted import FAILURE_MODES, demo_episode, failure_episode
+from .envs.scripted import demo_episode, failure_episode, failure_modes
 
 FAILURE_SEED_OFFSET = 1_000_000
 
@@ -39,7 +39,7 @@ def collect(env_id: str, episodes: int, failures: int, out: pathlib.Path, seed: 
     for j in tqdm(range(failures), desc="failures", disable=not progress):
         s = seed + FAILURE_SEED_OFFSET + j
         frames, mode = failure_episode(
-            env, s, f"fail-{s:07d}", FAILURE_MODES[env.unwrapped.n_blocks][j % len(FAILURE_MODES[env.unwrapped.n_blocks])]
+            env, s, f"fail-{s:07d}", failure_modes(env.unwrapped)[j % len(failure_modes(env.unwrapped))]
         )
         fails.append(frames)
         modes[mode] += 1

@@ -39,13 +39,59 @@ pub struct Manifest {
     pub encoder: GraphEncoderConfig,
     pub classifier: GoalClassifierConfig,
     pub reward: RewardParams,
-    /// Discovered subtasks (filled by subtask discovery; empty for a single-stage model).
+    /// Discovered subtasks, each with its own encoder, goal and classifier (empty for a
+    /// single-stage model: the full-task model is then the only stage).
     #[serde(default)]
-    pub subtasks: Vec<serde_json::Value>,
+    pub subtasks: Vec<SubtaskManifest>,
+    /// How the subtasks were found (parameters, per-demo boundaries, quality).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub discovery: Option<DiscoveryRecord>,
+    /// Server-side progression through the subtasks.
+    #[serde(default)]
+    pub progression: Progression,
     /// Training data summary, configuration and metrics.
     pub training: serde_json::Value,
     /// File name → SHA-256 (hex) of every weight file.
     pub files: BTreeMap<String, String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SubtaskManifest {
+    pub index: usize,
+    pub name: String,
+    /// Directory (inside the bundle) of its `encoder.safetensors` and `goal.safetensors`.
+    pub dir: String,
+    pub reward: RewardParams,
+    pub training: serde_json::Value,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DiscoveryRecord {
+    pub config: crate::discovery::DiscoveryConfig,
+    pub result: crate::discovery::Discovery,
+    /// The UVD-style baseline on the same demos, for comparison.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uvd: Option<crate::discovery::Discovery>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Progression {
+    /// An episode advances once the current subtask's classifier fired this many
+    /// consecutive frames.
+    pub hold_frames: u32,
+}
+
+impl Default for Progression {
+    fn default() -> Self {
+        Self { hold_frames: 3 }
+    }
+}
+
+/// Weights of one stage model, ready to be written.
+pub struct StageWeights<'a> {
+    pub encoder: &'a GraphEncoder,
+    pub head: &'a GoalHead,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -69,7 +115,10 @@ pub struct Bundle {
     pub manifest: Manifest,
     /// SHA-256 of the manifest file, which pins every weight file: the model's identity.
     pub hash: String,
+    /// The full-task model.
     pub model: RewardModel,
+    /// One model per discovered subtask (empty for a single-stage task).
+    pub subtasks: Vec<RewardModel>,
 }
 
 pub fn sha256_hex(bytes: &[u8]) -> String {
@@ -113,17 +162,26 @@ pub fn next_version(dir: &Path) -> String {
 impl Bundle {
     /// Writes `out/<version>/` atomically (staged in a hidden sibling, then renamed).
     /// Fills in `manifest.version` and `manifest.files`.
-    pub fn write(out: &Path, mut manifest: Manifest, encoder: &GraphEncoder, head: &GoalHead) -> Result<PathBuf, BundleError> {
+    pub fn write(out: &Path, mut manifest: Manifest, full: StageWeights, subtasks: &[StageWeights]) -> Result<PathBuf, BundleError> {
+        assert_eq!(manifest.subtasks.len(), subtasks.len(), "one set of weights per subtask");
         std::fs::create_dir_all(out).map_err(io(out))?;
         manifest.version = next_version(out);
         let dir = out.join(&manifest.version);
         let staging = out.join(format!(".staging-{}-{}", manifest.version, std::process::id()));
         std::fs::create_dir_all(&staging).map_err(io(&staging))?;
         manifest.files.clear();
-        for (name, bytes) in [(ENCODER_FILE, to_safetensors(encoder)), (GOAL_FILE, to_safetensors(head))] {
-            manifest.files.insert(name.to_string(), sha256_hex(&bytes));
-            let p = staging.join(name);
-            std::fs::write(&p, bytes).map_err(io(&p))?;
+        let mut stages = vec![(String::new(), &full)];
+        stages.extend(manifest.subtasks.iter().map(|s| format!("{}/", s.dir)).zip(subtasks));
+        for (prefix, w) in stages {
+            if !prefix.is_empty() {
+                std::fs::create_dir_all(staging.join(&prefix)).map_err(io(&staging))?;
+            }
+            for (name, bytes) in [(ENCODER_FILE, to_safetensors(w.encoder)), (GOAL_FILE, to_safetensors(w.head))] {
+                let rel = format!("{prefix}{name}");
+                manifest.files.insert(rel.clone(), sha256_hex(&bytes));
+                let p = staging.join(&rel);
+                std::fs::write(&p, bytes).map_err(io(&p))?;
+            }
         }
         let text = serde_json::to_string_pretty(&manifest).expect("manifest serialises");
         let p = staging.join(MANIFEST);
@@ -153,35 +211,55 @@ impl Bundle {
         if manifest.classifier.embedding != manifest.encoder.embedding {
             return Err(bad("classifier.embedding differs from encoder.embedding".into()));
         }
-        let mut weights = BTreeMap::new();
-        for name in [ENCODER_FILE, GOAL_FILE] {
-            let expected = manifest.files.get(name).ok_or_else(|| bad(format!("files: no entry for {name}")))?;
-            let p = dir.join(name);
-            let bytes = std::fs::read(&p).map_err(io(&p))?;
-            let actual = sha256_hex(&bytes);
-            if &actual != expected {
-                return Err(BundleError::Hash { path: p, expected: expected.clone(), actual });
+        for (i, st) in manifest.subtasks.iter().enumerate() {
+            let simple = !st.dir.is_empty() && st.dir.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+            if st.index != i || !simple {
+                return Err(bad(format!("subtasks[{i}]: index must be {i} and dir a plain name (got {:?})", st.dir)));
             }
-            weights.insert(name, bytes);
         }
-        let mut encoder = manifest.encoder.init(device);
-        load_into(&mut encoder, weights.remove(ENCODER_FILE).unwrap(), &dir.join(ENCODER_FILE))?;
-        let mut head = GoalHead {
-            classifier: manifest.classifier.init(device),
-            goal_embedding: Param::from_tensor(Tensor::zeros([manifest.encoder.embedding], device)),
+        let load_stage = |prefix: &str, params: &RewardParams| -> Result<RewardModel, BundleError> {
+            let mut weights = BTreeMap::new();
+            for name in [ENCODER_FILE, GOAL_FILE] {
+                let rel = format!("{prefix}{name}");
+                let expected = manifest.files.get(&rel).ok_or_else(|| bad(format!("files: no entry for {rel}")))?;
+                let p = dir.join(&rel);
+                let bytes = std::fs::read(&p).map_err(io(&p))?;
+                let actual = sha256_hex(&bytes);
+                if &actual != expected {
+                    return Err(BundleError::Hash { path: p, expected: expected.clone(), actual });
+                }
+                weights.insert(name, (p, bytes));
+            }
+            let mut encoder = manifest.encoder.init(device);
+            let (p, bytes) = weights.remove(ENCODER_FILE).unwrap();
+            load_into(&mut encoder, bytes, &p)?;
+            let mut head = GoalHead {
+                classifier: manifest.classifier.init(device),
+                goal_embedding: Param::from_tensor(Tensor::zeros([manifest.encoder.embedding], device)),
+            };
+            let (p, bytes) = weights.remove(GOAL_FILE).unwrap();
+            load_into(&mut head, bytes, &p)?;
+            let goal = head
+                .goal_embedding
+                .val()
+                .into_data()
+                .try_to_vec::<f32>()
+                .map_err(|e| BundleError::Shape { path: p.clone(), reason: format!("goal_embedding: {e:?}") })?;
+            Ok(RewardModel::new(manifest.scene.clone(), manifest.activity, params.clone(), goal, encoder, head.classifier, device.clone()))
         };
-        load_into(&mut head, weights.remove(GOAL_FILE).unwrap(), &dir.join(GOAL_FILE))?;
-        let goal = head.goal_embedding.val().into_data().try_to_vec::<f32>().map_err(|e| BundleError::Shape {
-            path: dir.join(GOAL_FILE),
-            reason: format!("goal_embedding: {e:?}"),
-        })?;
-        let model = RewardModel::new(manifest.scene.clone(), manifest.activity, manifest.reward.clone(), goal, encoder, head.classifier, device.clone());
-        let bundle = Self { dir: dir.into(), hash: sha256_hex(&mbytes), manifest, model };
+        let model = load_stage("", &manifest.reward)?;
+        let subtasks = manifest.subtasks.iter().map(|s| load_stage(&format!("{}/", s.dir), &s.reward)).collect::<Result<Vec<_>, _>>()?;
+        let bundle = Self { dir: dir.into(), hash: sha256_hex(&mbytes), manifest, model, subtasks };
         bundle.smoke_test()?;
         Ok(bundle)
     }
 
-    /// One forward pass on a synthetic frame; every output must be finite.
+    /// The stage models in progression order: the subtasks, or the full-task model alone.
+    pub fn stages(&self) -> Vec<&RewardModel> {
+        if self.subtasks.is_empty() { vec![&self.model] } else { self.subtasks.iter().collect() }
+    }
+
+    /// One forward pass of every stage model on a synthetic frame; every output must be finite.
     fn smoke_test(&self) -> Result<(), BundleError> {
         let s = &self.manifest.scene;
         let objects: Vec<ObjectBox> = s
@@ -197,11 +275,13 @@ impl Bundle {
                 half_extents: vec![0.05 * s.scale; s.box_dim],
             })
             .collect();
-        let scores = self.model.score_trajectory(&[objects.as_slice()]);
-        match scores.first() {
-            Some(sc) if sc.reward.is_finite() && sc.goal_prob.is_finite() => Ok(()),
-            other => Err(BundleError::Smoke { path: self.dir.clone(), reason: format!("non-finite output {other:?}") }),
+        for (i, m) in std::iter::once(&self.model).chain(&self.subtasks).enumerate() {
+            match m.score_trajectory(&[objects.as_slice()]).first() {
+                Some(sc) if sc.reward.is_finite() && sc.goal_prob.is_finite() => {}
+                other => return Err(BundleError::Smoke { path: self.dir.clone(), reason: format!("stage model {i}: non-finite output {other:?}") }),
+            }
         }
+        Ok(())
     }
 }
 

@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::activity::ActivityConfig;
+use crate::discovery::DiscoveryConfig;
 use crate::loss::{ReconWeights, TccVariant};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -70,6 +71,19 @@ pub struct TrainConfig {
     pub validation_fraction: f32,
     /// Loss log interval in steps.
     pub log_every: usize,
+    /// `auto`: discover subtasks on the full-task model and train one model per subtask.
+    pub subtasks: SubtaskMode,
+    pub discovery: DiscoveryConfig,
+    /// Encoder steps of each subtask model (default: `steps`).
+    pub subtask_steps: Option<usize>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SubtaskMode {
+    #[default]
+    Off,
+    Auto,
 }
 
 impl Default for TrainConfig {
@@ -91,6 +105,9 @@ impl Default for TrainConfig {
             beta: 5.0,
             validation_fraction: 0.2,
             log_every: 100,
+            subtasks: SubtaskMode::Off,
+            discovery: DiscoveryConfig::default(),
+            subtask_steps: None,
         }
     }
 }

@@ -9,6 +9,7 @@ pub mod bundle;
 pub mod config;
 pub mod dataset;
 pub mod device;
+pub mod discovery;
 pub mod loss;
 pub mod metrics;
 pub mod model;

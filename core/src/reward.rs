@@ -93,6 +93,22 @@ impl RewardModel {
             .collect()
     }
 
+    /// Scores of a whole episode (activity computed as the server would).
+    pub fn score_episode(&self, ep: &crate::Episode) -> Vec<FrameScore> {
+        self.score_trajectory(&ep.frames.iter().map(|f| f.objects.as_slice()).collect::<Vec<_>>())
+    }
+
+    /// Embeddings of a whole trajectory (activity computed as the server would).
+    pub fn embed_trajectory(&self, ep: &crate::Episode) -> Vec<Vec<f32>> {
+        let frames: Vec<&[ObjectBox]> = ep.frames.iter().map(|f| f.objects.as_slice()).collect();
+        let activity = EpisodeActivity::for_trajectory(self.activity, frames.iter().copied());
+        let mut batch = GraphBatch::new(&self.scene);
+        for (objects, active) in frames.iter().zip(&activity) {
+            batch.push(&self.scene, objects, active, self.activity.alpha);
+        }
+        self.embed(&batch)
+    }
+
     /// Scores whole trajectories offline with the same activity code as the server.
     pub fn score_trajectory(&self, frames: &[&[ObjectBox]]) -> Vec<FrameScore> {
         let activity = EpisodeActivity::for_trajectory(self.activity, frames.iter().copied());

@@ -18,8 +18,9 @@ use serde::Serialize;
 use serde_json::json;
 
 use crate::activity::EpisodeActivity;
-use crate::bundle::{goal_head, Bundle, BundleError, Manifest, FORMAT_VERSION};
-use crate::config::TrainConfig;
+use crate::bundle::{goal_head, Bundle, BundleError, DiscoveryRecord, Manifest, Progression, StageWeights, SubtaskManifest, FORMAT_VERSION};
+use crate::config::{SubtaskMode, TrainConfig};
+use crate::discovery::{self, Method, UvdConfig};
 use crate::dataset::{Dataset, Episode};
 use crate::device;
 use crate::loss::{reconstruction_loss, tcc_loss, ReconTargets};
@@ -126,80 +127,106 @@ pub struct TrainReport {
 
 pub struct TrainOutcome {
     pub bundle_dir: PathBuf,
+    /// The full-task model's report.
     pub report: TrainReport,
+    pub discovery: Option<DiscoveryRecord>,
+    pub subtask_reports: Vec<TrainReport>,
 }
 
 fn goal_frames(len: usize, fraction: f32) -> usize {
     ((fraction * len as f32).ceil() as usize).clamp(1, len)
 }
 
-/// Trains a task model on `dataset` and writes `out/<version>/`.
-pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progress: bool) -> Result<TrainOutcome, TrainError> {
-    cfg.validate().map_err(TrainError::Config)?;
-    let started = Instant::now();
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let mut successes: Vec<&Episode> = dataset.successes().filter(|e| e.len() >= 2).collect();
-    let failures: Vec<&Episode> = dataset.failures().filter(|e| !e.is_empty()).collect();
-    successes.shuffle(&mut rng);
-    let n_val = if successes.len() >= 4 { ((cfg.validation_fraction * successes.len() as f32).round() as usize).max(usize::from(cfg.validation_fraction > 0.0)) } else { 0 };
-    let (val, train): (Vec<&Episode>, Vec<&Episode>) = (successes[..n_val].to_vec(), successes[n_val..].to_vec());
-    if train.len() < 2 {
-        return Err(TrainError::Data(format!("{} successful demos with >= 2 frames; need at least 2 for training", train.len())));
-    }
-    let spec = SceneSpec::fit(dataset.box_dim, dataset.episodes.iter().flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice())));
-    let prepared: Vec<Prepared> = train.iter().map(|e| Prepared::new(e, &spec, cfg)).collect();
-    tracing::info!(train = train.len(), validation = val.len(), failures = failures.len(), classes = spec.classes.len(), slots = spec.slots.len(), nodes = spec.max_objects, "training on {dataset}");
+/// Frames `start..=end` of an episode: a whole demo, or one subtask's segment of it.
+#[derive(Debug, Clone, Copy)]
+pub struct Segment<'a> {
+    pub episode: &'a Episode,
+    pub start: usize,
+    pub end: usize,
+}
 
-    // --- encoder + decoder, TCC + reconstruction ---
+impl<'a> Segment<'a> {
+    pub fn whole(episode: &'a Episode) -> Self {
+        Self { episode, start: 0, end: episode.len() - 1 }
+    }
+    pub fn len(&self) -> usize {
+        self.end + 1 - self.start
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// One trained stage model (the full task, or one subtask).
+struct Fitted {
+    encoder: GraphEncoder,
+    head: crate::bundle::GoalHead,
+    params: RewardParams,
+    report: TrainReport,
+}
+
+fn slice<T: Clone>(v: Vec<T>, seg: &Segment) -> Vec<T> {
+    v[seg.start..=seg.end].to_vec()
+}
+
+/// Trains the encoder (TCC + reconstruction) on segments, then the goal embedding, scale,
+/// classifier and `τ_c`. Activity always runs over the whole episode, as on the server.
+#[allow(clippy::too_many_arguments)]
+fn fit_stage(
+    label: &str,
+    train: &[Segment],
+    val: &[Segment],
+    failures: &[&Episode],
+    spec: &SceneSpec,
+    cfg: &TrainConfig,
+    steps: usize,
+    rng: &mut ChaCha8Rng,
+    progress: bool,
+) -> Fitted {
+    let started = Instant::now();
+    let prepared: Vec<(Prepared, &Segment)> = train.iter().map(|s| (Prepared::new(s.episode, spec, cfg), s)).collect();
     let dev = device::training();
-    dev.seed(cfg.seed);
-    let enc_cfg = GraphEncoderConfig::new(spec.classes.len().max(1), spec.box_dim)
-        .with_layers(cfg.encoder.layers)
-        .with_hidden(cfg.encoder.hidden)
-        .with_heads(cfg.encoder.heads)
-        .with_class_embedding(cfg.encoder.class_embedding)
-        .with_embedding(cfg.encoder.embedding);
+    dev.seed(rng.random());
+    let enc_cfg = encoder_config(spec, cfg);
     let dec_cfg = ReconstructionDecoderConfig::new(spec.slots.len().max(1), cfg.encoder.hidden, cfg.encoder.heads, spec.box_dim, spec.classes.len().max(1));
     let mut model = Pretrainer { encoder: enc_cfg.init(&dev), decoder: dec_cfg.init(&dev) };
     let mut optim = AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay))).init();
     let b = cfg.batch_demos.min(prepared.len());
     let f = cfg.frames_per_demo;
-    let bar = if progress { ProgressBar::new(cfg.steps as u64) } else { ProgressBar::hidden() };
+    let bar = if progress { ProgressBar::new(steps as u64) } else { ProgressBar::hidden() };
     bar.set_style(ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:40} {pos}/{len} steps {msg}").unwrap());
-    bar.set_prefix(format!("train {task}"));
+    bar.set_prefix(format!("train {label}"));
     let mut losses = Vec::new();
     let mut acc = [0.0f32; 8];
     let mut acc_n = 0usize;
-    let mut batch = GraphBatch::new(&spec);
-    let encoder_started = Instant::now();
-    for step in 1..=cfg.steps {
+    let mut batch = GraphBatch::new(spec);
+    let (s, g) = (spec.slots.len().max(1), spec.geometry_width());
+    for step in 1..=steps {
         batch.clear();
         let (mut times, mut tb, mut tc, mut tp) = (Vec::with_capacity(b * f), vec![], vec![], vec![]);
-        for demo in index::sample(&mut rng, prepared.len(), b) {
-            let p = &prepared[demo];
-            let len = p.graphs.len;
-            let mut idx: Vec<usize> = if len >= f { index::sample(&mut rng, len, f).into_vec() } else { (0..f).map(|_| rng.random_range(0..len)).collect() };
+        for demo in index::sample(rng, prepared.len(), b) {
+            let (p, seg) = &prepared[demo];
+            let len = seg.len();
+            let mut idx: Vec<usize> = if len >= f { index::sample(rng, len, f).into_vec() } else { (0..f).map(|_| rng.random_range(0..len)).collect() };
             idx.sort_unstable();
-            let (s, g) = (spec.slots.len().max(1), spec.geometry_width());
-            for &i in &idx {
+            for &k in &idx {
+                let i = seg.start + k;
                 batch.extend_from(&p.graphs, i);
-                times.push(i as f32 / len as f32);
+                times.push(k as f32 / len as f32);
                 tb.extend_from_slice(&p.target_boxes[i * s * g..(i + 1) * s * g]);
                 tc.extend_from_slice(&p.target_classes[i * s..(i + 1) * s]);
                 tp.extend_from_slice(&p.present[i * s..(i + 1) * s]);
             }
         }
-        let s = spec.slots.len().max(1);
         let input = GraphInput::from_batch(&batch, &dev);
         let node_mask = input.node_mask.clone();
         let enc = model.encoder.forward(input);
-        let d = cfg.encoder.embedding;
-        let z = enc.embedding.clone().reshape([b, f, d]);
+        let z = enc.embedding.clone().reshape([b, f, cfg.encoder.embedding]);
         let t = Tensor::<2>::from_data(TensorData::new(times, [b, f]), &dev);
         let l_tcc = tcc_loss(z, t, cfg.temperature, cfg.tcc);
         let rec = model.decoder.forward(&enc, node_mask);
         let targets = ReconTargets {
-            boxes: Tensor::from_data(TensorData::new(tb, [b * f, s, spec.geometry_width()]), &dev),
+            boxes: Tensor::from_data(TensorData::new(tb, [b * f, s, g]), &dev),
             classes: Tensor::<2, Int>::from_data(TensorData::new(tc, [b * f, s]), &dev),
             present: Tensor::from_data(TensorData::new(tp, [b * f, s]), &dev),
         };
@@ -215,10 +242,10 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
             *a += v;
         }
         acc_n += 1;
-        if step % cfg.log_every.max(1) == 0 || step == cfg.steps {
+        if step % cfg.log_every.max(1) == 0 || step == steps {
             let m = |i: usize| acc[i] / acc_n as f32;
             let log = LossLog { step, loss: m(0), tcc: m(1), rec: m(2), l1: m(3), centroid: m(4), giou: m(5), cls: m(6) };
-            tracing::info!(step, loss = log.loss, tcc = log.tcc, rec = log.rec, l1 = log.l1, centroid = log.centroid, giou = log.giou, cls = log.cls, "train");
+            tracing::info!(stage = label, step, loss = log.loss, tcc = log.tcc, rec = log.rec, l1 = log.l1, centroid = log.centroid, giou = log.giou, cls = log.cls, "train");
             bar.set_message(format!("loss {:.4} (tcc {:.4}, rec {:.4})", log.loss, log.tcc, log.rec));
             losses.push(log);
             acc = [0.0; 8];
@@ -227,36 +254,21 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
         bar.inc(1);
     }
     bar.finish();
-    let encoder_seconds = encoder_started.elapsed().as_secs_f64();
+    let encoder_seconds = started.elapsed().as_secs_f64();
 
     // --- frozen encoder: reload the exact bytes the bundle will hold ---
     let inf = device::inference();
     let encoder = reload(&model.encoder, &enc_cfg, &inf);
     let cls_cfg = GoalClassifierConfig::new(cfg.encoder.embedding).with_hidden(cfg.classifier.hidden);
-    let mut scorer = RewardModel::new(
-        spec.clone(),
-        cfg.activity,
-        RewardParams { distance_scale: 1.0, beta: cfg.beta, goal_threshold: 1.0, threshold_rule: String::new(), goal_fraction: cfg.classifier.goal_fraction },
-        vec![0.0; cfg.encoder.embedding],
-        encoder.clone(),
-        cls_cfg.init(&inf),
-        inf.clone(),
-    );
-    let embed = |m: &RewardModel, ep: &Episode| {
-        let frames: Vec<&[_]> = ep.frames.iter().map(|f| f.objects.as_slice()).collect();
-        let act = EpisodeActivity::for_trajectory(m.activity, frames.iter().copied());
-        let mut gb = GraphBatch::new(&m.scene);
-        for (o, a) in frames.iter().zip(&act) {
-            gb.push(&m.scene, o, a, m.activity.alpha);
-        }
-        m.embed(&gb)
-    };
-    let train_z: Vec<Vec<Vec<f32>>> = train.iter().map(|e| embed(&scorer, e)).collect();
+    let q = cfg.classifier.goal_fraction;
+    let params = |distance_scale, goal_threshold, rule: &str| RewardParams { distance_scale, beta: cfg.beta, goal_threshold, threshold_rule: rule.into(), goal_fraction: q };
+    let probe = RewardModel::new(spec.clone(), cfg.activity, params(1.0, 1.0, ""), vec![0.0; cfg.encoder.embedding], encoder.clone(), cls_cfg.init(&inf), inf.clone());
+    let train_z: Vec<Vec<Vec<f32>>> = train.iter().map(|s| slice(probe.embed_trajectory(s.episode), s)).collect();
     let d = cfg.encoder.embedding;
     let mut goal = vec![0.0f32; d];
     for z in &train_z {
-        for (g, v) in goal.iter_mut().zip(z.last().unwrap()) {
-            *g += v / train_z.len() as f32;
+        for (gv, v) in goal.iter_mut().zip(z.last().unwrap()) {
+            *gv += v / train_z.len() as f32;
         }
     }
     let dist = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt();
@@ -264,41 +276,29 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
     let distance_scale = 1.0 / start_dist.max(1e-6);
 
     // --- goal classifier on frozen embeddings ---
-    let classifier = train_classifier(&train_z, cfg, &cls_cfg, &mut rng);
-    scorer = RewardModel::new(
-        spec.clone(),
-        cfg.activity,
-        RewardParams { distance_scale, beta: cfg.beta, goal_threshold: 1.0, threshold_rule: String::new(), goal_fraction: cfg.classifier.goal_fraction },
-        goal.clone(),
-        encoder.clone(),
-        classifier.clone(),
-        inf.clone(),
-    );
+    let classifier = train_classifier(&train_z, cfg, &cls_cfg, rng);
+    let scorer = RewardModel::new(spec.clone(), cfg.activity, params(distance_scale, 1.0, ""), goal.clone(), encoder.clone(), classifier.clone(), inf.clone());
 
-    // --- τ_c on held-out demos (and failures as negatives) ---
-    let trajectories = |m: &RewardModel, eps: &[&Episode]| -> Vec<Vec<crate::reward::FrameScore>> {
-        eps.iter().map(|e| m.score_trajectory(&e.frames.iter().map(|f| f.objects.as_slice()).collect::<Vec<_>>())).collect()
-    };
-    let val_scores = trajectories(&scorer, &val);
-    let fail_scores = trajectories(&scorer, &failures);
-    let (select_demos, rule_set) = if val.is_empty() { (trajectories(&scorer, &train), "training demos") } else { (val_scores.clone(), "validation demos") };
-    let q = cfg.classifier.goal_fraction;
+    // --- τ_c on held-out segments (and failures as negatives) ---
+    let seg_scores = |m: &RewardModel, segs: &[Segment]| -> Vec<Vec<crate::reward::FrameScore>> { segs.iter().map(|s| slice(m.score_episode(s.episode), s)).collect() };
+    let fail_scores = |m: &RewardModel| -> Vec<Vec<crate::reward::FrameScore>> { failures.iter().map(|e| m.score_episode(e)).collect() };
+    let (select, rule_set) = if val.is_empty() { (seg_scores(&scorer, train), "training segments") } else { (seg_scores(&scorer, val), "validation segments") };
     let mut neg_max = f32::NEG_INFINITY;
     let mut pos_max = f32::NEG_INFINITY;
-    for sc in &select_demos {
+    for sc in &select {
         let len = sc.len();
         let pos_from = len - goal_frames(len, q);
         let neg_until = ((cfg.classifier.negative_fraction * len as f32).floor() as usize).min(pos_from);
-        for (i, s) in sc.iter().enumerate() {
+        for (i, x) in sc.iter().enumerate() {
             if i >= pos_from {
-                pos_max = pos_max.max(s.goal_prob);
+                pos_max = pos_max.max(x.goal_prob);
             } else if i < neg_until {
-                neg_max = neg_max.max(s.goal_prob);
+                neg_max = neg_max.max(x.goal_prob);
             }
         }
     }
-    for s in fail_scores.iter().flatten() {
-        neg_max = neg_max.max(s.goal_prob);
+    for x in fail_scores(&scorer).iter().flatten() {
+        neg_max = neg_max.max(x.goal_prob);
     }
     let floor = cfg.classifier.min_threshold;
     let goal_threshold = if neg_max.is_finite() { next_up(neg_max).max(floor) } else { floor };
@@ -308,31 +308,29 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
         failures.len()
     );
     if goal_threshold > pos_max {
-        tracing::warn!(goal_threshold, pos_max, "no validation goal frame reaches the zero-false-positive threshold: the goal bonus will rarely fire");
+        tracing::warn!(stage = label, goal_threshold, pos_max, "no validation goal frame reaches the zero-false-positive threshold: the goal bonus will rarely fire");
     }
-    let params = RewardParams { distance_scale, beta: cfg.beta, goal_threshold, threshold_rule: threshold_rule.clone(), goal_fraction: q };
-    let scorer = RewardModel::new(spec.clone(), cfg.activity, params.clone(), goal.clone(), encoder.clone(), classifier.clone(), inf.clone());
+    let final_params = params(distance_scale, goal_threshold, &threshold_rule);
+    let scorer = RewardModel::new(spec.clone(), cfg.activity, final_params.clone(), goal.clone(), encoder.clone(), classifier.clone(), inf.clone());
 
     // --- validation metrics with the final threshold ---
-    let val_scores = trajectories(&scorer, &val);
-    let fail_scores = trajectories(&scorer, &failures);
-    let dense = |scores: &[Vec<crate::reward::FrameScore>]| -> Vec<Vec<f64>> {
-        scores.iter().map(|s| s.iter().map(|x| -(distance_scale * x.distance) as f64).collect()).collect()
-    };
-    let rho = discrimination(&dense(&val_scores), &dense(&fail_scores));
+    let val_scores = seg_scores(&scorer, val);
+    let fails = fail_scores(&scorer);
+    let dense = |scores: &[Vec<crate::reward::FrameScore>]| -> Vec<Vec<f64>> { scores.iter().map(|s| s.iter().map(|x| -(distance_scale * x.distance) as f64).collect()).collect() };
+    let rho = discrimination(&dense(&val_scores), &dense(&fails));
     let val_sp: Vec<f64> = dense(&val_scores).iter().map(|r| spearman_with_time(r)).collect();
     let train_sp: Vec<f64> = train_z.iter().map(|z| spearman_with_time(&z.iter().map(|v| -dist(v, &goal) as f64).collect::<Vec<_>>())).collect();
     let goal_validation = (!val.is_empty()).then(|| {
         let (mut pred, mut actual) = (vec![], vec![]);
         for sc in &val_scores {
             let pos_from = sc.len() - goal_frames(sc.len(), q);
-            for (i, s) in sc.iter().enumerate() {
-                pred.push(s.goal);
+            for (i, x) in sc.iter().enumerate() {
+                pred.push(x.goal);
                 actual.push(i >= pos_from);
             }
         }
-        for s in fail_scores.iter().flatten() {
-            pred.push(s.goal);
+        for x in fails.iter().flatten() {
+            pred.push(x.goal);
             actual.push(false);
         }
         precision_recall(&pred, &actual)
@@ -341,9 +339,9 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
         train_demos: train.len(),
         validation_demos: val.len(),
         failures: failures.len(),
-        steps: cfg.steps,
+        steps,
         encoder_seconds,
-        seconds_per_step: encoder_seconds / cfg.steps as f64,
+        seconds_per_step: encoder_seconds / steps as f64,
         total_seconds: started.elapsed().as_secs_f64(),
         losses,
         rho,
@@ -355,31 +353,115 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
         threshold_rule,
         distance_scale,
     };
-    tracing::info!(rho = ?report.rho, val_spearman = ?report.validation_spearman_mean, goal = ?report.goal_validation, goal_threshold, seconds = report.total_seconds, "trained");
+    tracing::info!(stage = label, rho = ?report.rho, val_spearman = ?report.validation_spearman_mean, goal = ?report.goal_validation, goal_threshold, seconds = report.total_seconds, "trained");
+    let head = goal_head(classifier, &goal, &inf);
+    Fitted { encoder, head, params: final_params, report }
+}
 
+fn encoder_config(spec: &SceneSpec, cfg: &TrainConfig) -> GraphEncoderConfig {
+    GraphEncoderConfig::new(spec.classes.len().max(1), spec.box_dim)
+        .with_layers(cfg.encoder.layers)
+        .with_hidden(cfg.encoder.hidden)
+        .with_heads(cfg.encoder.heads)
+        .with_class_embedding(cfg.encoder.class_embedding)
+        .with_embedding(cfg.encoder.embedding)
+}
+
+/// Segments of a demo from its boundary frames: `[0, b_0], [b_0, b_1], …, [b_{M−2}, T−1]`.
+fn segments<'a>(ep: &'a Episode, boundaries: &[usize]) -> Vec<Segment<'a>> {
+    let mut cuts = vec![0];
+    cuts.extend(boundaries.iter().map(|&b| b.clamp(1, ep.len() - 2)));
+    cuts.push(ep.len() - 1);
+    cuts.windows(2).map(|w| Segment { episode: ep, start: w[0], end: w[1].max(w[0] + 1) }).collect()
+}
+
+/// Trains a task model on `dataset` and writes `out/<version>/` (with one model per
+/// discovered subtask when `cfg.subtasks` is `auto`).
+pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progress: bool) -> Result<TrainOutcome, TrainError> {
+    cfg.validate().map_err(TrainError::Config)?;
+    let started = Instant::now();
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut successes: Vec<&Episode> = dataset.successes().filter(|e| e.len() >= 4).collect();
+    let failures: Vec<&Episode> = dataset.failures().filter(|e| !e.is_empty()).collect();
+    successes.shuffle(&mut rng);
+    let n_val = if successes.len() >= 4 { ((cfg.validation_fraction * successes.len() as f32).round() as usize).max(usize::from(cfg.validation_fraction > 0.0)) } else { 0 };
+    let (val, train): (Vec<&Episode>, Vec<&Episode>) = (successes[..n_val].to_vec(), successes[n_val..].to_vec());
+    if train.len() < 2 {
+        return Err(TrainError::Data(format!("{} successful demos with >= 4 frames; need at least 2 for training", train.len())));
+    }
+    let spec = SceneSpec::fit(dataset.box_dim, dataset.episodes.iter().flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice())));
+    tracing::info!(train = train.len(), validation = val.len(), failures = failures.len(), classes = spec.classes.len(), slots = spec.slots.len(), nodes = spec.max_objects, "training on {dataset}");
+    dataset.episodes.iter().flat_map(|e| &e.frames).try_for_each(|f| spec.check(&f.objects).map_err(|e| TrainError::Data(format!("episode '{}' step {}: {e}", f.episode, f.step))))?;
+
+    let (train_whole, val_whole): (Vec<Segment>, Vec<Segment>) = (train.iter().map(|e| Segment::whole(e)).collect(), val.iter().map(|e| Segment::whole(e)).collect());
+    let full = fit_stage("full", &train_whole, &val_whole, &failures, &spec, cfg, cfg.steps, &mut rng, progress);
+
+    // --- subtask discovery and per-subtask models ---
+    let mut discovery_record = None;
+    let mut subtask_fits = Vec::new();
+    if cfg.subtasks == SubtaskMode::Auto {
+        let full_model = RewardModel::new(spec.clone(), cfg.activity, full.params.clone(), full_goal(&full), full.encoder.clone(), full.head.classifier.clone(), device::inference());
+        let mut result = discovery::run(&full_model, &train, &Method::Gordon(cfg.discovery.clone()));
+        let uvd = discovery::run(&full_model, &train, &Method::Uvd(UvdConfig::default()));
+        let m = result.subtasks;
+        tracing::info!(subtasks = m, quality = ?result.quality, uvd_subtasks = uvd.subtasks, uvd_quality = ?uvd.quality, "discovered subtasks");
+        if m >= 2 {
+            let val_seg = discovery::run_with_count(&full_model, &val, &cfg.discovery, m);
+            let train_cuts: Vec<Vec<Segment>> = train.iter().zip(&result.demos).map(|(e, d)| segments(e, &d.boundary_frames)).collect();
+            let val_cuts: Vec<Vec<Segment>> = val.iter().zip(&val_seg.demos).map(|(e, d)| segments(e, &d.boundary_frames)).collect();
+            for k in 0..m {
+                let tr: Vec<Segment> = train_cuts.iter().map(|c| c[k]).collect();
+                let va: Vec<Segment> = val_cuts.iter().map(|c| c[k]).collect();
+                // Failures may legitimately complete early subtasks: not negatives here.
+                subtask_fits.push(fit_stage(&format!("subtask-{k}"), &tr, &va, &[], &spec, cfg, cfg.subtask_steps.unwrap_or(cfg.steps), &mut rng, progress));
+            }
+        }
+        result.demos.extend(val_seg_or_empty(m, &full_model, &val, cfg));
+        discovery_record = Some(DiscoveryRecord { config: cfg.discovery.clone(), result, uvd: Some(uvd) });
+    }
+
+    let mut report = full.report.clone();
+    report.total_seconds = started.elapsed().as_secs_f64();
+    let subtasks: Vec<SubtaskManifest> = subtask_fits
+        .iter()
+        .enumerate()
+        .map(|(k, f)| SubtaskManifest { index: k, name: format!("subtask-{k}"), dir: format!("subtask-{k}"), reward: f.params.clone(), training: json!({ "metrics": &f.report }) })
+        .collect();
     let manifest = Manifest {
         format_version: FORMAT_VERSION,
         task: task.to_string(),
         version: String::new(),
-        scene: spec,
+        scene: spec.clone(),
         activity: cfg.activity,
-        encoder: enc_cfg,
-        classifier: cls_cfg,
-        reward: params,
-        subtasks: vec![],
+        encoder: encoder_config(&spec, cfg),
+        classifier: GoalClassifierConfig::new(cfg.encoder.embedding).with_hidden(cfg.classifier.hidden),
+        reward: full.params.clone(),
+        subtasks,
+        discovery: discovery_record.clone(),
+        progression: Progression::default(),
         training: json!({
             "seed": cfg.seed,
             "config": cfg,
+            "total_seconds": report.total_seconds,
             "data": {"train_demos": report.train_demos, "validation_demos": report.validation_demos, "failures": report.failures,
                      "train_episode_ids": train.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(),
                      "validation_episode_ids": val.iter().map(|e| e.id.as_str()).collect::<Vec<_>>()},
-            "metrics": &report,
+            "metrics": &full.report,
         }),
         files: Default::default(),
     };
-    let head = goal_head(classifier, &goal, &inf);
-    let bundle_dir = Bundle::write(out, manifest, &encoder, &head)?;
-    Ok(TrainOutcome { bundle_dir, report })
+    let stage_weights: Vec<StageWeights> = subtask_fits.iter().map(|f| StageWeights { encoder: &f.encoder, head: &f.head }).collect();
+    let bundle_dir = Bundle::write(out, manifest, StageWeights { encoder: &full.encoder, head: &full.head }, &stage_weights)?;
+    Ok(TrainOutcome { bundle_dir, report, discovery: discovery_record, subtask_reports: subtask_fits.into_iter().map(|f| f.report).collect() })
+}
+
+/// Validation demos' segmentations are recorded too (not used for the consensus M).
+fn val_seg_or_empty(m: usize, model: &RewardModel, val: &[&Episode], cfg: &TrainConfig) -> Vec<discovery::DemoSegmentation> {
+    if val.is_empty() { vec![] } else { discovery::run_with_count(model, val, &cfg.discovery, m).demos }
+}
+
+fn full_goal(f: &Fitted) -> Vec<f32> {
+    f.head.goal_embedding.val().into_data().try_to_vec::<f32>().expect("goal embedding")
 }
 
 fn next_up(x: f32) -> f32 {

@@ -1,7 +1,7 @@
 //! Encoder properties and bundle I/O on random graphs (no training needed).
 
 use gordon_core::activity::ActivityConfig;
-use gordon_core::bundle::{goal_head, Bundle, BundleError, Manifest, FORMAT_VERSION};
+use gordon_core::bundle::{goal_head, Bundle, BundleError, Manifest, StageWeights, FORMAT_VERSION};
 use gordon_core::model::{GoalClassifierConfig, GraphEncoder, GraphEncoderConfig, GraphInput};
 use gordon_core::reward::RewardParams;
 use gordon_core::scene::{GraphBatch, SceneSpec};
@@ -125,6 +125,8 @@ fn manifest(spec: &SceneSpec, cfg: &GraphEncoderConfig) -> Manifest {
         classifier: GoalClassifierConfig::new(cfg.embedding),
         reward: RewardParams { distance_scale: 1.5, beta: 5.0, goal_threshold: 0.7, threshold_rule: "test".into(), goal_fraction: 0.03 },
         subtasks: vec![],
+        discovery: None,
+        progression: Default::default(),
         training: serde_json::json!({}),
         files: Default::default(),
     }
@@ -140,9 +142,9 @@ fn bundle_round_trip_is_bit_exact_and_tampering_is_refused() {
     let goal: Vec<f32> = (0..cfg.embedding).map(|i| i as f32 * 0.1).collect();
     let head = goal_head(GoalClassifierConfig::new(cfg.embedding).init(&dev), &goal, &dev);
     let dir = tempdir();
-    let written = Bundle::write(&dir, manifest(&spec, &cfg), &enc, &head).unwrap();
+    let written = Bundle::write(&dir, manifest(&spec, &cfg), StageWeights { encoder: &enc, head: &head }, &[]).unwrap();
     assert_eq!(written, dir.join("1"));
-    let again = Bundle::write(&dir, manifest(&spec, &cfg), &enc, &head).unwrap();
+    let again = Bundle::write(&dir, manifest(&spec, &cfg), StageWeights { encoder: &enc, head: &head }, &[]).unwrap();
     assert_eq!(again, dir.join("2"), "versions increase");
     for f in ["encoder.safetensors", "goal.safetensors"] {
         assert_eq!(std::fs::read(written.join(f)).unwrap(), std::fs::read(again.join(f)).unwrap(), "{f} is not deterministic");

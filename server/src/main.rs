@@ -30,6 +30,8 @@ enum Command {
     Serve(ServeArgs),
     /// Score trajectories offline with a bundle: per-episode reward profile, ρ, goal frames.
     Profile(commands::profile::ProfileArgs),
+    /// Discover subtasks from a full-task model's reward profiles over demos.
+    Discover(commands::discover::DiscoverArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -65,6 +67,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Train(args) => commands::train::run(args),
         Command::Profile(args) => commands::profile::run(args),
+        Command::Discover(args) => commands::discover::run(args),
         Command::Serve(args) => {
             let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
             rt.block_on(gordon::service::run(gordon::service::ServeConfig {

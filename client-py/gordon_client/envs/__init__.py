@@ -9,6 +9,8 @@ from .stub import StubPlaceEnv
 STUB_ENVS = {
     "gordon/StubPlace1-v0": {"n_blocks": 1, "max_episode_steps": 100},
     "gordon/StubPlace3-v0": {"n_blocks": 3, "max_episode_steps": 300},
+    # Stages of different kinds: press a button to open a gate, then place, then place.
+    "gordon/StubGatePlace2-v0": {"n_blocks": 2, "gate": True, "max_episode_steps": 300},
 }
 
 
@@ -18,7 +20,7 @@ def register_envs() -> None:
             gym.register(
                 id=env_id,
                 entry_point="gordon_client.envs.stub:StubPlaceEnv",
-                kwargs={"n_blocks": spec["n_blocks"]},
+                kwargs={"n_blocks": spec["n_blocks"], "gate": spec.get("gate", False)},
                 max_episode_steps=spec["max_episode_steps"],
             )
 

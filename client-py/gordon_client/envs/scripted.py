@@ -24,11 +24,23 @@ FAILURE_MODES = {
 
 @dataclass
 class Move:
-    """Carry ``block`` to ``target``; release at ``release_fraction`` of the way if set."""
+    """Carry ``block`` to ``target``; release at ``release_fraction`` of the way if set.
+    ``press``: instead, press the gate's button (``block``/``target`` unused)."""
 
     block: int
     target: np.ndarray
     release_fraction: float | None = None
+    press: bool = False
+
+
+def press_button() -> Move:
+    return Move(-1, np.zeros(2), press=True)
+
+
+def failure_modes(env: StubPlaceEnv) -> tuple[str, ...]:
+    if env.gate:
+        return ("stops_early", "wrong_order", "moves_distractor")
+    return FAILURE_MODES[env.n_blocks]
 
 
 class ScriptedPlacer:
@@ -50,6 +62,7 @@ class ScriptedPlacer:
         self.phase = "reach"
         self.pause = int(rng.integers(0, max_pause + 1))
         self.carry_from: np.ndarray | None = None
+        self.hold = 0
 
     @property
     def done(self) -> bool:
@@ -74,10 +87,29 @@ class ScriptedPlacer:
             return np.array([*self.rng.normal(0.0, 0.15, 2), -1.0])
         move = self.plan[0]
         if self.phase == "reach":
-            action, arrived = self._towards(self.env.blocks[move.block], -1.0)
-            if arrived:
+            if move.press and move.release_fraction is not None:
+                # A press that stops part of the way: walk there, then give up.
+                target = self.env.gripper + move.release_fraction * (self.env.button - self.env.gripper)
+                self.plan = [Move(-1, target)]
+                self.phase = "walk"
+                return np.array([0.0, 0.0, -1.0])
+            action, arrived = self._towards(self.env.button if move.press else self.env.blocks[move.block], -1.0)
+            if arrived and move.press:
+                self.phase = "press"
+                self.hold = int(self.rng.integers(2, 5))
+            elif arrived:
                 self.phase = "grasp"
             return action
+        if self.phase == "walk":
+            action, arrived = self._towards(move.target, -1.0)
+            if arrived:
+                self.plan.clear()
+            return action
+        if self.phase == "press":
+            self.hold -= 1
+            if self.hold <= 0:
+                self.phase = "release"
+            return np.array([0.0, 0.0, 1.0])
         if self.phase == "grasp":
             self.phase = "carry"
             self.carry_from = self.env.gripper.copy()
@@ -105,31 +137,34 @@ def _region_target(env: StubPlaceEnv, region: int, rng: np.random.Generator) -> 
 
 
 def success_plan(env: StubPlaceEnv, rng: np.random.Generator, start_stage: int = 0) -> list[Move]:
-    return [Move(i, _region_target(env, i, rng)) for i in range(start_stage, env.n_blocks)]
+    """One move per stage, from ``start_stage`` on."""
+    moves = ([press_button()] if env.gate else []) + [Move(i, _region_target(env, i, rng)) for i in range(env.n_blocks)]
+    return moves[start_stage:]
 
 
 def failure_plan(env: StubPlaceEnv, mode: str, rng: np.random.Generator) -> list[Move]:
     n = env.n_blocks
     distractor = len(env.block_ids) - 1
+    pre = [press_button()] if env.gate else []
+    blocks = success_plan(env, rng)[len(pre) :]
     if mode == "stops_early":
-        k = int(rng.integers(0, n))
-        plan = success_plan(env, rng)[: k + 1]
+        k = int(rng.integers(0, env.n_stages))
+        plan = (pre + blocks)[: k + 1]
         plan[k].release_fraction = float(rng.uniform(0.25, 0.6))
         return plan
     if mode == "wrong_place":
         k = int(rng.integers(0, n))
-        plan = success_plan(env, rng)[:k]
         # Somewhere in the lower arena, well away from every region.
         target = np.array([rng.uniform(0.1, 0.9), rng.uniform(0.1, 0.45)])
-        return plan + [Move(k, target)]
+        return pre + blocks[:k] + [Move(k, target)]
     if mode == "wrong_order":
         perm = np.arange(n)
         while (perm == np.arange(n)).all():
             perm = rng.permutation(n)
-        return [Move(i, _region_target(env, int(perm[i]), rng)) for i in range(n)]
+        return pre + [Move(i, _region_target(env, int(perm[i]), rng)) for i in range(n)]
     if mode == "moves_distractor":
         k = int(rng.integers(0, n))
-        return success_plan(env, rng)[:k] + [Move(distractor, _region_target(env, k, rng))]
+        return pre + blocks[:k] + [Move(distractor, _region_target(env, k, rng))]
     raise ValueError(f"unknown failure mode {mode!r}")
 
 
@@ -171,7 +206,7 @@ def failure_episode(env, seed: int, episode: str, mode: str | None = None) -> tu
     """An unsuccessful trajectory as long as the successful demo from the same seed."""
     length = len(demo_episode(env, seed, episode)) - 1
     rng = np.random.default_rng(seed + 1)
-    modes = FAILURE_MODES[env.unwrapped.n_blocks]
+    modes = failure_modes(env.unwrapped)
     mode = mode or modes[int(rng.integers(0, len(modes)))]
     env.reset(seed=seed)
     policy = ScriptedPlacer(env.unwrapped, failure_plan(env.unwrapped, mode, rng), rng)

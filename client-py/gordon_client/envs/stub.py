@@ -23,6 +23,12 @@ REGION_HALF = 0.08
 MAX_SPEED = 0.03
 # A block is placed when it lies fully inside its region and is released.
 INSIDE = REGION_HALF - BLOCK_HALF
+# Gate variant: a bar between the blocks and the regions, opened by pressing a button; it
+# slides off to the right and, until it is fully open, nothing passes above it.
+GATE_Y, GATE_HALF = (0.62, 0.02), (0.42, 0.02)
+GATE_OPEN_X = 1.32
+GATE_SPEED = 0.08
+BUTTON_HALF = 0.03
 
 
 class StubPlaceEnv(gym.Env):
@@ -37,16 +43,17 @@ class StubPlaceEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, n_blocks: int = 1, start_stage: int = 0) -> None:
+    def __init__(self, n_blocks: int = 1, start_stage: int = 0, gate: bool = False) -> None:
         if not 1 <= n_blocks <= len(COLOURS):
             raise ValueError(f"n_blocks must be in 1..{len(COLOURS)}")
         self.n_blocks = n_blocks
         self.start_stage = start_stage
+        self.gate = gate
         self.colours = COLOURS[:n_blocks]
         self.block_ids = [f"{c}_block" for c in self.colours] + [f"{DISTRACTOR_COLOUR[n_blocks]}_block"]
         self.region_ids = [f"{c}_region" for c in self.colours]
-        self.stage_names = [f"{c}_block_in_{c}_region" for c in self.colours]
-        n_obs = 3 + 2 * len(self.block_ids) + 2 * n_blocks
+        self.stage_names = (["gate_open"] if gate else []) + [f"{c}_block_in_{c}_region" for c in self.colours]
+        n_obs = 3 + 2 * len(self.block_ids) + 2 * n_blocks + (3 if gate else 0)
         self.observation_space = spaces.Box(-1.0, 2.0, shape=(n_obs,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
         self.gripper = np.zeros(2)
@@ -54,6 +61,9 @@ class StubPlaceEnv(gym.Env):
         self.held: int | None = None
         self.blocks = np.zeros((len(self.block_ids), 2))
         self.regions = np.zeros((n_blocks, 2))
+        self.button = np.zeros(2)
+        self.gate_x = 0.5
+        self.gate_opening = False
 
     # --- simulator state -------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -62,26 +72,38 @@ class StubPlaceEnv(gym.Env):
         xs = np.linspace(0.2, 0.8, self.n_blocks) if self.n_blocks > 1 else np.array([rng.uniform(0.3, 0.7)])
         self.regions = np.stack([xs + rng.uniform(-0.04, 0.04, self.n_blocks), rng.uniform(0.72, 0.85, self.n_blocks)], axis=1)
         placed: list[np.ndarray] = []
-        for _ in self.block_ids:
+        for _ in range(len(self.block_ids) + int(self.gate)):
             for _try in range(1000):
                 p = np.array([rng.uniform(0.1, 0.9), rng.uniform(0.12, 0.5)])
                 if all(np.abs(p - q).max() > 3 * BLOCK_HALF for q in placed):
                     break
             placed.append(p)
-        self.blocks = np.stack(placed)
+        self.blocks = np.stack(placed[: len(self.block_ids)])
+        self.button = placed[-1] if self.gate else np.zeros(2)
+        self.gate_x = 0.5
+        self.gate_opening = False
         self.gripper = np.array([rng.uniform(0.2, 0.8), rng.uniform(0.4, 0.6)])
         self.closed = False
         self.held = None
         stage = (options or {}).get("start_stage", self.start_stage)
-        # Start of stage m: the first m blocks already placed (perturbed inside their regions).
-        for i in range(min(stage, self.n_blocks)):
+        # Start of stage m: the first m stages already achieved (blocks perturbed inside their regions).
+        if self.gate and stage > 0:
+            self.gate_x, self.gate_opening = GATE_OPEN_X, True
+        for i in range(min(stage - int(self.gate), self.n_blocks)):
             self.blocks[i] = self.regions[i] + rng.uniform(-0.6 * INSIDE, 0.6 * INSIDE, 2)
         return self._obs(), self._info()
 
     def step(self, action):
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         self.gripper = np.clip(self.gripper + a[:2] * MAX_SPEED, GRIPPER_HALF, 1.0 - GRIPPER_HALF)
+        if self.gate:
+            if not self.gate_open():
+                self.gripper[1] = min(self.gripper[1], GATE_Y[0] - GATE_HALF[1] - GRIPPER_HALF)
+            if self.gate_opening:
+                self.gate_x = min(GATE_OPEN_X, self.gate_x + GATE_SPEED)
         grip = bool(a[2] > 0.0)
+        if grip and self.gate and self.held is None and np.abs(self.button - self.gripper).max() <= GRIPPER_HALF:
+            self.gate_opening = True
         if grip and not self.closed:
             self.held = self._block_under_gripper()
         elif not grip:
@@ -101,38 +123,55 @@ class StubPlaceEnv(gym.Env):
     def block_in_region(self, block: int, region: int) -> bool:
         return bool(np.abs(self.blocks[block] - self.regions[region]).max() <= INSIDE and self.held != block)
 
+    def gate_open(self) -> bool:
+        return self.gate_x >= GATE_OPEN_X
+
     def stages(self) -> dict[str, bool]:
-        return {name: self.block_in_region(i, i) for i, name in enumerate(self.stage_names)}
+        blocks = self.stage_names[1:] if self.gate else self.stage_names
+        out = {"gate_open": self.gate_open()} if self.gate else {}
+        out.update({name: self.block_in_region(i, i) for i, name in enumerate(blocks)})
+        return out
 
     def success(self) -> bool:
         distractor = len(self.block_ids) - 1
         in_any = any(np.abs(self.blocks[distractor] - r).max() <= REGION_HALF + BLOCK_HALF for r in self.regions)
         return all(self.stages().values()) and not in_any
 
+    @property
+    def n_stages(self) -> int:
+        return len(self.stage_names)
+
     def stage_index(self) -> int:
-        """Index of the first stage not yet achieved (n_blocks when all are)."""
+        """Index of the first stage not yet achieved (n_stages when all are)."""
         for i, done in enumerate(self.stages().values()):
             if not done:
                 return i
-        return self.n_blocks
+        return self.n_stages
 
     def _dense_reward(self, info: dict[str, Any]) -> float:
         m = info["stage_index"]
-        if m >= self.n_blocks:
-            return float(self.n_blocks + 1.0 * info["success"])
-        to_region = float(np.linalg.norm(self.blocks[m] - self.regions[m]))
-        to_block = 0.0 if self.held == m else float(np.linalg.norm(self.gripper - self.blocks[m]))
+        if m >= self.n_stages:
+            return float(self.n_stages + 1.0 * info["success"])
+        if self.gate and m == 0:
+            return -float(np.linalg.norm(self.gripper - self.button)) - (GATE_OPEN_X - self.gate_x)
+        b = m - int(self.gate)
+        to_region = float(np.linalg.norm(self.blocks[b] - self.regions[b]))
+        to_block = 0.0 if self.held == b else float(np.linalg.norm(self.gripper - self.blocks[b]))
         return m - to_region - 0.5 * to_block
 
     # --- observation / scene ---------------------------------------------------------
     def _obs(self) -> np.ndarray:
-        return np.concatenate([self.gripper, [float(self.closed)], self.blocks.ravel(), self.regions.ravel()]).astype(np.float32)
+        gate = [*self.button, self.gate_x] if self.gate else []
+        return np.concatenate([self.gripper, [float(self.closed)], self.blocks.ravel(), self.regions.ravel(), gate]).astype(np.float32)
 
     def scene(self) -> list[dict[str, Any]]:
         """Detected objects: the gripper (robot), blocks and regions as 2D boxes."""
         objs = [_box("gripper", "gripper", True, self.gripper, GRIPPER_HALF)]
         objs += [_box(i, i, False, p, BLOCK_HALF) for i, p in zip(self.block_ids, self.blocks, strict=True)]
         objs += [_box(i, i, False, p, REGION_HALF) for i, p in zip(self.region_ids, self.regions, strict=True)]
+        if self.gate:
+            objs.append(_box("button", "button", False, self.button, BUTTON_HALF))
+            objs.append({"id": "gate", "class": "gate", "robot": False, "center": [self.gate_x, GATE_Y[0]], "half_extents": list(GATE_HALF)})
         return objs
 
     def _info(self) -> dict[str, Any]:

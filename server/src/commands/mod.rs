@@ -1,2 +1,4 @@
+pub mod discover;
+pub mod plot;
 pub mod profile;
 pub mod train;

@@ -3,6 +3,7 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use anyhow::Context;
+use gordon_core::config::SubtaskMode;
 use gordon_core::{Dataset, TrainConfig};
 
 #[derive(clap::Args, Debug)]
@@ -25,9 +26,18 @@ pub struct TrainArgs {
     /// JSON training config; missing fields take the DESIGN defaults.
     #[arg(long, env = "GORDON_TRAIN_CONFIG")]
     config: Option<PathBuf>,
+    /// `auto`: discover subtasks on the full-task model and train one model per subtask.
+    #[arg(long, env = "GORDON_SUBTASKS", value_enum)]
+    subtasks: Option<SubtasksArg>,
     /// Progress bar even when stderr is not a terminal.
     #[arg(long, env = "GORDON_PROGRESS")]
     progress: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum SubtasksArg {
+    Off,
+    Auto,
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
@@ -41,6 +51,11 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     }
     if let Some(s) = args.steps {
         cfg.steps = s;
+    }
+    match args.subtasks {
+        Some(SubtasksArg::Auto) => cfg.subtasks = SubtaskMode::Auto,
+        Some(SubtasksArg::Off) => cfg.subtasks = SubtaskMode::Off,
+        None => {}
     }
     let dataset = Dataset::read(&args.demos)?;
     tracing::info!("dataset {}: {dataset}", args.demos.display());
@@ -59,6 +74,13 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
             "validation_spearman_mean": r.validation_spearman_mean,
             "goal_validation": r.goal_validation,
             "goal_threshold": r.goal_threshold,
+            "subtasks": outcome.discovery.as_ref().map(|d| d.result.subtasks),
+            "discovery_quality": outcome.discovery.as_ref().and_then(|d| d.result.quality.clone()),
+            "uvd_subtasks": outcome.discovery.as_ref().and_then(|d| d.uvd.as_ref().map(|u| u.subtasks)),
+            "uvd_quality": outcome.discovery.as_ref().and_then(|d| d.uvd.as_ref().and_then(|u| u.quality.clone())),
+            "subtask_validation": outcome.subtask_reports.iter().map(|r| serde_json::json!({
+                "spearman_mean": r.validation_spearman_mean, "spearman_min": r.validation_spearman_min,
+                "goal_threshold": r.goal_threshold, "goal_validation": r.goal_validation})).collect::<Vec<_>>(),
         })
     );
     Ok(())
