@@ -38,9 +38,7 @@ def collect(env_id: str, episodes: int, failures: int, out: pathlib.Path, seed: 
     fails, modes = [], collections.Counter()
     for j in tqdm(range(failures), desc="failures", disable=not progress):
         s = seed + FAILURE_SEED_OFFSET + j
-        frames, mode = failure_episode(
-            env, s, f"fail-{s:07d}", failure_modes(env.unwrapped)[j % len(failure_modes(env.unwrapped))]
-        )
+        frames, mode = failure_episode(env, s, f"fail-{s:07d}", failure_modes(env.unwrapped)[j % len(failure_modes(env.unwrapped))])
         fails.append(frames)
         modes[mode] += 1
     write_jsonl(out / "demos.jsonl", demos)

@@ -16,7 +16,8 @@ import gymnasium as gym
 import numpy as np
 
 from .envs import STUB_ENVS, register_envs
-from .envs.scripted import ScriptedPlacer, failure_plan, success_plan
+from .envs.scripted import ScriptedPlacer, ScriptedSubpolicy, failure_plan, success_plan
+from .executor import SequentialExecutor
 from .wrappers import LearnedReward
 
 
@@ -29,11 +30,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", default="stub-place1")
     p.add_argument("--episodes", type=int, default=2)
     p.add_argument("--seed", type=int, default=12345)
-    p.add_argument("--policy", choices=("scripted", "failure", "random"), default="scripted")
+    p.add_argument(
+        "--policy",
+        choices=("scripted", "failure", "random", "executor"),
+        default="scripted",
+        help="executor: one scripted subpolicy per subtask, switched on the service's subtask_done",
+    )
     p.add_argument("--every", type=int, default=1, help="print every N-th step")
     a = p.parse_args(argv)
     register_envs()
     env = LearnedReward(gym.make(a.env), a.target, a.task)
+    if a.policy == "executor":
+        return run_executor(env, a)
     for ep in range(a.episodes):
         seed = a.seed + ep
         obs, info = env.reset(seed=seed)
@@ -61,6 +69,32 @@ def main(argv: list[str] | None = None) -> int:
                 )
         print(f"episode {ep} done after {t} steps: return {ret:+.3f}, env success {info['success']}", flush=True)
     env.close()
+    return 0
+
+
+def run_executor(env: LearnedReward, a: argparse.Namespace) -> int:
+    n = env.unwrapped.n_stages
+    for ep in range(a.episodes):
+        seed = a.seed + ep
+        executor = SequentialExecutor(env, [ScriptedSubpolicy(env, m, seed) for m in range(n)])
+        obs, info = executor.reset(seed=seed)
+        t, done = 0, False
+        while not done:
+            obs, reward, terminated, truncated, info = executor.step()
+            t += 1
+            done = terminated or truncated
+            if t % a.every == 0 or done or info["subtask_done"]:
+                flag = "  <- subtask done" if info["subtask_done"] else ""
+                print(
+                    f"episode {ep} step {t:3d}  subtask {info['subtask']}  reward {reward:+8.4f}  goal_prob {info['goal_prob']:.3f}  "
+                    f"env_success {info['success']!s:5}  task_done {info['task_done']!s:5}{flag}",
+                    flush=True,
+                )
+        switches = [(s.step, s.to_subtask) for s in executor.stats.switches]
+        print(
+            f"episode {ep} done after {t} steps: env success {info['success']}, task_done {info['task_done']}, switches {switches}",
+            flush=True,
+        )
     return 0
 
 

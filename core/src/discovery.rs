@@ -21,13 +21,15 @@ pub struct DiscoveryConfig {
     pub prominence: f32,
     /// Minimum segment length, in normalised time (also the margin to the demo's ends).
     pub min_segment: f32,
-    /// An increase ends where the gradient falls below this fraction of its peak.
+    /// An increase ends where the profile levels off: |gradient| below this fraction of
+    /// the peak for `plateau` normalised time.
     pub end_level: f32,
+    pub plateau: f32,
 }
 
 impl Default for DiscoveryConfig {
     fn default() -> Self {
-        Self { resolution: 200, smoothing: 0.015, prominence: 1.0, min_segment: 0.1, end_level: 0.2 }
+        Self { resolution: 200, smoothing: 0.015, prominence: 1.0, min_segment: 0.1, end_level: 0.05, plateau: 0.03 }
     }
 }
 
@@ -180,7 +182,8 @@ fn candidates(profile: &[f64], cfg: &DiscoveryConfig) -> Vec<Transition> {
         .filter(|&(i, _)| g[i] > 0.0)
         .map(|(i, prom)| {
             let level = cfg.end_level as f64 * g[i];
-            let end = (i..r).find(|&k| g[k] <= level).unwrap_or(r - 1);
+            let w = ((cfg.plateau * (r - 1) as f32).round() as usize).max(1);
+            let end = (i..r).find(|&k| g[k..(k + w).min(r)].iter().all(|v| v.abs() <= level)).unwrap_or(r - 1);
             Transition { time: end as f32 / (r - 1) as f32, strength: prom as f32 }
         })
         .collect();

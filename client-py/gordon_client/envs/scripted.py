@@ -214,3 +214,25 @@ def failure_episode(env, seed: int, episode: str, mode: str | None = None) -> tu
     if any(f["success"] for f in frames):
         raise RuntimeError(f"failure mode {mode} succeeded from seed {seed}")
     return frames, mode
+
+
+class ScriptedSubpolicy:
+    """Scripted subpolicy for stage ``stage`` (press the gate's button, or carry one block to
+    its region), for the sequential executor. Ignores the observation: it reads the stub
+    env's state, like the demonstrator. ``start`` is called when it takes over."""
+
+    def __init__(self, env, stage: int, seed: int = 0) -> None:
+        self.env, self.stage = env, stage
+        self.rng = np.random.default_rng(seed + 101 * stage)
+        self.controller: ScriptedPlacer | None = None
+
+    def start(self, env_index: int = 0) -> None:
+        base: StubPlaceEnv = self.env.unwrapped
+        plan = success_plan(base, self.rng)
+        offset = base.n_stages - len(plan)
+        self.controller = ScriptedPlacer(base, [plan[self.stage - offset]], self.rng)
+
+    def __call__(self, obs) -> np.ndarray:
+        if self.controller is None:
+            self.start()
+        return self.controller.act()

@@ -171,7 +171,9 @@ class StubPlaceEnv(gym.Env):
         objs += [_box(i, i, False, p, REGION_HALF) for i, p in zip(self.region_ids, self.regions, strict=True)]
         if self.gate:
             objs.append(_box("button", "button", False, self.button, BUTTON_HALF))
-            objs.append({"id": "gate", "class": "gate", "robot": False, "center": [self.gate_x, GATE_Y[0]], "half_extents": list(GATE_HALF)})
+            objs.append(
+                {"id": "gate", "class": "gate", "robot": False, "center": [self.gate_x, GATE_Y[0]], "half_extents": list(GATE_HALF)}
+            )
         return objs
 
     def _info(self) -> dict[str, Any]:

@@ -12,9 +12,19 @@ use super::registry::LoadedModel;
 pub struct EpisodeState {
     pub activity: EpisodeActivity,
     pub last_step: u64,
-    pub subtask: u32,
+    pub progress: Progress,
     /// The model this episode started on; it finishes on it.
     pub model: Arc<LoadedModel>,
+}
+
+/// Where an episode is in its task's subtasks.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Progress {
+    pub subtask: u32,
+    /// Consecutive frames the current subtask's classifier fired.
+    pub streak: u32,
+    /// The last subtask completed.
+    pub done: bool,
 }
 
 /// Task → episode id → state (nested so lookups borrow `&str` keys).

@@ -16,12 +16,22 @@ pub struct LoadedModel {
     pub hash: String,
     pub dir: PathBuf,
     pub manifest: Manifest,
+    /// The full-task model (graph spec and activity settings are shared by every stage).
     pub model: RewardModel,
+    /// Stage models in progression order: the subtasks, or the full-task model alone.
+    pub stages: Vec<RewardModel>,
 }
 
 impl From<Bundle> for LoadedModel {
     fn from(b: Bundle) -> Self {
-        Self { task: b.manifest.task.clone(), version: b.manifest.version.clone(), hash: b.hash, dir: b.dir, model: b.model, manifest: b.manifest }
+        let stages = if b.subtasks.is_empty() { vec![b.model.clone()] } else { b.subtasks };
+        Self { task: b.manifest.task.clone(), version: b.manifest.version.clone(), hash: b.hash, dir: b.dir, model: b.model, manifest: b.manifest, stages }
+    }
+}
+
+impl LoadedModel {
+    pub fn hold_frames(&self) -> u32 {
+        self.manifest.progression.hold_frames.max(1)
     }
 }
 

@@ -1,0 +1,151 @@
+"""Long-horizon tasks: subtask discovery (ours vs UVD), per-subtask rewards, server-side
+progression and the sequential executor, on the stub long-horizon tasks."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import gymnasium as gym
+import pytest
+
+from gordon_client import RewardClient
+from gordon_client.envs.scripted import ScriptedSubpolicy, demo_episode, failure_episode, failure_modes
+from gordon_client.executor import SequentialExecutor
+from gordon_client.wrappers import LearnedReward
+
+from conftest import CONFIGS, collect, gordon, serve, train
+from stats import spearman_with_time
+
+PLACE3 = "gordon/StubPlace3-v0"
+GATE = "gordon/StubGatePlace2-v0"
+HELD_OUT = [70_000, 70_001, 70_002]
+
+
+@pytest.fixture(scope="session")
+def place3(tmp_path_factory) -> dict:
+    base = tmp_path_factory.mktemp("place3")
+    demos = collect(base / "demos", PLACE3, episodes=24, failures=6)
+    models = base / "models"
+    summary = train(demos, models / "stub-place3", "stub-place3", CONFIGS / "small-subtasks.json")
+    bundle = pathlib.Path(summary["bundle"])
+    return {
+        "demos": demos,
+        "models": models,
+        "summary": summary,
+        "bundle": bundle,
+        "manifest": json.loads((bundle / "manifest.json").read_text()),
+    }
+
+
+@pytest.fixture(scope="module")
+def server3(place3):
+    with serve(place3["models"]) as s:
+        yield s
+
+
+def stage_ends(frames: list[dict]) -> list[int]:
+    names = list(frames[0]["stages"])
+    return [next(t for t, f in enumerate(frames) if f["stages"][n]) for n in names]
+
+
+def discover(bundle: pathlib.Path, demos: pathlib.Path, method: str, out: pathlib.Path) -> dict:
+    gordon("discover", "--model", str(bundle), "--demos", str(demos), "--method", method, "--json", str(out))
+    return json.loads(out.read_text())
+
+
+def test_discovery_on_place3_finds_three_subtasks(place3, tmp_path):
+    rec = place3["manifest"]["discovery"]
+    assert rec["result"]["subtasks"] == 3
+    assert rec["result"]["quality"]["mean_abs_boundary_error"] <= 0.05
+    # Fresh held-out demos, segmented by the trained model with the CLI (and plotted).
+    held = collect(tmp_path / "held", PLACE3, episodes=8, failures=0, seed=HELD_OUT[0])
+    ours = discover(place3["bundle"], held, "gordon", tmp_path / "ours.json")
+    uvd = discover(place3["bundle"], held, "uvd", tmp_path / "uvd.json")
+    print(f"\nStubPlace3 held-out: ours M={ours['subtasks']} q={ours['quality']}  |  UVD M={uvd['subtasks']} q={uvd['quality']}")
+    assert ours["subtasks"] == 3
+    assert ours["quality"]["mean_abs_boundary_error"] <= 0.05
+    png = tmp_path / "profile.png"
+    gordon("discover", "--model", str(place3["bundle"]), "--demos", str(held), "--plot", str(png))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_discovery_on_the_gate_task(tmp_path):
+    demos = collect(tmp_path / "demos", GATE, episodes=20, failures=0, seed=0)
+    summary = train(demos, tmp_path / "models" / "stub-gate", "stub-gate")
+    ours = discover(pathlib.Path(summary["bundle"]), demos, "gordon", tmp_path / "ours.json")
+    uvd = discover(pathlib.Path(summary["bundle"]), demos, "uvd", tmp_path / "uvd.json")
+    print(f"\nStubGatePlace2: ours M={ours['subtasks']} q={ours['quality']}  |  UVD M={uvd['subtasks']} q={uvd['quality']}")
+    assert ours["subtasks"] == 3  # open the gate, place, place
+
+
+def test_bundle_holds_one_model_per_subtask(place3, server3):
+    m = place3["manifest"]
+    assert [s["index"] for s in m["subtasks"]] == [0, 1, 2]
+    for s in m["subtasks"]:
+        assert f"{s['dir']}/encoder.safetensors" in m["files"] and f"{s['dir']}/goal.safetensors" in m["files"]
+    d = RewardClient(server3.target).describe("stub-place3")
+    assert [s.index for s in d.subtasks] == [0, 1, 2]
+
+
+def test_each_subtask_reward_rises_over_its_segment(server3):
+    client = RewardClient(server3.target)
+    env = gym.make(PLACE3)
+    for seed in HELD_OUT[:2]:
+        frames = demo_episode(env, seed, f"seg-{seed}")
+        ends = stage_ends(frames)
+        cuts = [0, *ends]
+        for m in range(3):
+            seg = frames[cuts[m] : cuts[m + 1] + 1]
+            # The whole episode is streamed (activity needs its history); subtask m's reward
+            # is read with the client's explicit subtask override.
+            req = [dict(f, episode=f"seg-{seed}-{m}", reset=(i == 0), subtask=m) for i, f in enumerate(frames[: cuts[m + 1] + 1])]
+            rewards = [r.reward - 5.0 * r.goal for r in client.score("stub-place3", req)][cuts[m] :]
+            rho = spearman_with_time(rewards)
+            assert rho >= 0.8, f"seed {seed} subtask {m}: Spearman {rho:.3f} over {len(seg)} frames"
+
+
+def stream_episode(client: RewardClient, frames: list[dict], episode: str) -> list:
+    with client.stream("stub-place3") as stream:
+        return [stream.score([dict(f, episode=episode, reset=(i == 0))])[0] for i, f in enumerate(frames)]
+
+
+def test_server_advances_through_subtasks(server3):
+    client = RewardClient(server3.target)
+    env = gym.make(PLACE3)
+    for seed in HELD_OUT:
+        frames = demo_episode(env, seed, "p")
+        results = stream_episode(client, frames, f"prog-{seed}")
+        assert all(r.error is None for r in results)
+        advances = [t for t, r in enumerate(results) if r.subtask_done]
+        subtasks = [r.subtask for r in results]
+        ends = stage_ends(frames)
+        print(f"\nseed {seed}: stage ends {ends}, subtask_done at {advances}")
+        assert results[-1].task_done, f"task not done; subtasks {subtasks[-5:]}, advances {advances}"
+        assert len(advances) == 3
+        assert sorted(set(subtasks)) == [0, 1, 2] and subtasks == sorted(subtasks)
+        for a, e in zip(advances, ends, strict=True):
+            assert e <= a <= e + 5, f"advance at {a}, stage ended at {e}"
+    for mode in failure_modes(env.unwrapped):
+        frames, _ = failure_episode(env, HELD_OUT[0] + 11, "f", mode)
+        results = stream_episode(client, frames, f"fail-{mode}")
+        assert not any(r.task_done for r in results), mode
+
+
+def test_batched_frames_progress_like_streamed_ones(server3):
+    client = RewardClient(server3.target)
+    frames = demo_episode(gym.make(PLACE3), HELD_OUT[1], "b")
+    one_call = client.score("stub-place3", [dict(f, episode="batched", reset=(i == 0)) for i, f in enumerate(frames)])
+    streamed = stream_episode(client, frames, "streamed")
+    assert [(r.reward, r.subtask, r.subtask_done, r.task_done) for r in one_call] == [
+        (r.reward, r.subtask, r.subtask_done, r.task_done) for r in streamed
+    ]
+
+
+def test_executor_completes_place3_on_service_signals(server3):
+    env = LearnedReward(gym.make(PLACE3), server3.target, "stub-place3")
+    for seed in HELD_OUT[:2]:
+        policies = [ScriptedSubpolicy(env, m, seed) for m in range(3)]
+        out = SequentialExecutor(env, policies).run_episode(seed=seed)
+        assert out["success"] and out["task_done"], out
+        assert [(a, b) for _, a, b in out["switches"]] == [(0, 1), (1, 2)], out
