@@ -29,7 +29,7 @@ pub struct DiscoveryConfig {
 
 impl Default for DiscoveryConfig {
     fn default() -> Self {
-        Self { resolution: 200, smoothing: 0.015, prominence: 1.0, min_segment: 0.1, end_level: 0.05, plateau: 0.03 }
+        Self { resolution: 200, smoothing: 0.015, prominence: 0.3, min_segment: 0.1, end_level: 0.05, plateau: 0.03 }
     }
 }
 

@@ -180,6 +180,7 @@ fn fit_stage(
     spec: &SceneSpec,
     cfg: &TrainConfig,
     steps: usize,
+    negative_fraction: f32,
     rng: &mut ChaCha8Rng,
     progress: bool,
 ) -> Fitted {
@@ -288,7 +289,7 @@ fn fit_stage(
     for sc in &select {
         let len = sc.len();
         let pos_from = len - goal_frames(len, q);
-        let neg_until = ((cfg.classifier.negative_fraction * len as f32).floor() as usize).min(pos_from);
+        let neg_until = ((negative_fraction * len as f32).floor() as usize).min(pos_from);
         for (i, x) in sc.iter().enumerate() {
             if i >= pos_from {
                 pos_max = pos_max.max(x.goal_prob);
@@ -304,7 +305,7 @@ fn fit_stage(
     let goal_threshold = if neg_max.is_finite() { next_up(neg_max).max(floor) } else { floor };
     let threshold_rule = format!(
         "smallest threshold >= {floor} with zero false positives on validation negatives: the first {:.0}% of {rule_set} and every frame of {} failure trajectories",
-        cfg.classifier.negative_fraction * 100.0,
+        negative_fraction * 100.0,
         failures.len()
     );
     if goal_threshold > pos_max {
@@ -394,7 +395,7 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
     dataset.episodes.iter().flat_map(|e| &e.frames).try_for_each(|f| spec.check(&f.objects).map_err(|e| TrainError::Data(format!("episode '{}' step {}: {e}", f.episode, f.step))))?;
 
     let (train_whole, val_whole): (Vec<Segment>, Vec<Segment>) = (train.iter().map(|e| Segment::whole(e)).collect(), val.iter().map(|e| Segment::whole(e)).collect());
-    let full = fit_stage("full", &train_whole, &val_whole, &failures, &spec, cfg, cfg.steps, &mut rng, progress);
+    let full = fit_stage("full", &train_whole, &val_whole, &failures, &spec, cfg, cfg.steps, cfg.classifier.negative_fraction, &mut rng, progress);
 
     // --- subtask discovery and per-subtask models ---
     let mut discovery_record = None;
@@ -413,7 +414,8 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
                 let tr: Vec<Segment> = train_cuts.iter().map(|c| c[k]).collect();
                 let va: Vec<Segment> = val_cuts.iter().map(|c| c[k]).collect();
                 // Failures may legitimately complete early subtasks: not negatives here.
-                subtask_fits.push(fit_stage(&format!("subtask-{k}"), &tr, &va, &[], &spec, cfg, cfg.subtask_steps.unwrap_or(cfg.steps), &mut rng, progress));
+                let steps = cfg.subtask_steps.unwrap_or(cfg.steps);
+                subtask_fits.push(fit_stage(&format!("subtask-{k}"), &tr, &va, &[], &spec, cfg, steps, cfg.classifier.subtask_negative_fraction, &mut rng, progress));
             }
         }
         result.demos.extend(val_seg_or_empty(m, &full_model, &val, cfg));
