@@ -18,3 +18,6 @@ target="${line#listening on }"
 echo "gordon serve: $target (log: $log)"
 "$PY" -m gordon_client.worker --target "$target" --env gordon/StubPlace1-v0 --task stub-place1 --episodes "${EPISODES:-2}" --policy scripted
 "$PY" -m gordon_client.worker --target "$target" --env gordon/StubPlace1-v0 --task stub-place1 --episodes 1 --policy failure --every 10
+# Long-horizon: the sequential executor on the bundled stub-place3 model, switching
+# subpolicies on the service's subtask_done signals.
+"$PY" -m gordon_client.worker --target "$target" --env gordon/StubPlace3-v0 --task stub-place3 --episodes 1 --policy executor --every 25

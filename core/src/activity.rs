@@ -46,16 +46,18 @@ impl Track {
         Self { ring: vec![[0.0; 3]; window.max(1)].into_boxed_slice(), seen: 0, run: 0, active: false }
     }
 
-    fn observe(&mut self, cfg: &ActivityConfig, center: [f32; 3], diag: f32) -> bool {
+    /// Returns (active, moved since the previous frame).
+    fn observe(&mut self, cfg: &ActivityConfig, center: [f32; 3], diag: f32) -> (bool, bool) {
         let k = self.ring.len();
+        let dist = |a: [f32; 3], b: [f32; 3]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+        let stepped = self.seen > 0 && dist(center, self.ring[(self.seen - 1) % k]) / diag.max(1e-9) > cfg.threshold;
         let moved = if self.seen == 0 {
             false
         } else {
             // Before k frames of history, ring[0] still holds the first frame; after, the
             // slot about to be overwritten holds c_{t−k}.
             let reference = if self.seen < k { self.ring[0] } else { self.ring[self.seen % k] };
-            let disp = ((center[0] - reference[0]).powi(2) + (center[1] - reference[1]).powi(2) + (center[2] - reference[2]).powi(2)).sqrt();
-            disp / diag.max(1e-9) > cfg.threshold
+            dist(center, reference) / diag.max(1e-9) > cfg.threshold
         };
         self.ring[self.seen % k] = center;
         self.seen += 1;
@@ -63,7 +65,7 @@ impl Track {
         if self.run >= cfg.smoothing.max(1) {
             self.active = true;
         }
-        self.active
+        (self.active, stepped)
     }
 }
 
@@ -72,21 +74,30 @@ impl Track {
 pub struct EpisodeActivity {
     cfg: ActivityConfig,
     tracks: HashMap<String, Track>,
+    /// Whether a non-robot object moved (by more than `τ` of its diagonal) since the
+    /// previous frame, as of the last observed frame.
+    moving: bool,
 }
 
 impl EpisodeActivity {
     pub fn new(cfg: ActivityConfig) -> Self {
-        Self { cfg, tracks: HashMap::new() }
+        Self { cfg, tracks: HashMap::new(), moving: false }
     }
 
     pub fn config(&self) -> &ActivityConfig {
         &self.cfg
     }
 
+    /// False while some non-robot object is still moving: the scene is at rest.
+    pub fn moving(&self) -> bool {
+        self.moving
+    }
+
     /// Feeds one frame (objects already validated); writes each object's activity to `out`.
     /// Robot objects are reported inactive (their pooling weight is 0 regardless).
     pub fn observe(&mut self, objects: &[ObjectBox], out: &mut Vec<bool>) {
         out.clear();
+        self.moving = false;
         for o in objects {
             if o.robot {
                 out.push(false);
@@ -104,7 +115,9 @@ impl EpisodeActivity {
                 Some(t) => t,
                 None => self.tracks.entry(o.id.clone()).or_insert_with(|| Track::new(window)),
             };
-            out.push(track.observe(&self.cfg, c, diag));
+            let (active, stepped) = track.observe(&self.cfg, c, diag);
+            self.moving |= stepped;
+            out.push(active);
         }
     }
 
@@ -185,6 +198,18 @@ mod tests {
         let xs = [0.0, 1.0, 2.0, 3.0, 3.0, 3.0, 3.0, 3.0];
         let a = run(cfg(1, 0.1, 2), &xs);
         assert_eq!(a, vec![false, false, true, true, true, true, true, true]);
+    }
+
+    #[test]
+    fn moving_reports_motion_since_the_previous_frame() {
+        let mut ep = EpisodeActivity::new(cfg(40, 0.01, 3));
+        let mut out = Vec::new();
+        let mut seen = Vec::new();
+        for x in [0.0, 0.0, 0.5, 1.0, 1.0, 1.0] {
+            ep.observe(&block(x), &mut out);
+            seen.push(ep.moving());
+        }
+        assert_eq!(seen, vec![false, false, true, true, false, false]);
     }
 
     #[test]

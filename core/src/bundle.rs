@@ -78,13 +78,17 @@ pub struct DiscoveryRecord {
 #[serde(default)]
 pub struct Progression {
     /// An episode advances once the current subtask's classifier fired this many
-    /// consecutive frames.
+    /// consecutive frames…
     pub hold_frames: u32,
+    /// …with the scene at rest (no non-robot object moved by more than the activity
+    /// threshold since the previous frame): an object still being carried through its
+    /// target has not been placed yet.
+    pub require_rest: bool,
 }
 
 impl Default for Progression {
     fn default() -> Self {
-        Self { hold_frames: 3 }
+        Self { hold_frames: 3, require_rest: true }
     }
 }
 

@@ -35,10 +35,6 @@ pub struct ClassifierSettings {
     /// choosing `τ_c` (with every failure frame); later frames approach the goal and their
     /// label is ambiguous, so they are left out.
     pub negative_fraction: f32,
-    /// The same for subtask models. Their episodes go on after the segment ends (the scene
-    /// then stays in its completed state), so every frame before the final `q` is a
-    /// negative: the classifier may fire only once the subtask is complete.
-    pub subtask_negative_fraction: f32,
     /// `τ_c` never goes below this (the classifier is class-balanced, so 0.5 is its
     /// natural decision boundary).
     pub min_threshold: f32,
@@ -46,7 +42,7 @@ pub struct ClassifierSettings {
 
 impl Default for ClassifierSettings {
     fn default() -> Self {
-        Self { hidden: 64, steps: 400, learning_rate: 1e-3, goal_fraction: 0.03, negative_fraction: 0.5, subtask_negative_fraction: 1.0, min_threshold: 0.5 }
+        Self { hidden: 64, steps: 400, learning_rate: 1e-3, goal_fraction: 0.03, negative_fraction: 0.5, min_threshold: 0.5 }
     }
 }
 

@@ -415,7 +415,7 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
                 let va: Vec<Segment> = val_cuts.iter().map(|c| c[k]).collect();
                 // Failures may legitimately complete early subtasks: not negatives here.
                 let steps = cfg.subtask_steps.unwrap_or(cfg.steps);
-                subtask_fits.push(fit_stage(&format!("subtask-{k}"), &tr, &va, &[], &spec, cfg, steps, cfg.classifier.subtask_negative_fraction, &mut rng, progress));
+                subtask_fits.push(fit_stage(&format!("subtask-{k}"), &tr, &va, &[], &spec, cfg, steps, cfg.classifier.negative_fraction, &mut rng, progress));
             }
         }
         result.demos.extend(val_seg_or_empty(m, &full_model, &val, cfg));

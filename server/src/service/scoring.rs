@@ -4,7 +4,8 @@
 //! state or its neighbours.
 //!
 //! Progression: a frame gets the reward of its episode's current subtask; when that
-//! subtask's classifier has fired `hold_frames` consecutive frames the episode advances.
+//! subtask's classifier has fired `hold_frames` consecutive frames, with the scene at rest,
+//! the episode advances.
 //! Frames of one episode in one request depend on each other through this, so scoring is
 //! optimistic: every frame is scored with the subtask its episode is in when the request
 //! arrives, then the frames after an advance are re-scored with the next subtask's model
@@ -44,6 +45,8 @@ struct Pending {
     /// Progress of its episode before this frame (a reset frame starts fresh).
     before: Option<Progress>,
     subtask_override: Option<u32>,
+    /// No non-robot object moved since the episode's previous frame.
+    at_rest: bool,
 }
 
 pub struct Scorer {
@@ -95,7 +98,7 @@ impl Scorer {
                 objects_into(&frame.objects, &mut objects);
                 match admit(&mut episodes, &req.task, &active, frame, &objects, &mut flags) {
                     Err(e) => results[i].error = Some(proto::FrameError { field: e.field, reason: e.reason }),
-                    Ok((model, before)) => {
+                    Ok((model, before, at_rest)) => {
                         let b = match batches.iter().position(|(m, _)| Arc::ptr_eq(m, &model)) {
                             Some(b) => b,
                             None => {
@@ -105,7 +108,7 @@ impl Scorer {
                         };
                         let (m, batch) = &mut batches[b];
                         batch.push(&m.model.scene, &objects, &flags, m.model.activity.alpha);
-                        pending.push(Pending { batch: b, row: batch.len - 1, frame: i, before, subtask_override: frame.subtask });
+                        pending.push(Pending { batch: b, row: batch.len - 1, frame: i, before, subtask_override: frame.subtask, at_rest });
                     }
                 }
             }
@@ -204,7 +207,8 @@ fn progress(frames: &[proto::Frame], batches: &[(Arc<LoadedModel>, GraphBatch)],
             let subtask = s.subtask;
             let mut done_now = false;
             if !s.done {
-                s.streak = if score.goal { s.streak + 1 } else { 0 };
+                let confirmed = score.goal && (p.at_rest || !m.manifest.progression.require_rest);
+                s.streak = if confirmed { s.streak + 1 } else { 0 };
                 if s.streak >= m.hold_frames() {
                     done_now = true;
                     s.streak = 0;
@@ -264,7 +268,7 @@ fn admit(
     frame: &proto::Frame,
     objects: &[ObjectBox],
     flags: &mut Vec<bool>,
-) -> Result<(Arc<LoadedModel>, Option<Progress>), FieldError> {
+) -> Result<(Arc<LoadedModel>, Option<Progress>, bool), FieldError> {
     if frame.episode_id.is_empty() {
         return Err(FieldError::new("episode_id", "empty episode id"));
     }
@@ -306,8 +310,9 @@ fn admit(
     let state = episodes.get_mut(task, &frame.episode_id).expect("admitted episode");
     state.last_step = frame.step;
     state.activity.observe(objects, flags);
+    let at_rest = !state.activity.moving();
     if frame.end {
         episodes.remove(task, &frame.episode_id);
     }
-    Ok((model, before))
+    Ok((model, before, at_rest))
 }
