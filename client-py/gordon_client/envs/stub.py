@@ -38,17 +38,21 @@ class StubPlaceEnv(gym.Env):
     block (centre within the gripper box) grasps it; opening releases it.
     Observation: gripper xy, gripper closed, every block's xy, every region's xy.
     Reward: the simulator's own dense reward (stages done minus distances), the oracle.
-    Terminates on success: every block released inside its region, the distractor in none.
+    Success: every block released inside its region, the distractor in none (and the gate
+    open). The episode terminates once success has held for ``settle_steps`` consecutive
+    steps, so a completed scene is seen at rest before the episode ends.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, n_blocks: int = 1, start_stage: int = 0, gate: bool = False) -> None:
+    def __init__(self, n_blocks: int = 1, start_stage: int = 0, gate: bool = False, settle_steps: int = 3) -> None:
         if not 1 <= n_blocks <= len(COLOURS):
             raise ValueError(f"n_blocks must be in 1..{len(COLOURS)}")
         self.n_blocks = n_blocks
         self.start_stage = start_stage
         self.gate = gate
+        self.settle_steps = max(1, settle_steps)
+        self._success_run = 0
         self.colours = COLOURS[:n_blocks]
         self.block_ids = [f"{c}_block" for c in self.colours] + [f"{DISTRACTOR_COLOUR[n_blocks]}_block"]
         self.region_ids = [f"{c}_region" for c in self.colours]
@@ -85,6 +89,7 @@ class StubPlaceEnv(gym.Env):
         self.gripper = np.array([rng.uniform(0.2, 0.8), rng.uniform(0.4, 0.6)])
         self.closed = False
         self.held = None
+        self._success_run = 0
         stage = (options or {}).get("start_stage", self.start_stage)
         # Start of stage m: the first m stages already achieved (blocks perturbed inside their regions).
         if self.gate and stage > 0:
@@ -112,7 +117,8 @@ class StubPlaceEnv(gym.Env):
         if self.held is not None:
             self.blocks[self.held] = self.gripper
         info = self._info()
-        return self._obs(), self._dense_reward(info), bool(info["success"]), False, info
+        self._success_run = self._success_run + 1 if info["success"] else 0
+        return self._obs(), self._dense_reward(info), self._success_run >= self.settle_steps, False, info
 
     def _block_under_gripper(self) -> int | None:
         d = np.abs(self.blocks - self.gripper).max(axis=1)
