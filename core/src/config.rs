@@ -42,7 +42,7 @@ pub struct ClassifierSettings {
 
 impl Default for ClassifierSettings {
     fn default() -> Self {
-        Self { hidden: 64, steps: 400, learning_rate: 1e-3, goal_fraction: 0.03, negative_fraction: 0.5, min_threshold: 0.5 }
+        Self { hidden: 64, steps: 1000, learning_rate: 1e-3, goal_fraction: 0.03, negative_fraction: 0.5, min_threshold: 0.5 }
     }
 }
 
