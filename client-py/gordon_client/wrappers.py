@@ -29,7 +29,28 @@ def _check(res: Result) -> Result:
     return res
 
 
-class LearnedReward(gym.Wrapper):
+class _ScoredByService:
+    """What both wrappers hold: the client, the task, the scene extractor, episode ids."""
+
+    def _connect(
+        self,
+        target: str | RewardClient,
+        task: str,
+        scene_fn: Callable[[dict[str, Any]], SceneObjects],
+        episode_prefix: str | None,
+    ) -> None:
+        self.client = target if isinstance(target, RewardClient) else RewardClient(target)
+        self.task = task
+        self.scene_fn = scene_fn
+        self._prefix = episode_prefix or uuid.uuid4().hex[:12]
+        self._next_episode = 0
+
+    def _new_episode_id(self) -> str:
+        self._next_episode += 1
+        return f"{self._prefix}-{self._next_episode - 1}"
+
+
+class LearnedReward(_ScoredByService, gym.Wrapper):
     """Single-env wrapper. ``LearnedReward(vector_env, ...)`` returns a :class:`LearnedRewardVector`."""
 
     def __new__(cls, env: Any, *args: Any, **kwargs: Any) -> Any:
@@ -46,12 +67,8 @@ class LearnedReward(gym.Wrapper):
         scene_fn: Callable[[dict[str, Any]], SceneObjects] = info_scene,
         episode_prefix: str | None = None,
     ) -> None:
-        super().__init__(env)
-        self.client = target if isinstance(target, RewardClient) else RewardClient(target)
-        self.task = task
-        self.scene_fn = scene_fn
-        self._prefix = episode_prefix or uuid.uuid4().hex[:12]
-        self._episodes = 0
+        gym.Wrapper.__init__(self, env)
+        self._connect(target, task, scene_fn, episode_prefix)
         self._episode = ""
         self._step = 0
 
@@ -72,8 +89,7 @@ class LearnedReward(gym.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self._episode = f"{self._prefix}-{self._episodes}"
-        self._episodes += 1
+        self._episode = self._new_episode_id()
         self._step = 0
         self._annotate(info, self._score(info, reset=True, end=False))
         return obs, info
@@ -87,7 +103,7 @@ class LearnedReward(gym.Wrapper):
         return obs, res.reward, terminated, truncated, info
 
 
-class LearnedRewardVector(VectorWrapper):
+class LearnedRewardVector(_ScoredByService, VectorWrapper):
     """Vector-env wrapper: one ``Score`` call per step for every sub-env.
 
     Handles gymnasium's default next-step autoreset: the step after an episode ends is the
@@ -103,20 +119,15 @@ class LearnedRewardVector(VectorWrapper):
         scene_fn: Callable[[dict[str, Any]], SceneObjects] = info_scene,
         episode_prefix: str | None = None,
     ) -> None:
-        super().__init__(env)
-        self.client = target if isinstance(target, RewardClient) else RewardClient(target)
-        self.task = task
-        self.scene_fn = scene_fn
-        self._prefix = episode_prefix or uuid.uuid4().hex[:12]
-        self._next_episode = 0
+        VectorWrapper.__init__(self, env)
+        self._connect(target, task, scene_fn, episode_prefix)
         n = self.num_envs
         self._episode = [""] * n
         self._step = np.zeros(n, dtype=np.int64)
         self._autoreset = np.zeros(n, dtype=bool)
 
     def _new_episode(self, i: int) -> None:
-        self._episode[i] = f"{self._prefix}-{self._next_episode}"
-        self._next_episode += 1
+        self._episode[i] = self._new_episode_id()
         self._step[i] = 0
 
     def _scenes(self, infos: dict[str, Any]) -> list[SceneObjects]:

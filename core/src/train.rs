@@ -487,8 +487,6 @@ fn reload(trained: &GraphEncoder, cfg: &GraphEncoderConfig, inf: &Device) -> Gra
 }
 
 /// Class-balanced BCE on frozen embeddings: the final `q` of each demo are positives.
-/// Trained on standardised embeddings (well conditioned whatever the embedding's scale),
-/// then the standardisation is folded into the first layer.
 fn train_classifier(train_z: &[Vec<Vec<f32>>], cfg: &TrainConfig, cls_cfg: &GoalClassifierConfig, rng: &mut ChaCha8Rng) -> GoalClassifier {
     let dev = device::training();
     dev.seed(rng.random());
@@ -502,25 +500,11 @@ fn train_classifier(train_z: &[Vec<Vec<f32>>], cfg: &TrainConfig, cls_cfg: &Goal
         }
     }
     let n = ys.len();
-    let mut mean = vec![0.0f32; d];
-    for row in xs.chunks(d) {
-        for (m, v) in mean.iter_mut().zip(row) {
-            *m += v / n as f32;
-        }
-    }
-    let mut std = vec![0.0f32; d];
-    for row in xs.chunks(d) {
-        for ((s, v), m) in std.iter_mut().zip(row).zip(&mean) {
-            *s += (v - m) * (v - m) / n as f32;
-        }
-    }
-    let std: Vec<f32> = std.into_iter().map(|v| v.sqrt().max(1e-6)).collect();
-    let normed: Vec<f32> = xs.chunks(d).flat_map(|row| row.iter().zip(&mean).zip(&std).map(|((v, m), s)| (v - m) / s).collect::<Vec<_>>()).collect();
     let n_pos = ys.iter().filter(|y| **y > 0.5).count().max(1);
     let n_neg = (n - n_pos).max(1);
     let (w_pos, w_neg) = (n as f32 / (2.0 * n_pos as f32), n as f32 / (2.0 * n_neg as f32));
     let weights: Vec<f32> = ys.iter().map(|y| if *y > 0.5 { w_pos } else { w_neg }).collect();
-    let x = Tensor::<2>::from_data(TensorData::new(normed, [n, d]), &dev);
+    let x = Tensor::<2>::from_data(TensorData::new(xs, [n, d]), &dev);
     let y = Tensor::<1>::from_data(TensorData::new(ys, [n]), &dev);
     let w = Tensor::<1>::from_data(TensorData::new(weights, [n]), &dev);
     let mut model = cls_cfg.init(&dev);
@@ -538,5 +522,5 @@ fn train_classifier(train_z: &[Vec<Vec<f32>>], cfg: &TrainConfig, cls_cfg: &Goal
     model.valid().save_into(&mut store).expect("in-memory safetensors");
     let mut fresh = cls_cfg.init(&inf);
     fresh.load_from(&mut burn::store::SafetensorsStore::from_bytes(Some(store.get_bytes().expect("bytes")))).expect("reload classifier");
-    fresh.fold_input_normalisation(&mean, &std)
+    fresh
 }
