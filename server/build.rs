@@ -8,6 +8,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let file = root.join("gordon/v1/reward.proto");
     println!("cargo:rerun-if-changed={}", file.display());
     tonic_prost_build::configure()
+        .codec_path("crate::service::codec::StrictProstCodec")
         .file_descriptor_set_path(out.join("gordon_descriptor.bin"))
         .compile_protos(&[file], &[root])?;
     Ok(())

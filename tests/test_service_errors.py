@@ -96,7 +96,7 @@ def test_garbage_bytes_are_invalid_argument(server):
     for payload in (b"\xff\xff\xff\xff", b"\x1a\x05\x0a\x03abc\xff", bytes(range(256))):
         with pytest.raises(grpc.RpcError) as e:
             raw(payload, timeout=5)
-        assert e.value.code() in (grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.INTERNAL), e.value
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value
     channel.close()
 
 

@@ -1,5 +1,6 @@
 //! Service internals: model registry, per-episode state, frame scoring, the gRPC
 //! handlers and the server lifecycle.
+pub mod codec;
 pub mod convert;
 pub mod episodes;
 pub mod error;
