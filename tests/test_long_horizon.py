@@ -7,6 +7,7 @@ import json
 import pathlib
 
 import gymnasium as gym
+import numpy as np
 import pytest
 
 from gordon_client import RewardClient
@@ -149,3 +150,53 @@ def test_executor_completes_place3_on_service_signals(server3):
         out = SequentialExecutor(env, policies).run_episode(seed=seed)
         assert out["success"] and out["task_done"], out
         assert [(a, b) for _, a, b in out["switches"]] == [(0, 1), (1, 2)], out
+
+
+class ObsPlacer:
+    """A stateless, observation-only controller for subtask m (an SB3-style batched policy):
+    reach block m, grasp, carry to region m, release, then keep off it."""
+
+    def __init__(self, m: int, n_blocks: int = 3) -> None:
+        self.m, self.n = m, n_blocks
+
+    def predict(self, obs: np.ndarray, deterministic: bool = True):
+        out = np.zeros((len(obs), 3), dtype=np.float32)
+        for k, o in enumerate(obs):
+            g, closed = o[0:2], o[2] > 0.5
+            b = o[3 + 2 * self.m : 5 + 2 * self.m]
+            r0 = 3 + 2 * (self.n + 1)
+            r = o[r0 + 2 * self.m : r0 + 2 * self.m + 2]
+            held = closed and np.abs(b - g).max() < 1e-5
+            placed = not held and np.abs(b - r).max() < 0.04
+            target, grip = (r, 1.0) if held else (b, -1.0)
+            delta = (target - g) / 0.03
+            if placed:
+                out[k] = [0.0, 0.0, -1.0]
+            elif np.abs(delta).max() > 1.0:
+                out[k] = [*np.clip(delta, -1, 1), grip]
+            elif held and np.abs(delta).max() > 1e-3:
+                out[k] = [*delta, 1.0]
+            else:
+                out[k] = [*delta, -1.0 if held else 1.0]  # release at the target / grasp at the block
+        return out, None
+
+
+def test_executor_on_a_vector_env_with_batched_policies(server3):
+    venv = gym.vector.SyncVectorEnv([lambda: gym.make(PLACE3)] * 2)
+    env = LearnedReward(venv, server3.target, "stub-place3")
+    executor = SequentialExecutor(env, [ObsPlacer(m) for m in range(3)])
+    executor.reset(seed=[HELD_OUT[0], HELD_OUT[1]])
+    done_at = [None, None]  # step of each sub-env's first successful termination
+    for _ in range(300):
+        _, _, term, _, info = executor.step()
+        for i in range(2):
+            if done_at[i] is None and term[i] and info["success"][i] and info["task_done"][i]:
+                done_at[i] = executor.stats.steps
+        if None not in done_at:
+            break
+    assert None not in done_at, f"first successes {done_at}, switches {executor.stats.switches}"
+    per_env = {
+        i: [(s.from_subtask, s.to_subtask) for s in executor.stats.switches if s.env_index == i and s.step <= done_at[i]] for i in range(2)
+    }
+    assert per_env == {0: [(0, 1), (1, 2)], 1: [(0, 1), (1, 2)]}, per_env
+    env.close()
