@@ -148,6 +148,14 @@ fn load_into<M: ModuleSnapshot>(module: &mut M, bytes: Vec<u8>, path: &Path) -> 
     Ok(())
 }
 
+/// Copies a module's weights into `fresh` (typically on another device) through the
+/// bundle's own byte format, so what training measures is exactly what the bundle serves.
+pub fn reload_into<M: ModuleSnapshot>(trained: &M, mut fresh: M) -> M {
+    let bytes = to_safetensors(trained);
+    load_into(&mut fresh, bytes, Path::new("<in-memory>")).expect("reload trained weights");
+    fresh
+}
+
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> BundleError + '_ {
     move |source| BundleError::Io { path: path.into(), source }
 }

@@ -1,7 +1,7 @@
 //! The learned reward (DESIGN 2.5): `r = −s·‖φ(G) − z_g‖ + β·1[σ(c(φ(G))) ≥ τ_c]`.
 
 use burn::tensor::activation::sigmoid;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 
 use crate::activity::{ActivityConfig, EpisodeActivity};
 use crate::dataset::ObjectBox;
@@ -100,27 +100,21 @@ impl RewardModel {
 
     /// Embeddings of a whole trajectory (activity computed as the server would).
     pub fn embed_trajectory(&self, ep: &crate::Episode) -> Vec<Vec<f32>> {
-        let frames: Vec<&[ObjectBox]> = ep.frames.iter().map(|f| f.objects.as_slice()).collect();
+        self.embed(&self.trajectory_batch(&ep.frames.iter().map(|f| f.objects.as_slice()).collect::<Vec<_>>()))
+    }
+
+    /// Graphs of a whole trajectory, activity computed in order as the server would.
+    fn trajectory_batch(&self, frames: &[&[ObjectBox]]) -> GraphBatch {
         let activity = EpisodeActivity::for_trajectory(self.activity, frames.iter().copied());
         let mut batch = GraphBatch::new(&self.scene);
         for (objects, active) in frames.iter().zip(&activity) {
             batch.push(&self.scene, objects, active, self.activity.alpha);
         }
-        self.embed(&batch)
+        batch
     }
 
     /// Scores whole trajectories offline with the same activity code as the server.
     pub fn score_trajectory(&self, frames: &[&[ObjectBox]]) -> Vec<FrameScore> {
-        let activity = EpisodeActivity::for_trajectory(self.activity, frames.iter().copied());
-        let mut batch = GraphBatch::new(&self.scene);
-        for (objects, active) in frames.iter().zip(&activity) {
-            batch.push(&self.scene, objects, active, self.activity.alpha);
-        }
-        self.score(&batch)
+        self.score(&self.trajectory_batch(frames))
     }
-}
-
-/// Tensor helper used by training: embeddings as a `[B, D]` tensor.
-pub fn embed_tensor(encoder: &GraphEncoder, batch: &GraphBatch, device: &Device) -> Tensor<2> {
-    encoder.forward(GraphInput::from_batch(batch, device)).embedding
 }

@@ -9,7 +9,7 @@ use burn::module::Module;
 use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::activation::log_sigmoid;
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Int, Tensor, TensorData};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::{index, SliceRandom};
 use rand::{Rng, SeedableRng};
@@ -18,7 +18,7 @@ use serde::Serialize;
 use serde_json::json;
 
 use crate::activity::EpisodeActivity;
-use crate::bundle::{goal_head, Bundle, BundleError, DiscoveryRecord, Manifest, Progression, StageWeights, SubtaskManifest, FORMAT_VERSION};
+use crate::bundle::{goal_head, reload_into, Bundle, BundleError, DiscoveryRecord, Manifest, Progression, StageWeights, SubtaskManifest, FORMAT_VERSION};
 use crate::config::{SubtaskMode, TrainConfig};
 use crate::discovery::{self, Method, UvdConfig};
 use crate::dataset::{Dataset, Episode};
@@ -64,14 +64,14 @@ impl Prepared {
         let activity = EpisodeActivity::for_trajectory(cfg.activity, frames.iter().copied());
         let mut graphs = GraphBatch::new(spec);
         let (s, g) = (spec.slots.len().max(1), spec.geometry_width());
-        let mut p = Self { graphs: GraphBatch::new(spec), target_boxes: vec![], target_classes: vec![], present: vec![] };
+        let (mut target_boxes, mut target_classes, mut present) = (vec![], vec![], vec![]);
         for (objects, active) in frames.iter().zip(&activity) {
             graphs.push(spec, objects, active, cfg.activity.alpha);
             let row = graphs.len - 1;
-            let (tb, tc, tp) = (p.target_boxes.len(), p.target_classes.len(), p.present.len());
-            p.target_boxes.resize(tb + s * g, 0.0);
-            p.target_classes.resize(tc + s, 0);
-            p.present.resize(tp + s, 0.0);
+            let (tb, tc, tp) = (target_boxes.len(), target_classes.len(), present.len());
+            target_boxes.resize(tb + s * g, 0.0);
+            target_classes.resize(tc + s, 0);
+            present.resize(tp + s, 0.0);
             for i in 0..objects.len() {
                 let node = row * graphs.nodes + i;
                 let slot = graphs.slots[node];
@@ -79,13 +79,12 @@ impl Prepared {
                     continue;
                 }
                 let slot = slot as usize;
-                p.target_boxes[tb + slot * g..tb + (slot + 1) * g].copy_from_slice(&graphs.geometry[node * g..(node + 1) * g]);
-                p.target_classes[tc + slot] = graphs.class_ids[node];
-                p.present[tp + slot] = 1.0;
+                target_boxes[tb + slot * g..tb + (slot + 1) * g].copy_from_slice(&graphs.geometry[node * g..(node + 1) * g]);
+                target_classes[tc + slot] = graphs.class_ids[node];
+                present[tp + slot] = 1.0;
             }
         }
-        p.graphs = graphs;
-        p
+        Self { graphs, target_boxes, target_classes, present }
     }
 }
 
@@ -259,7 +258,7 @@ fn fit_stage(
 
     // --- frozen encoder: reload the exact bytes the bundle will hold ---
     let inf = device::inference();
-    let encoder = reload(&model.encoder, &enc_cfg, &inf);
+    let encoder = reload_into(&model.encoder.valid(), enc_cfg.init(&inf));
     let cls_cfg = GoalClassifierConfig::new(cfg.encoder.embedding).with_hidden(cfg.classifier.hidden);
     let q = cfg.classifier.goal_fraction;
     let params = |distance_scale, goal_threshold, rule: &str| RewardParams { distance_scale, beta: cfg.beta, goal_threshold, threshold_rule: rule.into(), goal_fraction: q };
@@ -474,18 +473,6 @@ fn next_up(x: f32) -> f32 {
     }
 }
 
-/// Copies trained weights to the inference device through the bundle's own byte format.
-fn reload(trained: &GraphEncoder, cfg: &GraphEncoderConfig, inf: &Device) -> GraphEncoder {
-    use burn::store::{ModuleSnapshot, SafetensorsStore};
-    let mut store = SafetensorsStore::from_bytes(None).clear_metadata();
-    trained.valid().save_into(&mut store).expect("in-memory safetensors");
-    let mut fresh = cfg.init(inf);
-    let mut load = SafetensorsStore::from_bytes(Some(store.get_bytes().expect("bytes")));
-    let res = fresh.load_from(&mut load).expect("reload trained encoder");
-    assert!(res.errors.is_empty() && res.missing.is_empty(), "reload: {res:?}");
-    fresh
-}
-
 /// Class-balanced BCE on frozen embeddings: the final `q` of each demo are positives.
 fn train_classifier(train_z: &[Vec<Vec<f32>>], cfg: &TrainConfig, cls_cfg: &GoalClassifierConfig, rng: &mut ChaCha8Rng) -> GoalClassifier {
     let dev = device::training();
@@ -516,11 +503,5 @@ fn train_classifier(train_z: &[Vec<Vec<f32>>], cfg: &TrainConfig, cls_cfg: &Goal
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(cfg.classifier.learning_rate, model, grads);
     }
-    let inf = device::inference();
-    let mut store = burn::store::SafetensorsStore::from_bytes(None).clear_metadata();
-    use burn::store::ModuleSnapshot;
-    model.valid().save_into(&mut store).expect("in-memory safetensors");
-    let mut fresh = cls_cfg.init(&inf);
-    fresh.load_from(&mut burn::store::SafetensorsStore::from_bytes(Some(store.get_bytes().expect("bytes")))).expect("reload classifier");
-    fresh
+    reload_into(&model.valid(), cls_cfg.init(&device::inference()))
 }

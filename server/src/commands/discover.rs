@@ -67,14 +67,7 @@ pub fn run(args: DiscoverArgs) -> anyhow::Result<()> {
         );
     }
     if let Some(p) = &args.plot {
-        let profiles: Vec<Vec<f64>> = demos
-            .iter()
-            .map(|e| {
-                let frames: Vec<&[_]> = e.frames.iter().map(|f| f.objects.as_slice()).collect();
-                let s = bundle.model.params.distance_scale as f64;
-                bundle.model.score_trajectory(&frames).iter().map(|x| -s * x.distance as f64).collect()
-            })
-            .collect();
+        let profiles: Vec<Vec<f64>> = discovery::profiles(&bundle.model, &demos).into_iter().map(|(_, p)| p).collect();
         plot::profiles(p, &format!("{} — {} (M = {})", bundle.manifest.task, result.method, result.subtasks), &profiles, &result)?;
         println!("plot: {}", p.display());
     }
