@@ -5,11 +5,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     std::env::set_var("PROTOC", protoc);
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../proto");
-    let file = root.join("gordon/v1/reward.proto");
-    println!("cargo:rerun-if-changed={}", file.display());
+    let files = [root.join("gordon/v1/reward.proto"), root.join("gordon/v1/admin.proto")];
+    for f in &files {
+        println!("cargo:rerun-if-changed={}", f.display());
+    }
     tonic_prost_build::configure()
         .codec_path("crate::service::codec::StrictProstCodec")
         .file_descriptor_set_path(out.join("gordon_descriptor.bin"))
-        .compile_protos(&[file], &[root])?;
+        .compile_protos(&files, &[root])?;
     Ok(())
 }

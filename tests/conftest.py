@@ -59,23 +59,48 @@ def train(
 
 
 class Server:
-    """A `gordon serve` process on 127.0.0.1 with a kernel-chosen port."""
+    """A `gordon serve` process on 127.0.0.1 with kernel-chosen ports (reward, metrics and,
+    with a token, admin). Waits until health says SERVING unless ``wait_serving`` is off."""
 
-    def __init__(self, models_dir: pathlib.Path) -> None:
-        self.proc = subprocess.Popen(
-            [str(GORDON), "serve", "--models-dir", str(models_dir), "--listen", "127.0.0.1:0"],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
+    def __init__(
+        self,
+        models_dir: pathlib.Path,
+        *extra: str,
+        admin_token: str | None = None,
+        wait_serving: bool = True,
+        listen: str = "127.0.0.1:0",
+    ) -> None:
+        env = dict(os.environ)
+        env.pop("GORDON_ADMIN_TOKEN", None)
+        args = [str(GORDON), "serve", "--models-dir", str(models_dir), "--listen", listen, "--metrics-listen", "127.0.0.1:0"]
+        if admin_token is not None:
+            env["GORDON_ADMIN_TOKEN"] = admin_token
+            args += ["--admin-listen", "127.0.0.1:0"]
+        self.proc = subprocess.Popen([*args, *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         self.stderr_lines: list[str] = []
-        line = self.proc.stdout.readline()
-        if not line.startswith("listening on "):
-            self.proc.kill()
-            raise RuntimeError(f"server did not start: {line!r} {self.proc.stderr.read()}")
-        self.target = line.split()[-1]
+        self.admin_target: str | None = None
+        self.metrics_target: str | None = None
+        while True:
+            line = self.proc.stdout.readline()
+            if line.startswith("metrics listening on "):
+                self.metrics_target = line.split()[-1]
+            elif line.startswith("admin listening on "):
+                self.admin_target = line.split()[-1]
+            elif line.startswith("listening on "):
+                self.target = line.split()[-1]
+                break
+            else:
+                self.proc.kill()
+                raise RuntimeError(f"server did not start: {line!r} {self.proc.stderr.read()}")
         self._reader = threading.Thread(target=self._drain, daemon=True)
         self._reader.start()
+        if wait_serving:
+            self.wait_serving()
+
+    def wait_serving(self, timeout: float = 120) -> None:
+        from gordon_client.client import wait_for_serving
+
+        wait_for_serving(self.target, timeout=timeout)
 
     def _drain(self) -> None:
         for line in self.proc.stderr:
@@ -85,12 +110,24 @@ class Server:
     def log(self) -> str:
         return "".join(self.stderr_lines)
 
+    def metrics(self) -> str:
+        import urllib.request
+
+        with urllib.request.urlopen(f"http://{self.metrics_target}/metrics", timeout=10) as r:
+            return r.read().decode()
+
+    def rss_kib(self) -> int:
+        for line in pathlib.Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+        raise RuntimeError("no VmRSS")
+
     def stop(self) -> int:
         """SIGTERM and wait: the server drains and exits 0."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
-                self.proc.wait(timeout=20)
+                self.proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
@@ -99,8 +136,8 @@ class Server:
 
 
 @contextlib.contextmanager
-def serve(models_dir: pathlib.Path) -> Iterator[Server]:
-    server = Server(models_dir)
+def serve(models_dir: pathlib.Path, *extra: str, **kw) -> Iterator[Server]:
+    server = Server(models_dir, *extra, **kw)
     try:
         yield server
     finally:

@@ -97,6 +97,8 @@ def test_committed_grpc_stubs_are_up_to_date(tmp_path):
 
     gen_proto.generate(tmp_path)
     committed = ROOT / "client-py" / "gordon_client" / "proto"
-    for name in ("reward_pb2.py", "reward_pb2_grpc.py", "reward_pb2.pyi"):
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == sorted(p.name for p in committed.glob("*_pb2*")), names
+    for name in names:
         assert (tmp_path / name).read_text() == (committed / name).read_text(), f"{name} is stale: run client-py/scripts/gen_proto.py"
     shutil.rmtree(tmp_path)

@@ -1,11 +1,18 @@
 """gRPC client for ``gordon.v1.RewardService``: unary and streaming scoring, deadlines,
-retries with backoff on UNAVAILABLE."""
+and resilience: on UNAVAILABLE (a restarted or draining server) the client reconnects with
+exponential backoff and resumes its episodes (``ResumeEpisodes``: their boxes since reset and
+their progress), so a restarted server goes on with the same rewards; on
+RESOURCE_EXHAUSTED it waits for the server's RetryInfo and retries."""
 
 from __future__ import annotations
 
 import itertools
 import json
+import logging
 import queue
+import random
+import threading
+import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -14,6 +21,8 @@ import grpc
 
 from .proto import reward_pb2 as pb
 from .proto import reward_pb2_grpc as pb_grpc
+
+log = logging.getLogger(__name__)
 
 # gRPC's own retry machinery (exponential backoff) for the idempotent unary calls.
 _SERVICE_CONFIG = json.dumps(
@@ -49,11 +58,15 @@ class Result:
     model_hash: str
     #: None, or why the frame was refused ("field: reason").
     error: str | None
+    #: Consecutive frames the current subtask's goal has been confirmed.
+    goal_streak: int = 0
 
     @classmethod
     def from_proto(cls, r: pb.FrameResult) -> Result:
         error = f"{r.error.field}: {r.error.reason}" if r.HasField("error") else None
-        return cls(r.reward, r.distance, r.goal_prob, r.goal, r.subtask, r.subtask_done, r.task_done, r.version, r.model_hash, error)
+        return cls(
+            r.reward, r.distance, r.goal_prob, r.goal, r.subtask, r.subtask_done, r.task_done, r.version, r.model_hash, error, r.goal_streak
+        )
 
 
 def frame_to_proto(frame: Mapping[str, Any]) -> pb.Frame:
@@ -83,28 +96,170 @@ def frame_to_proto(frame: Mapping[str, Any]) -> pb.Frame:
     return msg
 
 
+@dataclass(frozen=True, slots=True)
+class Backoff:
+    """Exponential backoff with jitter for reconnects and overload retries."""
+
+    initial: float = 0.05
+    maximum: float = 2.0
+    multiplier: float = 2.0
+    #: Give up (re-raise) after this long without success.
+    deadline: float = 120.0
+
+    def delays(self) -> Iterator[float]:
+        d = self.initial
+        while True:
+            yield d * (0.5 + random.random() / 2)
+            d = min(d * self.multiplier, self.maximum)
+
+
+_RETRY_CODES = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.RESOURCE_EXHAUSTED)
+
+
+def retry_after(err: grpc.RpcError) -> float | None:
+    """The server's ``google.rpc.RetryInfo`` delay, in seconds, if it sent one."""
+    try:
+        from google.rpc import error_details_pb2
+        from grpc_status import rpc_status
+
+        status = rpc_status.from_call(err)  # type: ignore[arg-type]
+    except Exception:  # noqa: BLE001 - no details is the common case
+        return None
+    if status is None:
+        return None
+    for detail in status.details:
+        if detail.Is(error_details_pb2.RetryInfo.DESCRIPTOR):
+            info = error_details_pb2.RetryInfo()
+            detail.Unpack(info)
+            return info.retry_delay.seconds + info.retry_delay.nanos / 1e9
+    return None
+
+
+@dataclass(slots=True)
+class _EpisodeLog:
+    """What the client needs to rebuild an episode on a server that lost it."""
+
+    frames: list[pb.Frame]
+    version: str = ""
+    model_hash: str = ""
+    subtask: int = 0
+    goal_streak: int = 0
+    task_done: bool = False
+
+
+class _Episodes:
+    """Per (task, episode): frames since reset and the last progress, updated only from
+    accepted results (a refused frame changed nothing on the server)."""
+
+    def __init__(self, max_frames: int) -> None:
+        self.max_frames = max_frames
+        self._logs: dict[tuple[str, str], _EpisodeLog] = {}
+        self._lock = threading.Lock()
+
+    def record(self, task: str, frames: Sequence[pb.Frame], results: Sequence[pb.FrameResult]) -> None:
+        with self._lock:
+            for f, r in zip(frames, results, strict=True):
+                if r.HasField("error"):
+                    continue
+                key = (task, f.episode_id)
+                if f.end:
+                    self._logs.pop(key, None)
+                    continue
+                ep = self._logs.get(key)
+                if f.reset or ep is None:
+                    ep = self._logs[key] = _EpisodeLog(frames=[])
+                ep.frames.append(f)
+                if len(ep.frames) > self.max_frames:
+                    # Activity flags are sticky for the episode: a truncated history resumes
+                    # approximately. Keep the newest frames and mark the oldest as the reset.
+                    del ep.frames[0]
+                    first = pb.Frame()
+                    first.CopyFrom(ep.frames[0])
+                    first.reset = True
+                    ep.frames[0] = first
+                ep.version, ep.model_hash = r.version, r.model_hash
+                ep.subtask, ep.goal_streak, ep.task_done = r.subtask if not r.subtask_done else _next(r), r.goal_streak, r.task_done
+
+    def forget(self, task: str, episode_ids: Iterable[str]) -> None:
+        with self._lock:
+            for e in episode_ids:
+                self._logs.pop((task, e), None)
+
+    def snapshot(self, task: str) -> list[tuple[str, _EpisodeLog]]:
+        with self._lock:
+            return [(e, log) for (t, e), log in self._logs.items() if t == task]
+
+    def __len__(self) -> int:
+        return len(self._logs)
+
+
+def _next(r: pb.FrameResult) -> int:
+    # A frame that completed its subtask leaves the episode on the next one (or done).
+    return r.subtask if r.task_done else r.subtask + 1
+
+
+def wait_for_serving(target: str, timeout: float = 60.0, service: str = "") -> None:
+    """Blocks until the server's health says SERVING (models loaded)."""
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    deadline = time.monotonic() + timeout
+    with grpc.insecure_channel(target) as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        while True:
+            try:
+                resp = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=2, wait_for_ready=True)
+                if resp.status == health_pb2.HealthCheckResponse.SERVING:
+                    return
+            except grpc.RpcError:
+                pass
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{target} not SERVING after {timeout} s")
+            time.sleep(0.05)
+
+
 class RewardClient:
     """Client of a GORDON reward server.
 
     >>> client = RewardClient("127.0.0.1:50051")
     >>> results = client.score("stub-place1", frames)
+
+    With ``resume`` (the default) the client keeps each live episode's frames since its
+    reset (a few KB per episode) so it can rebuild them on a restarted server; set it off
+    to keep nothing and let UNAVAILABLE reach the caller.
     """
 
     def __init__(
-        self, target: str, *, timeout: float = 10.0, wait_ready: float | None = 10.0, options: Sequence[tuple[str, Any]] = ()
+        self,
+        target: str,
+        *,
+        timeout: float = 10.0,
+        wait_ready: float | None = 10.0,
+        options: Sequence[tuple[str, Any]] = (),
+        resume: bool = True,
+        backoff: Backoff = Backoff(),
+        max_resume_frames: int = 100_000,
     ) -> None:
         self.target = target
         self.timeout = timeout
+        self.resume = resume
+        self.backoff = backoff
+        #: Reconnects and resumptions so far (for logs and tests).
+        self.reconnects = 0
         opts = [
             ("grpc.enable_retries", 1),
             ("grpc.service_config", _SERVICE_CONFIG),
             ("grpc.max_receive_message_length", 16 * 1024 * 1024),
             ("grpc.max_send_message_length", 16 * 1024 * 1024),
+            # A restarted server is found quickly.
+            ("grpc.initial_reconnect_backoff_ms", 50),
+            ("grpc.max_reconnect_backoff_ms", 1000),
+            ("grpc.keepalive_time_ms", 30_000),
             *options,
         ]
         self._channel = grpc.insecure_channel(target, options=opts)
         self._stub = pb_grpc.RewardServiceStub(self._channel)
         self._seq = itertools.count()
+        self._episodes = _Episodes(max_resume_frames)
         if wait_ready:
             grpc.channel_ready_future(self._channel).result(timeout=wait_ready)
 
@@ -116,18 +271,84 @@ class RewardClient:
         ``grpc.RpcError`` (INVALID_ARGUMENT, NOT_FOUND for an unknown task).
         """
         req = pb.ScoreRequest(task=task, sequence=next(self._seq), frames=[frame_to_proto(f) for f in frames])
-        resp = self._score_with_retry(req, timeout if timeout is not None else self.timeout)
+        t = timeout if timeout is not None else self.timeout
+        resp = self._resilient(task, lambda: self._stub.Score(req, timeout=t, wait_for_ready=True))
+        self._record(task, req, resp)
         return [Result.from_proto(r) for r in resp.results]
 
-    def _score_with_retry(self, req: pb.ScoreRequest, timeout: float) -> pb.ScoreResponse:
-        # Score changes episode state, so it is not blindly retried: wait_for_ready makes a
-        # call that finds no connection wait (within its deadline) while the channel
-        # reconnects with exponential backoff, instead of failing with UNAVAILABLE.
-        return self._stub.Score(req, timeout=timeout, wait_for_ready=True)
+    def _record(self, task: str, req: pb.ScoreRequest, resp: pb.ScoreResponse) -> None:
+        if self.resume:
+            self._episodes.record(task, req.frames, resp.results)
+
+    def _resilient(self, task: str, call: Any) -> Any:
+        """Runs ``call``; on UNAVAILABLE reconnects with backoff, resumes the task's
+        episodes and retries; on RESOURCE_EXHAUSTED waits (RetryInfo) and retries. The
+        server refuses both before touching any episode, and a resume restores the
+        episodes to before the call, so a retry scores exactly like the first try."""
+        if not self.resume:
+            return call()
+        delays = self.backoff.delays()
+        give_up = time.monotonic() + self.backoff.deadline
+        resume_needed = False
+        while True:
+            try:
+                if resume_needed:
+                    self._resume(task)
+                    resume_needed = False
+                return call()
+            except grpc.RpcError as err:
+                code = err.code()  # type: ignore[attr-defined]
+                if code not in _RETRY_CODES or time.monotonic() > give_up:
+                    raise
+                delay = next(delays)
+                if code == grpc.StatusCode.RESOURCE_EXHAUSTED:
+                    delay = retry_after(err) or delay
+                else:
+                    resume_needed = True
+                    self.reconnects += 1
+                    log.warning("%s: %s; reconnecting in %.2f s", self.target, err.details(), delay)  # type: ignore[attr-defined]
+                time.sleep(delay)
+
+    def _resume(self, task: str) -> None:
+        """Rebuilds this client's live episodes of ``task`` on the server."""
+        logs = self._episodes.snapshot(task)
+        if not logs:
+            return
+        # Bounded messages: a few episodes per call.
+        for i in range(0, len(logs), 16):
+            chunk = logs[i : i + 16]
+            req = pb.ResumeEpisodesRequest(
+                task=task,
+                episodes=[
+                    pb.EpisodeResume(
+                        episode_id=e,
+                        version=lg.version,
+                        model_hash=lg.model_hash,
+                        frames=lg.frames,
+                        subtask=lg.subtask,
+                        goal_streak=lg.goal_streak,
+                        task_done=lg.task_done,
+                    )
+                    for e, lg in chunk
+                ],
+            )
+            resp = self._stub.ResumeEpisodes(req, timeout=self.timeout, wait_for_ready=True)
+            failed = [(e, err) for (e, _), err in zip(chunk, resp.errors, strict=True) if err.field]
+            for e, err in failed:
+                log.warning("could not resume episode %s: %s: %s", e, err.field, err.reason)
+            self._episodes.forget(task, (e for e, _ in failed))
+        log.info("resumed %d episodes of %s on %s", len(logs), task, self.target)
+
+    def end_episodes(self, task: str, episode_ids: Iterable[str]) -> int:
+        """Ends episodes explicitly; returns how many the server held."""
+        ids = list(episode_ids)
+        self._episodes.forget(task, ids)
+        resp = self._stub.EndEpisodes(pb.EndEpisodesRequest(task=task, episode_ids=ids), timeout=self.timeout, wait_for_ready=True)
+        return resp.ended
 
     def stream(self, task: str, *, timeout: float | None = None) -> ScoreStream:
         """Opens a bidirectional stream; use as a context manager."""
-        return ScoreStream(self._stub, task, timeout)
+        return ScoreStream(self, task, timeout)
 
     # --- metadata --------------------------------------------------------------------
     def describe(self, task: str, *, timeout: float | None = None) -> pb.DescribeTaskResponse:
@@ -140,6 +361,11 @@ class RewardClient:
         stub = health_pb2_grpc.HealthStub(self._channel)
         resp = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout or self.timeout)
         return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
+
+    @property
+    def tracked_episodes(self) -> int:
+        """Episodes the client could resume."""
+        return len(self._episodes)
 
     def close(self) -> None:
         self._channel.close()
@@ -156,25 +382,48 @@ _END = object()
 
 class ScoreStream:
     """A long-lived ``ScoreStream`` call: each ``score`` sends one batch and waits for its
-    response (responses arrive in order, tagged with the request's sequence number)."""
+    response (responses arrive in order, tagged with the request's sequence number). When
+    the stream breaks with UNAVAILABLE (server restart, drain) it is reopened and the
+    episodes resumed, like ``RewardClient.score``."""
 
-    def __init__(self, stub: pb_grpc.RewardServiceStub, task: str, timeout: float | None) -> None:
+    def __init__(self, client: RewardClient, task: str, timeout: float | None) -> None:
         self.task = task
-        self._requests: queue.Queue[Any] = queue.Queue()
+        self._client = client
+        self._timeout = timeout
         self._seq = itertools.count()
-        self._call = stub.ScoreStream(self._iter(), timeout=timeout)
-        self._responses: Iterator[pb.ScoreResponse] = iter(self._call)
+        self._open()
 
-    def _iter(self) -> Iterator[pb.ScoreRequest]:
-        while (item := self._requests.get()) is not _END:
+    def _open(self) -> None:
+        self._requests: queue.Queue[Any] = queue.Queue()
+        requests = self._requests
+        self._call = self._client._stub.ScoreStream(self._iter(requests), timeout=self._timeout, wait_for_ready=True)
+        self._responses: Iterator[pb.ScoreResponse] = iter(self._call)
+        self._broken = False
+
+    @staticmethod
+    def _iter(requests: queue.Queue[Any]) -> Iterator[pb.ScoreRequest]:
+        while (item := requests.get()) is not _END:
             yield item
 
+    def _roundtrip(self, req: pb.ScoreRequest) -> pb.ScoreResponse:
+        if self._broken:
+            self._call.cancel()
+            self._open()
+        try:
+            self._requests.put(req)
+            resp = next(self._responses)
+        except (grpc.RpcError, StopIteration):
+            self._broken = True
+            self._requests.put(_END)
+            raise
+        if resp.sequence != req.sequence:
+            raise RuntimeError(f"stream out of order: sent {req.sequence}, got {resp.sequence}")
+        return resp
+
     def score(self, frames: Iterable[Mapping[str, Any]]) -> list[Result]:
-        seq = next(self._seq)
-        self._requests.put(pb.ScoreRequest(task=self.task, sequence=seq, frames=[frame_to_proto(f) for f in frames]))
-        resp = next(self._responses)
-        if resp.sequence != seq:
-            raise RuntimeError(f"stream out of order: sent {seq}, got {resp.sequence}")
+        req = pb.ScoreRequest(task=self.task, sequence=next(self._seq), frames=[frame_to_proto(f) for f in frames])
+        resp = self._client._resilient(self.task, lambda: self._roundtrip(req))
+        self._client._record(self.task, req, resp)
         return [Result.from_proto(r) for r in resp.results]
 
     def close(self) -> None:
@@ -186,7 +435,7 @@ class ScoreStream:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if exc[0] is None:
+        if exc[0] is None and not self._broken:
             self.close()
         else:
             self._call.cancel()

@@ -88,6 +88,16 @@ impl EpisodeActivity {
         &self.cfg
     }
 
+    /// Distinct non-robot object ids tracked so far.
+    pub fn tracks(&self) -> usize {
+        self.tracks.len()
+    }
+
+    /// Whether `id` already has a track.
+    pub fn knows(&self, id: &str) -> bool {
+        self.tracks.contains_key(id)
+    }
+
     /// False while some non-robot object is still moving: the scene is at rest.
     pub fn moving(&self) -> bool {
         self.moving

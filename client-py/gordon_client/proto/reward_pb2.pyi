@@ -54,7 +54,7 @@ class FrameError(_message.Message):
     def __init__(self, field: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
 
 class FrameResult(_message.Message):
-    __slots__ = ("reward", "distance", "goal_prob", "goal", "subtask", "subtask_done", "task_done", "version", "model_hash", "error")
+    __slots__ = ("reward", "distance", "goal_prob", "goal", "subtask", "subtask_done", "task_done", "version", "model_hash", "error", "goal_streak")
     REWARD_FIELD_NUMBER: _ClassVar[int]
     DISTANCE_FIELD_NUMBER: _ClassVar[int]
     GOAL_PROB_FIELD_NUMBER: _ClassVar[int]
@@ -65,6 +65,7 @@ class FrameResult(_message.Message):
     VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_HASH_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
+    GOAL_STREAK_FIELD_NUMBER: _ClassVar[int]
     reward: float
     distance: float
     goal_prob: float
@@ -75,7 +76,8 @@ class FrameResult(_message.Message):
     version: str
     model_hash: str
     error: FrameError
-    def __init__(self, reward: _Optional[float] = ..., distance: _Optional[float] = ..., goal_prob: _Optional[float] = ..., goal: _Optional[bool] = ..., subtask: _Optional[int] = ..., subtask_done: _Optional[bool] = ..., task_done: _Optional[bool] = ..., version: _Optional[str] = ..., model_hash: _Optional[str] = ..., error: _Optional[_Union[FrameError, _Mapping]] = ...) -> None: ...
+    goal_streak: int
+    def __init__(self, reward: _Optional[float] = ..., distance: _Optional[float] = ..., goal_prob: _Optional[float] = ..., goal: _Optional[bool] = ..., subtask: _Optional[int] = ..., subtask_done: _Optional[bool] = ..., task_done: _Optional[bool] = ..., version: _Optional[str] = ..., model_hash: _Optional[str] = ..., error: _Optional[_Union[FrameError, _Mapping]] = ..., goal_streak: _Optional[int] = ...) -> None: ...
 
 class ScoreResponse(_message.Message):
     __slots__ = ("sequence", "results")
@@ -126,3 +128,49 @@ class DescribeTaskResponse(_message.Message):
     distance_scale: float
     tasks: _containers.RepeatedScalarFieldContainer[str]
     def __init__(self, task: _Optional[str] = ..., box_dim: _Optional[int] = ..., classes: _Optional[_Iterable[str]] = ..., version: _Optional[str] = ..., model_hash: _Optional[str] = ..., subtasks: _Optional[_Iterable[_Union[Subtask, _Mapping]]] = ..., max_objects: _Optional[int] = ..., beta: _Optional[float] = ..., goal_threshold: _Optional[float] = ..., distance_scale: _Optional[float] = ..., tasks: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class EndEpisodesRequest(_message.Message):
+    __slots__ = ("task", "episode_ids")
+    TASK_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_IDS_FIELD_NUMBER: _ClassVar[int]
+    task: str
+    episode_ids: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, task: _Optional[str] = ..., episode_ids: _Optional[_Iterable[str]] = ...) -> None: ...
+
+class EndEpisodesResponse(_message.Message):
+    __slots__ = ("ended",)
+    ENDED_FIELD_NUMBER: _ClassVar[int]
+    ended: int
+    def __init__(self, ended: _Optional[int] = ...) -> None: ...
+
+class EpisodeResume(_message.Message):
+    __slots__ = ("episode_id", "version", "model_hash", "frames", "subtask", "goal_streak", "task_done")
+    EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    MODEL_HASH_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    SUBTASK_FIELD_NUMBER: _ClassVar[int]
+    GOAL_STREAK_FIELD_NUMBER: _ClassVar[int]
+    TASK_DONE_FIELD_NUMBER: _ClassVar[int]
+    episode_id: str
+    version: str
+    model_hash: str
+    frames: _containers.RepeatedCompositeFieldContainer[Frame]
+    subtask: int
+    goal_streak: int
+    task_done: bool
+    def __init__(self, episode_id: _Optional[str] = ..., version: _Optional[str] = ..., model_hash: _Optional[str] = ..., frames: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ..., subtask: _Optional[int] = ..., goal_streak: _Optional[int] = ..., task_done: _Optional[bool] = ...) -> None: ...
+
+class ResumeEpisodesRequest(_message.Message):
+    __slots__ = ("task", "episodes")
+    TASK_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_FIELD_NUMBER: _ClassVar[int]
+    task: str
+    episodes: _containers.RepeatedCompositeFieldContainer[EpisodeResume]
+    def __init__(self, task: _Optional[str] = ..., episodes: _Optional[_Iterable[_Union[EpisodeResume, _Mapping]]] = ...) -> None: ...
+
+class ResumeEpisodesResponse(_message.Message):
+    __slots__ = ("errors",)
+    ERRORS_FIELD_NUMBER: _ClassVar[int]
+    errors: _containers.RepeatedCompositeFieldContainer[FrameError]
+    def __init__(self, errors: _Optional[_Iterable[_Union[FrameError, _Mapping]]] = ...) -> None: ...

@@ -49,6 +49,16 @@ class RewardServiceStub:
                 request_serializer=gordon_dot_v1_dot_reward__pb2.DescribeTaskRequest.SerializeToString,
                 response_deserializer=gordon_dot_v1_dot_reward__pb2.DescribeTaskResponse.FromString,
                 _registered_method=True)
+        self.EndEpisodes = channel.unary_unary(
+                '/gordon.v1.RewardService/EndEpisodes',
+                request_serializer=gordon_dot_v1_dot_reward__pb2.EndEpisodesRequest.SerializeToString,
+                response_deserializer=gordon_dot_v1_dot_reward__pb2.EndEpisodesResponse.FromString,
+                _registered_method=True)
+        self.ResumeEpisodes = channel.unary_unary(
+                '/gordon.v1.RewardService/ResumeEpisodes',
+                request_serializer=gordon_dot_v1_dot_reward__pb2.ResumeEpisodesRequest.SerializeToString,
+                response_deserializer=gordon_dot_v1_dot_reward__pb2.ResumeEpisodesResponse.FromString,
+                _registered_method=True)
 
 
 class RewardServiceServicer:
@@ -77,6 +87,23 @@ class RewardServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def EndEpisodes(self, request, context):
+        """Ends episodes explicitly (a worker that stops without a final `end` frame).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ResumeEpisodes(self, request, context):
+        """Rebuilds episodes after a reconnect (e.g. to a restarted server): replays each
+        episode's boxes since its reset into the activity history without scoring them,
+        restores its progress and pins it to the version it started on. Replaces any state
+        the server holds for those episodes.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_RewardServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -94,6 +121,16 @@ def add_RewardServiceServicer_to_server(servicer, server):
                     servicer.DescribeTask,
                     request_deserializer=gordon_dot_v1_dot_reward__pb2.DescribeTaskRequest.FromString,
                     response_serializer=gordon_dot_v1_dot_reward__pb2.DescribeTaskResponse.SerializeToString,
+            ),
+            'EndEpisodes': grpc.unary_unary_rpc_method_handler(
+                    servicer.EndEpisodes,
+                    request_deserializer=gordon_dot_v1_dot_reward__pb2.EndEpisodesRequest.FromString,
+                    response_serializer=gordon_dot_v1_dot_reward__pb2.EndEpisodesResponse.SerializeToString,
+            ),
+            'ResumeEpisodes': grpc.unary_unary_rpc_method_handler(
+                    servicer.ResumeEpisodes,
+                    request_deserializer=gordon_dot_v1_dot_reward__pb2.ResumeEpisodesRequest.FromString,
+                    response_serializer=gordon_dot_v1_dot_reward__pb2.ResumeEpisodesResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -177,6 +214,60 @@ class RewardService:
             '/gordon.v1.RewardService/DescribeTask',
             gordon_dot_v1_dot_reward__pb2.DescribeTaskRequest.SerializeToString,
             gordon_dot_v1_dot_reward__pb2.DescribeTaskResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def EndEpisodes(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/gordon.v1.RewardService/EndEpisodes',
+            gordon_dot_v1_dot_reward__pb2.EndEpisodesRequest.SerializeToString,
+            gordon_dot_v1_dot_reward__pb2.EndEpisodesResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ResumeEpisodes(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/gordon.v1.RewardService/ResumeEpisodes',
+            gordon_dot_v1_dot_reward__pb2.ResumeEpisodesRequest.SerializeToString,
+            gordon_dot_v1_dot_reward__pb2.ResumeEpisodesResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -1,10 +1,13 @@
-//! Service internals: model registry, per-episode state, frame scoring, the gRPC
-//! handlers and the server lifecycle.
+//! Service internals: model registry, per-episode state, batching, frame scoring, the
+//! gRPC handlers (reward and admin), metrics and the server lifecycle.
+pub mod admin;
+pub mod batcher;
 pub mod codec;
 pub mod convert;
 pub mod episodes;
 pub mod error;
 pub mod grpc;
+pub mod metrics;
 pub mod registry;
 pub mod scoring;
 pub mod server;

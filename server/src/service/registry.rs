@@ -1,11 +1,18 @@
-//! Loaded models by task. At start every bundle under `models/<task>/<version>/` is
-//! loaded and verified; a bundle that fails is refused with a log line and the others
-//! serve. The highest valid version of each task is active.
+//! Loaded models by task and version. Every version of a task stays resident until it is
+//! unloaded; one of them is active (new episodes start on it). Readers take a snapshot
+//! (`arc-swap`), so activation is atomic and never blocks scoring; admin changes are
+//! serialised and build a new snapshot.
+//!
+//! At start every bundle under `<root>/<task>/<version>/` is loaded and verified; a
+//! bundle that fails is refused with a log line and the others serve. The highest valid
+//! version of each task is active.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::path::{Component, Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
+use arc_swap::ArcSwap;
 use gordon_core::{Bundle, Manifest, RewardModel};
 
 /// A verified bundle ready to score.
@@ -15,6 +22,8 @@ pub struct LoadedModel {
     pub version: String,
     pub hash: String,
     pub dir: PathBuf,
+    /// The bundle directory relative to the models root.
+    pub path: String,
     pub manifest: Manifest,
     /// The full-task model (graph spec and activity settings are shared by every stage).
     pub model: RewardModel,
@@ -22,29 +31,101 @@ pub struct LoadedModel {
     pub stages: Vec<RewardModel>,
 }
 
-impl From<Bundle> for LoadedModel {
-    fn from(b: Bundle) -> Self {
-        let stages = if b.subtasks.is_empty() { vec![b.model.clone()] } else { b.subtasks };
-        Self { task: b.manifest.task.clone(), version: b.manifest.version.clone(), hash: b.hash, dir: b.dir, model: b.model, manifest: b.manifest, stages }
-    }
-}
-
 impl LoadedModel {
+    fn new(b: Bundle, path: String) -> Self {
+        let stages = if b.subtasks.is_empty() { vec![b.model.clone()] } else { b.subtasks };
+        Self { task: b.manifest.task.clone(), version: b.manifest.version.clone(), hash: b.hash, dir: b.dir, path, model: b.model, manifest: b.manifest, stages }
+    }
+
     pub fn hold_frames(&self) -> u32 {
         self.manifest.progression.hold_frames.max(1)
     }
 }
 
-#[derive(Debug, Default)]
-pub struct ModelRegistry {
-    active: BTreeMap<String, Arc<LoadedModel>>,
+/// The versions of one task.
+#[derive(Debug, Clone, Default)]
+pub struct TaskModels {
+    pub versions: BTreeMap<String, Arc<LoadedModel>>,
+    pub active: Option<String>,
+    /// Versions active before the current one, most recent last (for rollback).
+    history: Vec<String>,
 }
 
-/// What loading a models directory did, for logs and tests.
+impl TaskModels {
+    pub fn active(&self) -> Option<&Arc<LoadedModel>> {
+        self.active.as_ref().and_then(|v| self.versions.get(v))
+    }
+}
+
+/// An immutable view of every task's models.
+#[derive(Debug, Clone, Default)]
+pub struct Snapshot {
+    pub tasks: BTreeMap<String, TaskModels>,
+}
+
+impl Snapshot {
+    pub fn active(&self, task: &str) -> Option<&Arc<LoadedModel>> {
+        self.tasks.get(task)?.active()
+    }
+
+    pub fn tasks(&self) -> Vec<String> {
+        self.tasks.iter().filter(|(_, t)| t.active.is_some()).map(|(k, _)| k.clone()).collect()
+    }
+
+    pub fn version(&self, task: &str, version: &str) -> Option<&Arc<LoadedModel>> {
+        self.tasks.get(task)?.versions.get(version)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RegistryError {
+    #[error("path: {0}")]
+    PathRefused(String),
+    #[error("path: {0}")]
+    NotFound(String),
+    #[error("{0}")]
+    UnknownModel(String),
+    #[error("bundle refused: {0}")]
+    Invalid(String),
+    #[error("{0}")]
+    Conflict(String),
+    #[error("{0}")]
+    Precondition(String),
+}
+
+/// What loading the models root did at start, for logs and tests.
 #[derive(Debug, Default)]
 pub struct LoadReport {
     pub loaded: Vec<(String, String)>,
     pub refused: Vec<(PathBuf, String)>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SwapOp {
+    Load,
+    Activate,
+    Rollback,
+    Unload,
+}
+
+impl SwapOp {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SwapOp::Load => "load",
+            SwapOp::Activate => "activate",
+            SwapOp::Rollback => "rollback",
+            SwapOp::Unload => "unload",
+        }
+    }
+}
+
+pub struct ModelRegistry {
+    root: PathBuf,
+    snapshot: ArcSwap<Snapshot>,
+    /// Serialises admin changes (readers never take it).
+    write: Mutex<()>,
+    /// False until the models root has been loaded at start.
+    ready: AtomicBool,
 }
 
 fn version_key(v: &str) -> (u64, String) {
@@ -52,30 +133,73 @@ fn version_key(v: &str) -> (u64, String) {
 }
 
 impl ModelRegistry {
-    /// Loads every `<task>/<version>/manifest.json` under `root`.
-    pub fn load_dir(root: &Path) -> (Self, LoadReport) {
-        let device = gordon_core::device::inference();
+    /// An empty registry over `root` (canonicalised when it exists); not ready until
+    /// [`ModelRegistry::load_root`] ran.
+    pub fn new(root: &Path) -> Self {
+        let root = root.canonicalize().unwrap_or_else(|_| root.to_path_buf());
+        Self { root, snapshot: ArcSwap::from_pointee(Snapshot::default()), write: Mutex::new(()), ready: AtomicBool::new(false) }
+    }
+
+    /// A ready registry holding the given models (tests and benchmarks).
+    pub fn from_models(root: &Path, models: Vec<LoadedModel>) -> Self {
+        let reg = Self::new(root);
+        let mut snap = Snapshot::default();
+        for m in models {
+            let t = snap.tasks.entry(m.task.clone()).or_default();
+            t.active = Some(m.version.clone());
+            t.versions.insert(m.version.clone(), Arc::new(m));
+        }
+        reg.snapshot.store(Arc::new(snap));
+        reg.ready.store(true, Ordering::Release);
+        reg
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn snapshot(&self) -> arc_swap::Guard<Arc<Snapshot>> {
+        self.snapshot.load()
+    }
+
+    pub fn is_ready(&self) -> bool {
+        self.ready.load(Ordering::Acquire)
+    }
+
+    pub fn active(&self, task: &str) -> Option<Arc<LoadedModel>> {
+        self.snapshot.load().active(task).cloned()
+    }
+
+    pub fn tasks(&self) -> Vec<String> {
+        self.snapshot.load().tasks()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.snapshot.load().tasks.values().all(|t| t.active.is_none())
+    }
+
+    /// Loads every `<task>/<version>/manifest.json` under the root and marks the
+    /// registry ready.
+    pub fn load_root(&self) -> LoadReport {
         let mut report = LoadReport::default();
-        let mut reg = Self::default();
         let mut dirs: Vec<PathBuf> = Vec::new();
-        for task in read_dirs(root) {
+        for task in read_dirs(&self.root) {
             dirs.extend(read_dirs(&task).into_iter().filter(|v| v.join(gordon_core::bundle::MANIFEST).is_file()));
         }
         dirs.sort();
+        let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
+        let mut snap = (**self.snapshot.load()).clone();
         for dir in dirs {
-            match Bundle::load(&dir, &device) {
-                Ok(b) => {
-                    let dir_task = dir.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned());
-                    if dir_task.as_deref() != Some(b.manifest.task.as_str()) {
-                        tracing::warn!(dir = %dir.display(), task = %b.manifest.task, "bundle's task differs from its directory name; serving it under its manifest task");
-                    }
-                    tracing::info!(task = %b.manifest.task, version = %b.manifest.version, hash = %b.hash, dir = %dir.display(), "loaded model");
-                    report.loaded.push((b.manifest.task.clone(), b.manifest.version.clone()));
-                    let m = Arc::new(LoadedModel::from(b));
-                    let replace = reg.active.get(&m.task).is_none_or(|cur| version_key(&m.version) > version_key(&cur.version));
+            let rel = dir.strip_prefix(&self.root).unwrap_or(&dir).to_string_lossy().into_owned();
+            match self.load_bundle(&dir, rel) {
+                Ok(m) => {
+                    report.loaded.push((m.task.clone(), m.version.clone()));
+                    let t = snap.tasks.entry(m.task.clone()).or_default();
+                    let replace = t.active().is_none_or(|cur| version_key(&m.version) > version_key(&cur.version));
                     if replace {
-                        reg.active.insert(m.task.clone(), m);
+                        t.active = Some(m.version.clone());
                     }
+                    t.versions.insert(m.version.clone(), Arc::new(m));
                 }
                 Err(e) => {
                     tracing::error!(dir = %dir.display(), error = %e, "refused bundle");
@@ -83,23 +207,128 @@ impl ModelRegistry {
                 }
             }
         }
-        (reg, report)
+        self.snapshot.store(Arc::new(snap));
+        self.ready.store(true, Ordering::Release);
+        report
     }
 
-    pub fn get(&self, task: &str) -> Option<&Arc<LoadedModel>> {
-        self.active.get(task)
+    fn load_bundle(&self, dir: &Path, rel: String) -> Result<LoadedModel, RegistryError> {
+        let device = gordon_core::device::inference();
+        let b = Bundle::load(dir, &device).map_err(|e| RegistryError::Invalid(format!("{}: {e}", dir.display())))?;
+        let dir_task = dir.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned());
+        if dir_task.as_deref() != Some(b.manifest.task.as_str()) {
+            tracing::warn!(dir = %dir.display(), task = %b.manifest.task, "bundle's task differs from its directory name; serving it under its manifest task");
+        }
+        tracing::info!(task = %b.manifest.task, version = %b.manifest.version, hash = %b.hash, dir = %dir.display(), "loaded model");
+        Ok(LoadedModel::new(b, rel))
     }
 
-    pub fn tasks(&self) -> Vec<String> {
-        self.active.keys().cloned().collect()
+    /// Resolves an admin-supplied path strictly inside the models root: relative, no
+    /// `.`/`..` components, and (after following symlinks) still under the root.
+    pub fn resolve(&self, path: &str) -> Result<PathBuf, RegistryError> {
+        if path.is_empty() {
+            return Err(RegistryError::PathRefused("empty path".into()));
+        }
+        let p = Path::new(path);
+        if p.is_absolute() || p.has_root() {
+            return Err(RegistryError::PathRefused(format!("'{path}' is absolute; give a path relative to the models root")));
+        }
+        if p.components().any(|c| !matches!(c, Component::Normal(_))) {
+            return Err(RegistryError::PathRefused(format!("'{path}' has '.' or '..' components; they are refused")));
+        }
+        let joined = self.root.join(p);
+        let canon = joined.canonicalize().map_err(|e| RegistryError::NotFound(format!("'{path}' under the models root: {e}")))?;
+        if !canon.starts_with(&self.root) {
+            return Err(RegistryError::PathRefused(format!("'{path}' resolves outside the models root (symlink to {})", canon.display())));
+        }
+        if !canon.join(gordon_core::bundle::MANIFEST).is_file() {
+            return Err(RegistryError::NotFound(format!("'{path}' has no {}", gordon_core::bundle::MANIFEST)));
+        }
+        Ok(canon)
     }
 
-    pub fn is_empty(&self) -> bool {
-        self.active.is_empty()
+    /// Loads (and verifies) a bundle; optionally activates it. A failure changes nothing.
+    /// Loading the same bundle twice is a no-op; another bundle under a loaded
+    /// task/version is a conflict.
+    pub fn load(&self, path: &str, activate: bool) -> Result<Arc<LoadedModel>, RegistryError> {
+        let dir = self.resolve(path)?;
+        let rel = dir.strip_prefix(&self.root).unwrap_or(&dir).to_string_lossy().into_owned();
+        // Verification and the smoke pass run before the write lock: scoring and other
+        // admin reads go on meanwhile.
+        let m = self.load_bundle(&dir, rel)?;
+        let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
+        let mut snap = (**self.snapshot.load()).clone();
+        let t = snap.tasks.entry(m.task.clone()).or_default();
+        let m = match t.versions.get(&m.version) {
+            Some(cur) if cur.hash == m.hash => cur.clone(),
+            Some(cur) => {
+                return Err(RegistryError::Conflict(format!(
+                    "{} version {} is already loaded with hash {} (this bundle: {}); unload it first",
+                    m.task, m.version, cur.hash, m.hash
+                )))
+            }
+            None => {
+                let m = Arc::new(m);
+                t.versions.insert(m.version.clone(), m.clone());
+                m
+            }
+        };
+        if activate || t.active.is_none() {
+            set_active(t, &m.version);
+        }
+        self.snapshot.store(Arc::new(snap));
+        Ok(m)
     }
 
-    pub fn insert(&mut self, m: LoadedModel) {
-        self.active.insert(m.task.clone(), Arc::new(m));
+    pub fn activate(&self, task: &str, version: &str) -> Result<Arc<LoadedModel>, RegistryError> {
+        let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
+        let mut snap = (**self.snapshot.load()).clone();
+        let t = snap.tasks.get_mut(task).ok_or_else(|| RegistryError::UnknownModel(format!("task '{task}' has no loaded versions")))?;
+        let m = t.versions.get(version).cloned().ok_or_else(|| RegistryError::UnknownModel(format!("{task} version {version} is not loaded")))?;
+        set_active(t, version);
+        self.snapshot.store(Arc::new(snap));
+        Ok(m)
+    }
+
+    pub fn rollback(&self, task: &str) -> Result<Arc<LoadedModel>, RegistryError> {
+        let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
+        let mut snap = (**self.snapshot.load()).clone();
+        let t = snap.tasks.get_mut(task).ok_or_else(|| RegistryError::UnknownModel(format!("task '{task}' has no loaded versions")))?;
+        // Skip history entries unloaded since.
+        while let Some(prev) = t.history.pop() {
+            if let Some(m) = t.versions.get(&prev).cloned() {
+                t.active = Some(prev);
+                self.snapshot.store(Arc::new(snap));
+                return Ok(m);
+            }
+        }
+        Err(RegistryError::Precondition(format!("{task}: no earlier active version to roll back to")))
+    }
+
+    /// Drops a version that is not active; returns it (episodes on it keep it alive).
+    pub fn unload(&self, task: &str, version: &str) -> Result<Arc<LoadedModel>, RegistryError> {
+        let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
+        let mut snap = (**self.snapshot.load()).clone();
+        let t = snap.tasks.get_mut(task).ok_or_else(|| RegistryError::UnknownModel(format!("task '{task}' has no loaded versions")))?;
+        if t.active.as_deref() == Some(version) {
+            return Err(RegistryError::Precondition(format!("{task} version {version} is active; activate another version first")));
+        }
+        let m = t.versions.remove(version).ok_or_else(|| RegistryError::UnknownModel(format!("{task} version {version} is not loaded")))?;
+        t.history.retain(|v| v != version);
+        if t.versions.is_empty() {
+            snap.tasks.remove(task);
+        }
+        self.snapshot.store(Arc::new(snap));
+        Ok(m)
+    }
+}
+
+fn set_active(t: &mut TaskModels, version: &str) {
+    if t.active.as_deref() == Some(version) {
+        return;
+    }
+    if let Some(prev) = t.active.replace(version.to_string()) {
+        t.history.push(prev);
     }
 }
 

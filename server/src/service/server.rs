@@ -1,69 +1,183 @@
-//! Server lifecycle: load models, bind, serve RewardService + health + reflection, drain
-//! on SIGINT/SIGTERM.
+//! Server lifecycle: bind, report NOT_SERVING while the models load, serve RewardService
+//! (+ health, reflection), AdminService on its own token-protected address and metrics on
+//! a third; on SIGINT/SIGTERM report NOT_SERVING, stop accepting, let open streams run for
+//! a grace period, then end them with UNAVAILABLE and exit.
 use std::io::Write;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
 use anyhow::Context;
 use tokio::net::TcpListener;
+use tokio::sync::watch;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic::transport::Server;
 use tonic_health::ServingStatus;
 
+use super::admin::{AdminApi, BearerAuth};
+use super::batcher::{Batcher, BatcherConfig};
+use super::episodes::EpisodeLimits;
 use super::grpc::RewardApi;
+use super::metrics::{self, Metrics};
 use super::registry::ModelRegistry;
 use super::scoring::{Limits, Scorer};
-use crate::proto::{self, reward_service_server::RewardServiceServer};
+use crate::proto::{self, admin_service_server::AdminServiceServer, reward_service_server::RewardServiceServer};
 
 #[derive(Debug, Clone)]
 pub struct ServeConfig {
     pub models_dir: PathBuf,
     pub listen: SocketAddr,
     pub max_message_bytes: usize,
-    pub max_frames_per_request: usize,
+    pub limits: Limits,
+    pub batcher: BatcherConfig,
+    pub episodes: EpisodeLimits,
+    /// Admin service address; served only when a token is configured.
+    pub admin_listen: SocketAddr,
+    pub admin_token: Option<String>,
+    pub metrics_listen: SocketAddr,
+    pub keepalive_interval: Duration,
+    pub keepalive_timeout: Duration,
+    /// Connections are closed (GOAWAY) after this age so clients re-resolve and
+    /// rebalance across replicas.
+    pub max_connection_age: Duration,
+    /// NOT_SERVING is reported this long before the server stops accepting.
+    pub drain_delay: Duration,
+    /// Open streams may go on this long after the server stopped accepting.
+    pub shutdown_grace: Duration,
 }
 
 const SERVICE_NAME: &str = "gordon.v1.RewardService";
 
 pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
-    let (registry, report) = ModelRegistry::load_dir(&cfg.models_dir);
-    if registry.is_empty() {
-        tracing::warn!(dir = %cfg.models_dir.display(), refused = report.refused.len(), "no model loaded: health stays NOT_SERVING");
-    }
-    let scorer = Arc::new(Scorer::new(Arc::new(registry), Limits { max_frames: cfg.max_frames_per_request }));
+    let metrics = Arc::new(Metrics::default());
+    let registry = Arc::new(ModelRegistry::new(&cfg.models_dir));
+    let scorer = Arc::new(Scorer::new(registry.clone(), cfg.limits.clone(), cfg.episodes.clone(), metrics.clone()));
+    let batcher = Batcher::spawn(scorer.clone(), cfg.batcher.clone());
 
     let (health, health_service) = tonic_health::server::health_reporter();
-    let status = if scorer.registry().is_empty() { ServingStatus::NotServing } else { ServingStatus::Serving };
-    health.set_service_status("", status).await;
-    health.set_service_status(SERVICE_NAME, status).await;
+    for name in ["", SERVICE_NAME] {
+        health.set_service_status(name, ServingStatus::NotServing).await;
+    }
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .build_v1()
         .context("reflection service")?;
-    let api = RewardServiceServer::new(RewardApi::new(scorer.clone()))
+    let (close_streams_tx, close_streams) = watch::channel(false);
+    let api = RewardServiceServer::new(RewardApi::new(batcher, close_streams))
         .max_decoding_message_size(cfg.max_message_bytes)
         .max_encoding_message_size(cfg.max_message_bytes);
 
     let listener = TcpListener::bind(cfg.listen).await.with_context(|| format!("bind {}", cfg.listen))?;
     let addr = listener.local_addr()?;
-    tracing::info!(%addr, tasks = ?scorer.registry().tasks(), "serving");
-    // One line on stdout that scripts and tests parse for the bound port.
+    let metrics_listener = TcpListener::bind(cfg.metrics_listen).await.with_context(|| format!("bind metrics {}", cfg.metrics_listen))?;
+    let admin_listener = match &cfg.admin_token {
+        Some(_) => Some(TcpListener::bind(cfg.admin_listen).await.with_context(|| format!("bind admin {}", cfg.admin_listen))?),
+        None => {
+            tracing::info!("no admin token configured (--admin-token-file / GORDON_ADMIN_TOKEN): admin service disabled");
+            None
+        }
+    };
+    // Lines on stdout that scripts and tests parse for the bound ports; `listening on` last.
+    println!("metrics listening on {}", metrics::local_addr(&metrics_listener));
+    if let Some(l) = &admin_listener {
+        println!("admin listening on {}", l.local_addr()?);
+    }
     println!("listening on {addr}");
     std::io::stdout().flush().ok();
 
-    Server::builder()
-        .add_service(health_service)
+    // stop: the servers stop accepting and drain.
+    let (stop_tx, stop) = watch::channel(false);
+    let stopped = |mut rx: watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+
+    // Models load while health already answers (NOT_SERVING).
+    {
+        let (registry, health, scorer) = (registry.clone(), health.clone(), scorer.clone());
+        tokio::spawn(async move {
+            let report = match tokio::task::spawn_blocking(move || registry.load_root()).await {
+                Ok(r) => r,
+                Err(e) => {
+                    tracing::error!(error = %e, "loading models panicked");
+                    return;
+                }
+            };
+            let tasks = scorer.registry().tasks();
+            if tasks.is_empty() {
+                tracing::warn!(refused = report.refused.len(), "no model loaded: health stays NOT_SERVING");
+                return;
+            }
+            tracing::info!(?tasks, loaded = report.loaded.len(), refused = report.refused.len(), "models loaded: SERVING");
+            for name in ["", SERVICE_NAME] {
+                health.set_service_status(name, ServingStatus::Serving).await;
+            }
+        });
+    }
+    // Idle episodes are evicted by a sweeper, not on the scoring path.
+    {
+        let scorer = scorer.clone();
+        let every = (cfg.episodes.idle_ttl / 4).clamp(Duration::from_millis(50), Duration::from_secs(5));
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(every);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tick.tick().await;
+                let s = scorer.clone();
+                let _ = tokio::task::spawn_blocking(move || s.sweep()).await;
+            }
+        });
+    }
+
+    let builder = || {
+        Server::builder()
+            .http2_keepalive_interval(Some(cfg.keepalive_interval))
+            .http2_keepalive_timeout(Some(cfg.keepalive_timeout))
+            .max_connection_age(cfg.max_connection_age)
+    };
+    let reward_server = builder()
+        .add_service(health_service.clone())
         .add_service(reflection)
         .add_service(api)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async move {
-            shutdown_signal().await;
-            tracing::info!("shutting down: NOT_SERVING, draining in-flight requests");
-            health.set_service_status("", ServingStatus::NotServing).await;
-            health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
-        })
-        .await
-        .context("gRPC server")?;
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stopped(stop.clone()));
+    let admin_server = admin_listener.map(|l| {
+        let auth = BearerAuth::new(cfg.admin_token.as_deref().unwrap_or_default());
+        let admin = AdminServiceServer::with_interceptor(AdminApi::new(scorer.clone()), move |req| auth.check(req));
+        builder().add_service(health_service).add_service(admin).serve_with_incoming_shutdown(TcpListenerStream::new(l), stopped(stop.clone()))
+    });
+    let metrics_server = metrics::serve(metrics_listener, metrics.clone(), stopped(stop.clone()));
+
+    let lifecycle = async {
+        shutdown_signal().await;
+        tracing::info!(drain_delay_ms = cfg.drain_delay.as_millis() as u64, "shutting down: NOT_SERVING");
+        for name in ["", SERVICE_NAME] {
+            health.set_service_status(name, ServingStatus::NotServing).await;
+        }
+        tokio::time::sleep(cfg.drain_delay).await;
+        tracing::info!(grace_ms = cfg.shutdown_grace.as_millis() as u64, "no longer accepting; draining open requests and streams");
+        let _ = stop_tx.send(true);
+        tokio::time::sleep(cfg.shutdown_grace).await;
+        tracing::info!("grace period over: ending open streams with UNAVAILABLE");
+        let _ = close_streams_tx.send(true);
+        // Whatever still holds a connection after this is cut.
+        tokio::time::sleep(Duration::from_secs(5)).await;
+    };
+    let servers = async {
+        let admin = async {
+            match admin_server {
+                Some(s) => s.await.context("admin server"),
+                None => Ok(()),
+            }
+        };
+        let (r, a, m) = tokio::join!(reward_server, admin, metrics_server);
+        r.context("gRPC server")?;
+        a?;
+        m
+    };
+    tokio::select! {
+        res = servers => res?,
+        _ = lifecycle => tracing::warn!("connections still open after the grace period; exiting"),
+    }
     tracing::info!(live_episodes = scorer.live_episodes(), "stopped");
     Ok(())
 }

@@ -1,0 +1,128 @@
+//! tonic handlers for `gordon.v1.AdminService` and its bearer-token check.
+use std::sync::Arc;
+
+use sha2::{Digest, Sha256};
+use subtle::ConstantTimeEq;
+use tonic::{Request, Response, Status};
+
+use super::error::ServiceError;
+use super::registry::{LoadedModel, SwapOp};
+use super::scoring::Scorer;
+use crate::proto::{self, admin_service_server::AdminService};
+
+pub struct AdminApi {
+    scorer: Arc<Scorer>,
+}
+
+impl AdminApi {
+    pub fn new(scorer: Arc<Scorer>) -> Self {
+        Self { scorer }
+    }
+
+    fn status(&self, m: &Arc<LoadedModel>) -> proto::ModelStatus {
+        let episodes = self.scorer.episodes_by_model().into_iter().find(|(x, _)| Arc::ptr_eq(x, m)).map_or(0, |(_, n)| n);
+        let active = self.scorer.registry().active(&m.task).is_some_and(|a| Arc::ptr_eq(&a, m));
+        proto::ModelStatus {
+            task: m.task.clone(),
+            version: m.version.clone(),
+            model_hash: m.hash.clone(),
+            active,
+            episodes: episodes as u32,
+            path: m.path.clone(),
+            subtasks: m.manifest.subtasks.len() as u32,
+        }
+    }
+
+    fn changed(&self, m: &LoadedModel, op: SwapOp) {
+        tracing::info!(task = %m.task, version = %m.version, hash = %m.hash, op = op.as_str(), "model change");
+        self.scorer.metrics().swap(&m.task, op.as_str());
+    }
+}
+
+fn not_ready(scorer: &Scorer) -> Result<(), Status> {
+    if scorer.registry().is_ready() {
+        Ok(())
+    } else {
+        Err(ServiceError::Unavailable("models are still loading".into()).into())
+    }
+}
+
+#[tonic::async_trait]
+impl AdminService for AdminApi {
+    async fn load_model(&self, request: Request<proto::LoadModelRequest>) -> Result<Response<proto::LoadModelResponse>, Status> {
+        not_ready(&self.scorer)?;
+        let req = request.into_inner();
+        let registry = self.scorer.registry().clone();
+        // Verification and the smoke pass are CPU work: off the reactor.
+        let m = tokio::task::spawn_blocking(move || registry.load(&req.path, req.activate))
+            .await
+            .map_err(|e| Status::internal(e.to_string()))?
+            .map_err(|e| Status::from(ServiceError::from(e)))?;
+        self.changed(&m, SwapOp::Load);
+        Ok(Response::new(proto::LoadModelResponse { model: Some(self.status(&m)) }))
+    }
+
+    async fn activate_version(&self, request: Request<proto::ActivateVersionRequest>) -> Result<Response<proto::ModelStatus>, Status> {
+        not_ready(&self.scorer)?;
+        let req = request.into_inner();
+        let m = self.scorer.registry().activate(&req.task, &req.version).map_err(ServiceError::from)?;
+        self.changed(&m, SwapOp::Activate);
+        Ok(Response::new(self.status(&m)))
+    }
+
+    async fn rollback(&self, request: Request<proto::RollbackRequest>) -> Result<Response<proto::ModelStatus>, Status> {
+        not_ready(&self.scorer)?;
+        let m = self.scorer.registry().rollback(&request.into_inner().task).map_err(ServiceError::from)?;
+        self.changed(&m, SwapOp::Rollback);
+        Ok(Response::new(self.status(&m)))
+    }
+
+    async fn unload_model(&self, request: Request<proto::UnloadModelRequest>) -> Result<Response<proto::UnloadModelResponse>, Status> {
+        not_ready(&self.scorer)?;
+        let req = request.into_inner();
+        let m = self.scorer.registry().unload(&req.task, &req.version).map_err(ServiceError::from)?;
+        self.changed(&m, SwapOp::Unload);
+        let episodes = self.scorer.episodes_by_model().into_iter().find(|(x, _)| Arc::ptr_eq(x, &m)).map_or(0, |(_, n)| n);
+        Ok(Response::new(proto::UnloadModelResponse { episodes: episodes as u32 }))
+    }
+
+    async fn list_models(&self, request: Request<proto::ListModelsRequest>) -> Result<Response<proto::ListModelsResponse>, Status> {
+        not_ready(&self.scorer)?;
+        let task = request.into_inner().task;
+        let snap = self.scorer.registry().snapshot();
+        let models = snap
+            .tasks
+            .iter()
+            .filter(|(t, _)| task.is_empty() || **t == task)
+            .flat_map(|(_, t)| t.versions.values())
+            .map(|m| self.status(m))
+            .collect();
+        Ok(Response::new(proto::ListModelsResponse { models }))
+    }
+}
+
+/// Checks `authorization: Bearer <token>` in constant time (digests are compared, so the
+/// token's length does not leak either).
+#[derive(Clone)]
+pub struct BearerAuth {
+    digest: [u8; 32],
+}
+
+impl BearerAuth {
+    pub fn new(token: &str) -> Self {
+        Self { digest: Sha256::digest(token.as_bytes()).into() }
+    }
+
+    pub fn check(&self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(value) = req.metadata().get("authorization") else {
+            return Err(Status::unauthenticated("admin: missing 'authorization: Bearer <token>' metadata"));
+        };
+        let given = value.as_bytes().strip_prefix(b"Bearer ").unwrap_or(b"");
+        let digest: [u8; 32] = Sha256::digest(given).into();
+        if bool::from(digest.ct_eq(&self.digest)) && !given.is_empty() {
+            Ok(req)
+        } else {
+            Err(Status::unauthenticated("admin: invalid bearer token"))
+        }
+    }
+}
