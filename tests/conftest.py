@@ -95,7 +95,12 @@ class Server:
         self._reader = threading.Thread(target=self._drain, daemon=True)
         self._reader.start()
         if wait_serving:
-            self.wait_serving()
+            try:
+                self.wait_serving()
+            except BaseException:
+                self.proc.kill()
+                self.proc.wait()
+                raise
 
     def wait_serving(self, timeout: float = 120) -> None:
         from gordon_client.client import wait_for_serving

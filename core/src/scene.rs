@@ -46,7 +46,7 @@ pub fn validate_objects(objects: &[ObjectBox], expected_dim: Option<usize>) -> R
             return Err(FieldError::new(f("id"), "empty id"));
         }
         if !ids.insert(o.id.as_str()) {
-            return Err(FieldError::new(f("id"), format!("duplicate id '{}'", o.id)));
+            return Err(FieldError::new(f("id"), format!("duplicate id '{}'", clip(&o.id))));
         }
         if o.class.is_empty() {
             return Err(FieldError::new(f("class"), "empty class"));
@@ -82,6 +82,17 @@ pub fn validate_objects(objects: &[ObjectBox], expected_dim: Option<usize>) -> R
         }
     }
     Ok(if objects.is_empty() { expected_dim } else { dim })
+}
+
+/// Largest coordinate or half extent a served frame may carry (metres; scenes are a few m).
+pub const MAX_COORDINATE: f32 = 1e4;
+
+/// A user-supplied string as quoted back in an error: at most 64 characters.
+pub fn clip(s: &str) -> String {
+    match s.char_indices().nth(64) {
+        Some((i, _)) => format!("{}… ({} bytes)", &s[..i], s.len()),
+        None => s.to_string(),
+    }
 }
 
 /// What a task's graphs look like: stored in the bundle, fixed for the task.
@@ -157,6 +168,22 @@ impl SceneSpec {
 
     /// Everything a served frame must satisfy for this task.
     pub fn check(&self, objects: &[ObjectBox]) -> Result<(), FieldError> {
+        self.check_structure(objects)?;
+        // Finite but absurd coordinates would overflow the normalised features to NaN.
+        for (i, o) in objects.iter().enumerate() {
+            for (name, vals) in [("center", &o.center), ("half_extents", &o.half_extents)] {
+                if let Some(k) = vals.iter().position(|v| v.abs() > MAX_COORDINATE) {
+                    return Err(FieldError::new(
+                        format!("objects[{i}].{name}[{k}]"),
+                        format!("{} is out of range (|value| <= {MAX_COORDINATE} m)", vals[k]),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn check_structure(&self, objects: &[ObjectBox]) -> Result<(), FieldError> {
         if objects.len() > self.max_objects {
             return Err(FieldError::new(
                 "objects",
@@ -168,7 +195,7 @@ impl SceneSpec {
             if self.class_id(&o.class).is_none() {
                 return Err(FieldError::new(
                     format!("objects[{i}].class"),
-                    format!("unknown class '{}' (vocabulary: {})", o.class, self.classes.join(", ")),
+                    format!("unknown class '{}' (vocabulary: {})", clip(&o.class), self.classes.join(", ")),
                 ));
             }
         }

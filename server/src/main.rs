@@ -85,6 +85,9 @@ struct ServeArgs {
     /// Connections get GOAWAY after this age (seconds), so clients rebalance across replicas.
     #[arg(long, env = "GORDON_MAX_CONNECTION_AGE_S", default_value_t = 1800.0)]
     max_connection_age_s: f64,
+    /// Streams still open on an aged connection are cut after this (seconds).
+    #[arg(long, env = "GORDON_MAX_CONNECTION_AGE_GRACE_S", default_value_t = 30.0)]
+    max_connection_age_grace_s: f64,
     /// On SIGTERM, report NOT_SERVING this long (seconds) before refusing new connections.
     #[arg(long, env = "GORDON_DRAIN_DELAY_S", default_value_t = 0.0)]
     drain_delay_s: f64,
@@ -132,6 +135,7 @@ impl ServeArgs {
             keepalive_interval: seconds("keepalive-s", self.keepalive_s)?,
             keepalive_timeout: seconds("keepalive-timeout-s", self.keepalive_timeout_s)?,
             max_connection_age: seconds("max-connection-age-s", self.max_connection_age_s)?,
+            max_connection_age_grace: seconds("max-connection-age-grace-s", self.max_connection_age_grace_s)?,
             drain_delay: seconds("drain-delay-s", self.drain_delay_s)?,
             shutdown_grace: seconds("shutdown-grace-s", self.shutdown_grace_s)?,
         })

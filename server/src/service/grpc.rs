@@ -73,6 +73,9 @@ impl RewardService for RewardApi {
                 let started = Instant::now();
                 let out = match item {
                     Ok(req) => batcher.submit(req).await.map_err(Status::from),
+                    Err(status) if status.code() == tonic::Code::OutOfRange && super::codec::is_size_limit(status.message()) => {
+                        Err(Status::resource_exhausted(status.message().to_string()))
+                    }
                     Err(status) => Err(status),
                 };
                 observe(batcher.scorer(), "ScoreStream", started, &out);

@@ -233,7 +233,8 @@ impl ModelRegistry {
         if p.is_absolute() || p.has_root() {
             return Err(RegistryError::PathRefused(format!("'{path}' is absolute; give a path relative to the models root")));
         }
-        if p.components().any(|c| !matches!(c, Component::Normal(_))) {
+        // Raw segments too: `Path::components` drops interior `.`.
+        if p.components().any(|c| !matches!(c, Component::Normal(_))) || path.split(['/', '\\']).any(|seg| seg == "." || seg == "..") {
             return Err(RegistryError::PathRefused(format!("'{path}' has '.' or '..' components; they are refused")));
         }
         let joined = self.root.join(p);

@@ -16,7 +16,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use gordon_core::scene::{FieldError, GraphBatch};
+use gordon_core::scene::{clip, FieldError, GraphBatch};
 use gordon_core::{FrameScore, ObjectBox};
 
 use super::convert::objects_into;
@@ -89,7 +89,7 @@ impl Scorer {
         if task.is_empty() {
             return Err(ServiceError::InvalidArgument { field: "task", reason: "empty task name".into() });
         }
-        self.registry.active(task).ok_or_else(|| ServiceError::UnknownTask { task: task.into(), known: self.registry.tasks().join(", ") })
+        self.registry.active(task).ok_or_else(|| ServiceError::UnknownTask { task: clip(task), known: self.registry.tasks().join(", ") })
     }
 
     /// Request-level checks, done before a request is queued.
@@ -171,6 +171,11 @@ impl Scorer {
                 let (m, _) = &batches[p.batch];
                 let frame = frame_of(p);
                 if let Ok(resp) = &mut out[p.req] {
+                    if !(score.reward.is_finite() && score.distance.is_finite() && score.goal_prob.is_finite()) {
+                        // Never hand a NaN to an RL learner: refuse the frame instead.
+                        resp.results[p.frame].error = Some(proto::FrameError { field: "objects".into(), reason: "the model produced a non-finite score for this scene".into() });
+                        continue;
+                    }
                     resp.results[p.frame] = proto::FrameResult {
                         reward: score.reward,
                         distance: score.distance,
@@ -451,7 +456,7 @@ fn admit(
                 Some(Eviction::Idle) => format!(
                     "episode '{}' was evicted after {} s idle; start it again with reset=true",
                     frame.episode_id,
-                    episodes.limits().idle_ttl.as_secs()
+                    episodes.limits().idle_ttl.as_secs_f64()
                 ),
                 Some(Eviction::Capacity) => format!(
                     "episode '{}' was evicted: the server's episode limit ({} episodes, {} MiB) was reached; start it again with reset=true",

@@ -41,6 +41,8 @@ pub struct ServeConfig {
     /// Connections are closed (GOAWAY) after this age so clients re-resolve and
     /// rebalance across replicas.
     pub max_connection_age: Duration,
+    /// Streams still open on an aged connection are cut after this.
+    pub max_connection_age_grace: Duration,
     /// NOT_SERVING is reported this long before the server stops accepting.
     pub drain_delay: Duration,
     /// Open streams may go on this long after the server stopped accepting.
@@ -134,8 +136,10 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
             .http2_keepalive_interval(Some(cfg.keepalive_interval))
             .http2_keepalive_timeout(Some(cfg.keepalive_timeout))
             .max_connection_age(cfg.max_connection_age)
+            .max_connection_age_grace(cfg.max_connection_age_grace)
     };
     let reward_server = builder()
+        .layer(tower::util::MapResponseLayer::new(super::codec::size_limit_is_resource_exhausted))
         .add_service(health_service.clone())
         .add_service(reflection)
         .add_service(api)
