@@ -84,6 +84,11 @@ impl EpisodeActivity {
         Self { cfg, tracks: HashMap::new(), moving: false }
     }
 
+    /// With room for `objects` tracks, so a served episode's map is allocated once.
+    pub fn with_capacity(cfg: ActivityConfig, objects: usize) -> Self {
+        Self { cfg, tracks: HashMap::with_capacity(objects), moving: false }
+    }
+
     pub fn config(&self) -> &ActivityConfig {
         &self.cfg
     }

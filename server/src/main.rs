@@ -32,6 +32,8 @@ enum Command {
     Profile(commands::profile::ProfileArgs),
     /// Discover subtasks from a full-task model's reward profiles over demos.
     Discover(commands::discover::DiscoverArgs),
+    /// Load generator: N concurrent streams × batch B against a server; JSON summary last.
+    BenchLoad(commands::bench_load::BenchLoadArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -67,6 +69,9 @@ struct ServeArgs {
     /// Frames queued or being scored, at most; beyond it requests get RESOURCE_EXHAUSTED.
     #[arg(long, env = "GORDON_MAX_QUEUE_FRAMES", default_value_t = 65_536)]
     max_queue_frames: usize,
+    /// Batches scored in parallel (one blocking thread each); 0 = one per CPU core.
+    #[arg(long, env = "GORDON_SCORING_WORKERS", default_value_t = 0)]
+    scoring_workers: usize,
     /// Live episodes, at most (the least recently used is evicted beyond it).
     #[arg(long, env = "GORDON_MAX_EPISODES", default_value_t = 100_000)]
     max_episodes: usize,
@@ -126,6 +131,10 @@ impl ServeArgs {
                 max_batch_frames: self.max_batch_frames.max(1),
                 max_delay: std::time::Duration::from_micros(self.max_batch_delay_us),
                 max_queue_frames: self.max_queue_frames.max(self.max_frames_per_request),
+                workers: match self.scoring_workers {
+                    0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+                    n => n,
+                },
             },
             episodes: EpisodeLimits {
                 max_episodes: self.max_episodes.max(1),
@@ -161,6 +170,7 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => commands::train::run(args),
         Command::Profile(args) => commands::profile::run(args),
         Command::Discover(args) => commands::discover::run(args),
+        Command::BenchLoad(args) => commands::bench_load::run(args),
         Command::Serve(args) => {
             let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
             let cfg = args.config()?;

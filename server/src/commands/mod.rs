@@ -1,3 +1,4 @@
+pub mod bench_load;
 pub mod discover;
 pub mod plot;
 pub mod profile;

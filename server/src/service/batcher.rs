@@ -23,11 +23,15 @@ pub struct BatcherConfig {
     pub max_delay: Duration,
     /// Frames queued or being scored, at most.
     pub max_queue_frames: usize,
+    /// Batches scored at once, each on its own blocking thread (one per core). Frames of
+    /// one episode come from one caller in order, so concurrent batches never hold the
+    /// same episode's frames.
+    pub workers: usize,
 }
 
 impl Default for BatcherConfig {
     fn default() -> Self {
-        Self { max_batch_frames: 1024, max_delay: Duration::ZERO, max_queue_frames: 65_536 }
+        Self { max_batch_frames: 1024, max_delay: Duration::ZERO, max_queue_frames: 65_536, workers: 1 }
     }
 }
 
@@ -79,7 +83,11 @@ impl Batcher {
 
 async fn run(scorer: Arc<Scorer>, mut rx: mpsc::UnboundedReceiver<Job>, permits: Arc<Semaphore>, cfg: BatcherConfig) {
     let mut carry: Option<Job> = None;
+    let workers = Arc::new(Semaphore::new(cfg.workers.max(1)));
     loop {
+        // A free worker first: while all are busy, requests keep queueing and the next
+        // batch is larger.
+        let Ok(worker) = workers.clone().acquire_owned().await else { return };
         let first = match carry.take() {
             Some(j) => j,
             None => match rx.recv().await {
@@ -105,30 +113,34 @@ async fn run(scorer: Arc<Scorer>, mut rx: mpsc::UnboundedReceiver<Job>, permits:
             frames += j.req.frames.len();
             jobs.push(j);
         }
-        let s = scorer.clone();
-        let scored = tokio::task::spawn_blocking(move || {
-            let reqs: Vec<&proto::ScoreRequest> = jobs.iter().map(|j| &j.req).collect();
-            let out = s.score_batch(&reqs);
-            (jobs, out)
-        })
-        .await;
-        let metrics = scorer.metrics();
-        match scored {
-            Ok((jobs, out)) => {
-                metrics.batch_frames.observe(frames as f64);
-                metrics.batch_requests.observe(jobs.len() as f64);
-                for (job, res) in jobs.into_iter().zip(out) {
-                    drop(job.permit);
-                    // A caller that went away does not stop the others.
-                    let _ = job.reply.send(res);
+        let (s, permits, max_queue) = (scorer.clone(), permits.clone(), cfg.max_queue_frames);
+        tokio::spawn(async move {
+            let scorer = s.clone();
+            let scored = tokio::task::spawn_blocking(move || {
+                let reqs: Vec<&proto::ScoreRequest> = jobs.iter().map(|j| &j.req).collect();
+                let out = s.score_batch(&reqs);
+                (jobs, out)
+            })
+            .await;
+            drop(worker);
+            let metrics = scorer.metrics();
+            match scored {
+                Ok((jobs, out)) => {
+                    metrics.batch_frames.observe(frames as f64);
+                    metrics.batch_requests.observe(jobs.len() as f64);
+                    for (job, res) in jobs.into_iter().zip(out) {
+                        drop(job.permit);
+                        // A caller that went away does not stop the others.
+                        let _ = job.reply.send(res);
+                    }
+                }
+                Err(e) => {
+                    // The jobs (and their reply senders) were lost with the panicking
+                    // task: their callers get INTERNAL; the batcher goes on.
+                    tracing::error!(error = %e, "scoring batch panicked");
                 }
             }
-            Err(e) => {
-                // The jobs (and their reply senders) were lost with the panicking task:
-                // their callers get INTERNAL; the batcher goes on.
-                tracing::error!(error = %e, "scoring batch panicked");
-            }
-        }
-        metrics.queue_frames.set((cfg.max_queue_frames - permits.available_permits()) as i64);
+            metrics.queue_frames.set((max_queue - permits.available_permits()) as i64);
+        });
     }
 }

@@ -31,7 +31,8 @@ pub struct EpisodeState {
 impl EpisodeState {
     pub fn new(model: Arc<LoadedModel>, last_step: u64, now: Instant) -> Self {
         let bytes = episode_bytes(&model);
-        Self { activity: EpisodeActivity::new(model.model.activity), last_step, progress: Progress::default(), model, last_seen: now, bytes }
+        let activity = EpisodeActivity::with_capacity(model.model.activity, model.model.scene.max_objects);
+        Self { activity, last_step, progress: Progress::default(), model, last_seen: now, bytes }
     }
 }
 
