@@ -90,6 +90,7 @@ def test_100k_short_episodes_return_memory_to_baseline(scene):
             text, 'gordon_episode_evictions_total{reason="idle"}'
         )
         assert evicted >= 9000, evicted
+        print(f"churn: RSS {baseline} KiB after warm-up, {after} KiB after 100k more episodes")
         assert after - baseline < 16 * 1024, (baseline, after)
         # Abandoned episodes expire: nothing is held once they are idle.
         deadline = time.monotonic() + 15

@@ -10,6 +10,7 @@ pub mod config;
 pub mod dataset;
 pub mod device;
 pub mod discovery;
+pub mod fast;
 pub mod loss;
 pub mod metrics;
 pub mod model;

@@ -5,6 +5,7 @@ use burn::tensor::Device;
 
 use crate::activity::{ActivityConfig, EpisodeActivity};
 use crate::dataset::ObjectBox;
+use crate::fast::{self, FastClassifier, FastEncoder};
 use crate::model::{GoalClassifier, GraphEncoder, GraphInput};
 use crate::scene::{GraphBatch, SceneSpec};
 
@@ -43,6 +44,9 @@ pub struct RewardModel {
     encoder: GraphEncoder,
     classifier: GoalClassifier,
     device: Device,
+    /// The same encoder and classifier on the hand-written CPU path (`score_fast`).
+    fast_encoder: FastEncoder,
+    fast_classifier: FastClassifier,
 }
 
 impl RewardModel {
@@ -55,7 +59,17 @@ impl RewardModel {
         classifier: GoalClassifier,
         device: Device,
     ) -> Self {
-        Self { scene, activity, params, goal_embedding, encoder, classifier, device }
+        let fast_encoder = FastEncoder::new(&encoder, encoder.heads());
+        let fast_classifier = FastClassifier::new(&classifier);
+        Self { scene, activity, params, goal_embedding, encoder, classifier, device, fast_encoder, fast_classifier }
+    }
+
+    pub fn fast_encoder(&self) -> &FastEncoder {
+        &self.fast_encoder
+    }
+
+    pub fn fast_classifier(&self) -> &FastClassifier {
+        &self.fast_classifier
     }
 
     pub fn encoder(&self) -> &GraphEncoder {
@@ -91,6 +105,29 @@ impl RewardModel {
                 FrameScore { reward, distance, goal_prob, goal }
             })
             .collect()
+    }
+
+    /// What [`Self::score`] computes, on the fast CPU path (single-threaded, no heap
+    /// allocation once `scratch` and `out` have grown to the batch). `out` is cleared first.
+    pub fn score_fast(&self, batch: &GraphBatch, scratch: &mut fast::Scratch, out: &mut Vec<FrameScore>) {
+        out.clear();
+        if batch.len == 0 {
+            return;
+        }
+        let d = self.fast_encoder.embedding_dim();
+        let (mut z, mut probs) = (std::mem::take(&mut scratch.z), std::mem::take(&mut scratch.probs));
+        z.resize(batch.len * d, 0.0);
+        probs.resize(batch.len, 0.0);
+        self.fast_encoder.embed(batch, scratch, &mut z);
+        self.fast_classifier.probs(&z, batch.len, scratch, &mut probs);
+        out.extend(z.chunks(d).zip(&probs).map(|(z, &goal_prob)| {
+            let distance = z.iter().zip(&self.goal_embedding).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
+            let goal = goal_prob >= self.params.goal_threshold;
+            let reward = -self.params.distance_scale * distance + if goal { self.params.beta } else { 0.0 };
+            FrameScore { reward, distance, goal_prob, goal }
+        }));
+        scratch.z = z;
+        scratch.probs = probs;
     }
 
     /// Scores of a whole episode (activity computed as the server would).

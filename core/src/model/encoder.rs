@@ -121,6 +121,11 @@ impl GraphEncoderConfig {
 }
 
 impl GraphEncoder {
+    /// Attention heads per layer (not part of the weight record).
+    pub fn heads(&self) -> usize {
+        self.layers.first().map_or(1, |l| l.heads)
+    }
+
     pub fn forward(&self, g: GraphInput) -> Encoded {
         let [b, n] = g.node_mask.dims();
         let mask3 = g.node_mask.clone().unsqueeze_dim::<3>(2); // [B, N, 1]

@@ -367,8 +367,14 @@ fn progress(reqs: &[&proto::ScoreRequest], batches: &[(Arc<LoadedModel>, GraphBa
     }
 }
 
+thread_local! {
+    /// Per scoring thread: the fast path's buffers, a sub-batch and a score buffer, grown
+    /// once and reused by every batch this thread scores.
+    static BUFFERS: std::cell::RefCell<(gordon_core::fast::Scratch, Vec<FrameScore>)> = Default::default();
+}
+
 /// Runs the forward passes still missing for the current assignment: per (batch, stage),
-/// one pass over just the rows that need it.
+/// one pass over just the rows that need it, on the fast CPU path.
 fn score_missing(batches: &[(Arc<LoadedModel>, GraphBatch)], pending: &[Pending], assign: &[u32], cache: &mut HashMap<(usize, u32, usize), FrameScore>) {
     let mut need: HashMap<(usize, u32), Vec<usize>> = HashMap::new();
     for (p, &s) in pending.iter().zip(assign) {
@@ -378,23 +384,25 @@ fn score_missing(batches: &[(Arc<LoadedModel>, GraphBatch)], pending: &[Pending]
     }
     let mut keys: Vec<_> = need.keys().copied().collect();
     keys.sort_unstable();
-    for key @ (b, s) in keys {
-        let rows = &need[&key];
-        let (m, batch) = &batches[b];
-        let stage = &m.stages[s as usize];
-        let scores = if rows.len() == batch.len {
-            stage.score(batch)
-        } else {
-            let mut sub = GraphBatch::new(&m.model.scene);
-            for &r in rows {
-                sub.extend_from(batch, r);
+    BUFFERS.with_borrow_mut(|(scratch, scores)| {
+        for key @ (b, s) in keys {
+            let rows = &need[&key];
+            let (m, batch) = &batches[b];
+            let stage = &m.stages[s as usize];
+            if rows.len() == batch.len {
+                stage.score_fast(batch, scratch, scores);
+            } else {
+                let mut sub = GraphBatch::new(&m.model.scene);
+                for &r in rows {
+                    sub.extend_from(batch, r);
+                }
+                stage.score_fast(&sub, scratch, scores);
             }
-            stage.score(&sub)
-        };
-        for (&r, sc) in rows.iter().zip(scores) {
-            cache.insert((b, s, r), sc);
+            for (&r, sc) in rows.iter().zip(scores.iter()) {
+                cache.insert((b, s, r), *sc);
+            }
         }
-    }
+    });
 }
 
 /// Checks a frame against its model and its episode's state (ids, scene, subtask, step

@@ -143,11 +143,11 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
         .add_service(health_service.clone())
         .add_service(reflection)
         .add_service(api)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), stopped(stop.clone()));
+        .serve_with_incoming_shutdown(incoming(listener), stopped(stop.clone()));
     let admin_server = admin_listener.map(|l| {
         let auth = BearerAuth::new(cfg.admin_token.as_deref().unwrap_or_default());
         let admin = AdminServiceServer::with_interceptor(AdminApi::new(scorer.clone()), move |req| auth.check(req));
-        builder().add_service(health_service).add_service(admin).serve_with_incoming_shutdown(TcpListenerStream::new(l), stopped(stop.clone()))
+        builder().add_service(health_service).add_service(admin).serve_with_incoming_shutdown(incoming(l), stopped(stop.clone()))
     });
     let metrics_server = metrics::serve(metrics_listener, metrics.clone(), stopped(stop.clone()));
 
@@ -184,6 +184,18 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     }
     tracing::info!(live_episodes = scorer.live_episodes(), "stopped");
     Ok(())
+}
+
+/// Accepted connections with TCP_NODELAY: tonic sets it only on listeners it binds itself,
+/// and Nagle + delayed ACKs add ~40 ms to small responses.
+fn incoming(listener: TcpListener) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt;
+    TcpListenerStream::new(listener).map(|s| {
+        if let Ok(s) = &s {
+            let _ = s.set_nodelay(true);
+        }
+        s
+    })
 }
 
 async fn shutdown_signal() {
