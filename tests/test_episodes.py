@@ -24,8 +24,10 @@ def scene():
     return info["scene"]
 
 
-def metric(text: str, name: str) -> float:
+def metric(text: str, name: str, default: float | None = None) -> float:
     m = re.search(rf"^{re.escape(name)} (\S+)$", text, re.M)
+    if m is None and default is not None:
+        return default  # a counter family appears on its first increment
     assert m, f"{name} not in metrics"
     return float(m.group(1))
 
@@ -86,9 +88,7 @@ def test_100k_short_episodes_return_memory_to_baseline(scene):
         after = s.rss_kib()
         text = s.metrics()
         assert metric(text, "gordon_live_episodes") <= 2000
-        evicted = metric(text, 'gordon_episode_evictions_total{reason="capacity"}') + metric(
-            text, 'gordon_episode_evictions_total{reason="idle"}'
-        )
+        evicted = sum(metric(text, f'gordon_episode_evictions_total{{reason="{r}"}}', 0) for r in ("capacity", "idle"))
         assert evicted >= 9000, evicted
         print(f"churn: RSS {baseline} KiB after warm-up, {after} KiB after 100k more episodes")
         assert after - baseline < 16 * 1024, (baseline, after)

@@ -39,13 +39,18 @@ impl FieldError {
 /// (`None` for a frame with no objects).
 pub fn validate_objects(objects: &[ObjectBox], expected_dim: Option<usize>) -> Result<Option<usize>, FieldError> {
     let mut dim = expected_dim;
-    let mut ids = HashSet::with_capacity(objects.len());
+    // Served frames are small: a quadratic scan finds duplicates without allocating.
+    let mut ids = (objects.len() > 64).then(|| HashSet::with_capacity(objects.len()));
     for (i, o) in objects.iter().enumerate() {
         let f = |name: &str| format!("objects[{i}].{name}");
         if o.id.is_empty() {
             return Err(FieldError::new(f("id"), "empty id"));
         }
-        if !ids.insert(o.id.as_str()) {
+        let duplicate = match ids.as_mut() {
+            Some(ids) => !ids.insert(o.id.as_str()),
+            None => objects[..i].iter().any(|p| p.id == o.id),
+        };
+        if duplicate {
             return Err(FieldError::new(f("id"), format!("duplicate id '{}'", clip(&o.id))));
         }
         if o.class.is_empty() {

@@ -58,11 +58,13 @@ pub struct Scorer {
     episodes: Mutex<EpisodeStore>,
     limits: Limits,
     metrics: Arc<Metrics>,
+    /// Reusable scoring buffers, one per batch in flight.
+    buffers: Mutex<Vec<Buffers>>,
 }
 
 impl Scorer {
     pub fn new(registry: Arc<ModelRegistry>, limits: Limits, episode_limits: EpisodeLimits, metrics: Arc<Metrics>) -> Self {
-        Self { registry, episodes: Mutex::new(EpisodeStore::new(episode_limits)), limits, metrics }
+        Self { registry, episodes: Mutex::new(EpisodeStore::new(episode_limits)), limits, metrics, buffers: Mutex::new(Vec::new()) }
     }
 
     pub fn registry(&self) -> &Arc<ModelRegistry> {
@@ -165,7 +167,11 @@ impl Scorer {
         }
         drop(episodes);
         let frame_of = |p: &Pending| &reqs[p.req].frames[p.frame];
-        let outcome = progress(reqs, &batches, &pending);
+        let mut buffers = self.buffers.lock().ok().and_then(|mut b| b.pop()).unwrap_or_default();
+        let outcome = progress(&mut buffers, reqs, &batches, &pending);
+        if let Ok(mut b) = self.buffers.lock() {
+            b.push(buffers);
+        }
         if let Ok(mut episodes) = self.lock() {
             for (p, (score, subtask, done_now, after)) in pending.iter().zip(&outcome) {
                 let (m, _) = &batches[p.batch];
@@ -312,12 +318,12 @@ fn error_reason(field: &str) -> &'static str {
 /// Scores every pending frame with its episode's current subtask, re-scoring after
 /// advances until the assignment is consistent. Returns per pending frame: the score, the
 /// subtask it was scored with, whether it completed that subtask, and the progress after it.
-fn progress(reqs: &[&proto::ScoreRequest], batches: &[(Arc<LoadedModel>, GraphBatch)], pending: &[Pending]) -> Vec<(FrameScore, u32, bool, Progress)> {
+fn progress(buffers: &mut Buffers, reqs: &[&proto::ScoreRequest], batches: &[(Arc<LoadedModel>, GraphBatch)], pending: &[Pending]) -> Vec<(FrameScore, u32, bool, Progress)> {
     let initial = |p: &Pending| p.subtask_override.unwrap_or(p.before.unwrap_or_default().subtask);
     let mut assign: Vec<u32> = pending.iter().map(initial).collect();
     let mut cache: HashMap<(usize, u32, usize), FrameScore> = HashMap::new();
     loop {
-        score_missing(batches, pending, &assign, &mut cache);
+        score_missing(buffers, batches, pending, &assign, &mut cache);
         let mut state: HashMap<(&str, &str), Progress> = HashMap::new();
         let mut out = Vec::with_capacity(pending.len());
         let mut changed = false;
@@ -367,15 +373,19 @@ fn progress(reqs: &[&proto::ScoreRequest], batches: &[(Arc<LoadedModel>, GraphBa
     }
 }
 
-thread_local! {
-    /// Per scoring thread: the fast path's buffers, a sub-batch and a score buffer, grown
-    /// once and reused by every batch this thread scores.
-    static BUFFERS: std::cell::RefCell<(gordon_core::fast::Scratch, Vec<FrameScore>)> = Default::default();
-}
+/// The fast path's buffers and a score buffer, grown once and reused: one set per batch in
+/// flight (at most the number of scoring workers), whatever thread scores it.
+type Buffers = (gordon_core::fast::Scratch, Vec<FrameScore>);
 
 /// Runs the forward passes still missing for the current assignment: per (batch, stage),
 /// one pass over just the rows that need it, on the fast CPU path.
-fn score_missing(batches: &[(Arc<LoadedModel>, GraphBatch)], pending: &[Pending], assign: &[u32], cache: &mut HashMap<(usize, u32, usize), FrameScore>) {
+fn score_missing(
+    buffers: &mut Buffers,
+    batches: &[(Arc<LoadedModel>, GraphBatch)],
+    pending: &[Pending],
+    assign: &[u32],
+    cache: &mut HashMap<(usize, u32, usize), FrameScore>,
+) {
     let mut need: HashMap<(usize, u32), Vec<usize>> = HashMap::new();
     for (p, &s) in pending.iter().zip(assign) {
         if !cache.contains_key(&(p.batch, s, p.row)) {
@@ -384,7 +394,8 @@ fn score_missing(batches: &[(Arc<LoadedModel>, GraphBatch)], pending: &[Pending]
     }
     let mut keys: Vec<_> = need.keys().copied().collect();
     keys.sort_unstable();
-    BUFFERS.with_borrow_mut(|(scratch, scores)| {
+    let (scratch, scores) = buffers;
+    {
         for key @ (b, s) in keys {
             let rows = &need[&key];
             let (m, batch) = &batches[b];
@@ -402,7 +413,7 @@ fn score_missing(batches: &[(Arc<LoadedModel>, GraphBatch)], pending: &[Pending]
                 cache.insert((b, s, r), *sc);
             }
         }
-    });
+    }
 }
 
 /// Checks a frame against its model and its episode's state (ids, scene, subtask, step
