@@ -11,6 +11,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     tonic_prost_build::configure()
         .codec_path("crate::service::codec::StrictProstCodec")
+        // Hand-written, wire-identical FrameResult whose version/hash are shared `Bytes`
+        // (a refcount per result instead of two string allocations).
+        .extern_path(".gordon.v1.FrameResult", "crate::frame_result::FrameResult")
         .file_descriptor_set_path(out.join("gordon_descriptor.bin"))
         .compile_protos(&files, &[root])?;
     Ok(())

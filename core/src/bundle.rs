@@ -214,7 +214,7 @@ impl Bundle {
         }
         manifest.scene.reindex();
         let s = &manifest.scene;
-        if !(2..=3).contains(&s.box_dim) || s.origin.len() != s.box_dim || !(s.scale > 0.0) || s.max_objects == 0 {
+        if !(2..=3).contains(&s.box_dim) || s.origin.len() != s.box_dim || s.scale.is_nan() || s.scale <= 0.0 || s.max_objects == 0 {
             return Err(bad("scene: box_dim must be 2 or 3 with a matching origin, scale > 0, max_objects > 0".into()));
         }
         if manifest.encoder.box_dim != s.box_dim || manifest.encoder.num_classes != s.classes.len().max(1) {

@@ -119,7 +119,7 @@ impl TrainConfig {
 
     pub fn validate(&self) -> Result<(), String> {
         let e = &self.encoder;
-        if e.heads == 0 || e.hidden % e.heads != 0 {
+        if e.heads == 0 || !e.hidden.is_multiple_of(e.heads) {
             return Err(format!("encoder.hidden ({}) must be a positive multiple of encoder.heads ({})", e.hidden, e.heads));
         }
         if self.batch_demos < 2 {

@@ -1,7 +1,7 @@
 //! Heap allocations on the scoring path, counted with a counting global allocator: once
-//! warm, scoring allocates nothing per object, and per frame only the two strings every
-//! result carries (`version`, `model_hash`: protobuf-owned, the API promises them on every
-//! result). What remains is a handful per batch (its buffers' growth), not per frame.
+//! warm, scoring allocates nothing per frame or object (results share their model's
+//! version/hash bytes); what remains is a fixed handful per request (its result vector and
+//! the batch's maps), whatever its size.
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -62,7 +62,7 @@ fn allocations(scorer: &Scorer, req: &proto::ScoreRequest) -> usize {
 }
 
 #[test]
-fn scoring_allocates_nothing_per_object_and_two_strings_per_frame() {
+fn scoring_allocates_nothing_per_frame_once_warm() {
     let registry = ModelRegistry::new(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../models"));
     registry.load_root();
     let scorer = Scorer::new(Arc::new(registry), Limits::default(), EpisodeLimits::default(), Arc::new(Metrics::default()));
@@ -78,7 +78,7 @@ fn scoring_allocates_nothing_per_object_and_two_strings_per_frame() {
     eprintln!("allocations per batch (frames, allocations): {per_batch:?}");
     let (small, large) = (per_batch[2].1, per_batch[3].1);
     let per_frame = (large as f64 - small as f64) / (512.0 - 64.0);
-    // Two result strings per frame; a few per batch for growth of per-batch maps.
-    assert!(per_frame <= 2.1, "{per_frame} allocations per frame: {per_batch:?}");
-    assert!(small <= 2 * 64 + 200, "{per_batch:?}");
+    // Amortised growth of the per-batch maps is all that scales with the batch.
+    assert!(per_frame < 0.1, "{per_frame} allocations per frame: {per_batch:?}");
+    assert!(small <= 200, "{per_batch:?}");
 }

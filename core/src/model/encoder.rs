@@ -109,7 +109,7 @@ pub struct Encoded {
 
 impl GraphEncoderConfig {
     pub fn init(&self, device: &Device) -> GraphEncoder {
-        assert!(self.hidden % self.heads == 0, "hidden must be a multiple of heads");
+        assert!(self.hidden.is_multiple_of(self.heads), "hidden must be a multiple of heads");
         GraphEncoder {
             class_embedding: EmbeddingConfig::new(self.num_classes.max(1), self.class_embedding).init(device),
             input: LinearConfig::new(self.class_embedding + 2 * self.box_dim, self.hidden).init(device),

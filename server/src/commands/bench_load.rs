@@ -61,7 +61,7 @@ impl Walker {
     }
 
     fn frame(&mut self, rng: &mut ChaCha8Rng, len: u64) -> proto::Frame {
-        let reset = self.step % len == 0;
+        let reset = self.step.is_multiple_of(len);
         for o in &mut self.objects {
             for c in &mut o.center {
                 *c = (*c + rng.random_range(-0.01..0.01)).clamp(0.0, 1.0);

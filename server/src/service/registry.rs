@@ -24,6 +24,9 @@ pub struct LoadedModel {
     pub dir: PathBuf,
     /// The bundle directory relative to the models root.
     pub path: String,
+    /// `version` and `hash` as shared bytes for results (cloned per frame without allocating).
+    pub version_bytes: bytes::Bytes,
+    pub hash_bytes: bytes::Bytes,
     pub manifest: Manifest,
     /// The full-task model (graph spec and activity settings are shared by every stage).
     pub model: RewardModel,
@@ -34,7 +37,19 @@ pub struct LoadedModel {
 impl LoadedModel {
     fn new(b: Bundle, path: String) -> Self {
         let stages = if b.subtasks.is_empty() { vec![b.model.clone()] } else { b.subtasks };
-        Self { task: b.manifest.task.clone(), version: b.manifest.version.clone(), hash: b.hash, dir: b.dir, path, model: b.model, manifest: b.manifest, stages }
+        let (version_bytes, hash_bytes) = (bytes::Bytes::from(b.manifest.version.clone()), bytes::Bytes::from(b.hash.clone()));
+        Self {
+            task: b.manifest.task.clone(),
+            version: b.manifest.version.clone(),
+            hash: b.hash,
+            dir: b.dir,
+            path,
+            version_bytes,
+            hash_bytes,
+            model: b.model,
+            manifest: b.manifest,
+            stages,
+        }
     }
 
     pub fn hold_frames(&self) -> u32 {

@@ -190,8 +190,8 @@ impl Scorer {
                         subtask: *subtask,
                         subtask_done: *done_now,
                         task_done: after.done,
-                        version: m.version.clone(),
-                        model_hash: m.hash.clone(),
+                        version: m.version_bytes.clone(),
+                        model_hash: m.hash_bytes.clone(),
                         error: None,
                         goal_streak: after.streak,
                     };
