@@ -93,7 +93,7 @@ impl Default for Metrics {
         let rewards = HistogramFamily::<ModelLabels>::new_with_constructor(reward as fn() -> Histogram);
         registry.register("reward", "Rewards returned, by task and model version", rewards.clone());
         let batch_frames = Histogram::new(exponential_buckets(1.0, 2.0, 14));
-        registry.register("batch_frames", "Frames per forward batch", batch_frames.clone());
+        registry.register("batch_frames", "Frames per batch (of the merged requests, refused frames included)", batch_frames.clone());
         let batch_requests = Histogram::new(exponential_buckets(1.0, 2.0, 10));
         registry.register("batch_requests", "Requests merged into one batch", batch_requests.clone());
         let queue_frames = Gauge::default();
