@@ -178,7 +178,10 @@ class _Episodes:
                     first.reset = True
                     ep.frames[0] = first
                 ep.version, ep.model_hash = r.version, r.model_hash
-                ep.subtask, ep.goal_streak, ep.task_done = r.subtask if not r.subtask_done else _next(r), r.goal_streak, r.task_done
+                # A frame that completed its subtask leaves the episode on the next one
+                # (unless it completed the task).
+                ep.subtask = r.subtask + int(r.subtask_done and not r.task_done)
+                ep.goal_streak, ep.task_done = r.goal_streak, r.task_done
 
     def forget(self, task: str, episode_ids: Iterable[str]) -> None:
         with self._lock:
@@ -191,11 +194,6 @@ class _Episodes:
 
     def __len__(self) -> int:
         return len(self._logs)
-
-
-def _next(r: pb.FrameResult) -> int:
-    # A frame that completed its subtask leaves the episode on the next one (or done).
-    return r.subtask if r.task_done else r.subtask + 1
 
 
 def wait_for_serving(target: str, timeout: float = 60.0, service: str = "") -> None:

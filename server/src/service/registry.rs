@@ -202,29 +202,34 @@ impl ModelRegistry {
             dirs.extend(read_dirs(&task).into_iter().filter(|v| v.join(gordon_core::bundle::MANIFEST).is_file()));
         }
         dirs.sort();
-        let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
-        let mut snap = (**self.snapshot.load()).clone();
-        for dir in dirs {
-            let rel = dir.strip_prefix(&self.root).unwrap_or(&dir).to_string_lossy().into_owned();
-            match self.load_bundle(&dir, rel) {
-                Ok(m) => {
-                    report.loaded.push((m.task.clone(), m.version.clone()));
-                    let t = snap.tasks.entry(m.task.clone()).or_default();
-                    let replace = t.active().is_none_or(|cur| version_key(&m.version) > version_key(&cur.version));
-                    if replace {
-                        t.active = Some(m.version.clone());
+        let loaded = self.update(|snap| {
+            for dir in dirs {
+                match self.load_bundle(&dir, self.relative(&dir)) {
+                    Ok(m) => {
+                        report.loaded.push((m.task.clone(), m.version.clone()));
+                        let t = snap.tasks.entry(m.task.clone()).or_default();
+                        let replace = t.active().is_none_or(|cur| version_key(&m.version) > version_key(&cur.version));
+                        if replace {
+                            t.active = Some(m.version.clone());
+                        }
+                        t.versions.insert(m.version.clone(), Arc::new(m));
                     }
-                    t.versions.insert(m.version.clone(), Arc::new(m));
-                }
-                Err(e) => {
-                    tracing::error!(dir = %dir.display(), error = %e, "refused bundle");
-                    report.refused.push((dir, e.to_string()));
+                    Err(e) => {
+                        tracing::error!(dir = %dir.display(), error = %e, "refused bundle");
+                        report.refused.push((dir, e.to_string()));
+                    }
                 }
             }
-        }
-        self.snapshot.store(Arc::new(snap));
+            Ok(())
+        });
+        debug_assert!(loaded.is_ok(), "loading the root refuses bundles one by one");
         self.ready.store(true, Ordering::Release);
         report
+    }
+
+    /// A bundle directory as shown to admins: relative to the models root.
+    fn relative(&self, dir: &Path) -> String {
+        dir.strip_prefix(&self.root).unwrap_or(dir).to_string_lossy().into_owned()
     }
 
     fn load_bundle(&self, dir: &Path, rel: String) -> Result<LoadedModel, RegistryError> {
@@ -268,75 +273,84 @@ impl ModelRegistry {
     /// task/version is a conflict.
     pub fn load(&self, path: &str, activate: bool) -> Result<Arc<LoadedModel>, RegistryError> {
         let dir = self.resolve(path)?;
-        let rel = dir.strip_prefix(&self.root).unwrap_or(&dir).to_string_lossy().into_owned();
         // Verification and the smoke pass run before the write lock: scoring and other
         // admin reads go on meanwhile.
-        let m = self.load_bundle(&dir, rel)?;
-        let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
-        let mut snap = (**self.snapshot.load()).clone();
-        let t = snap.tasks.entry(m.task.clone()).or_default();
-        let m = match t.versions.get(&m.version) {
-            Some(cur) if cur.hash == m.hash => cur.clone(),
-            Some(cur) => {
-                return Err(RegistryError::Conflict(format!(
-                    "{} version {} is already loaded with hash {} (this bundle: {}); unload it first",
-                    m.task, m.version, cur.hash, m.hash
-                )))
+        let m = self.load_bundle(&dir, self.relative(&dir))?;
+        self.update(|snap| {
+            let t = snap.tasks.entry(m.task.clone()).or_default();
+            let m = match t.versions.get(&m.version) {
+                Some(cur) if cur.hash == m.hash => cur.clone(),
+                Some(cur) => {
+                    return Err(RegistryError::Conflict(format!(
+                        "{} version {} is already loaded with hash {} (this bundle: {}); unload it first",
+                        m.task, m.version, cur.hash, m.hash
+                    )))
+                }
+                None => {
+                    let m = Arc::new(m);
+                    t.versions.insert(m.version.clone(), m.clone());
+                    m
+                }
+            };
+            if activate || t.active.is_none() {
+                set_active(t, &m.version);
             }
-            None => {
-                let m = Arc::new(m);
-                t.versions.insert(m.version.clone(), m.clone());
-                m
-            }
-        };
-        if activate || t.active.is_none() {
-            set_active(t, &m.version);
-        }
-        self.snapshot.store(Arc::new(snap));
-        Ok(m)
+            Ok(m)
+        })
     }
 
     pub fn activate(&self, task: &str, version: &str) -> Result<Arc<LoadedModel>, RegistryError> {
-        let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
-        let mut snap = (**self.snapshot.load()).clone();
-        let t = snap.tasks.get_mut(task).ok_or_else(|| RegistryError::UnknownModel(format!("task '{task}' has no loaded versions")))?;
-        let m = t.versions.get(version).cloned().ok_or_else(|| RegistryError::UnknownModel(format!("{task} version {version} is not loaded")))?;
-        set_active(t, version);
-        self.snapshot.store(Arc::new(snap));
-        Ok(m)
+        self.update(|snap| {
+            let t = task_mut(snap, task)?;
+            let m = t.versions.get(version).cloned().ok_or_else(|| RegistryError::UnknownModel(format!("{task} version {version} is not loaded")))?;
+            set_active(t, version);
+            Ok(m)
+        })
     }
 
     pub fn rollback(&self, task: &str) -> Result<Arc<LoadedModel>, RegistryError> {
-        let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
-        let mut snap = (**self.snapshot.load()).clone();
-        let t = snap.tasks.get_mut(task).ok_or_else(|| RegistryError::UnknownModel(format!("task '{task}' has no loaded versions")))?;
-        // Skip history entries unloaded since.
-        while let Some(prev) = t.history.pop() {
-            if let Some(m) = t.versions.get(&prev).cloned() {
-                t.active = Some(prev);
-                self.snapshot.store(Arc::new(snap));
-                return Ok(m);
+        self.update(|snap| {
+            let t = task_mut(snap, task)?;
+            // Skip history entries unloaded since.
+            while let Some(prev) = t.history.pop() {
+                if let Some(m) = t.versions.get(&prev).cloned() {
+                    t.active = Some(prev);
+                    return Ok(m);
+                }
             }
-        }
-        Err(RegistryError::Precondition(format!("{task}: no earlier active version to roll back to")))
+            Err(RegistryError::Precondition(format!("{task}: no earlier active version to roll back to")))
+        })
     }
 
     /// Drops a version that is not active; returns it (episodes on it keep it alive).
     pub fn unload(&self, task: &str, version: &str) -> Result<Arc<LoadedModel>, RegistryError> {
+        self.update(|snap| {
+            let t = task_mut(snap, task)?;
+            if t.active.as_deref() == Some(version) {
+                return Err(RegistryError::Precondition(format!("{task} version {version} is active; activate another version first")));
+            }
+            let m = t.versions.remove(version).ok_or_else(|| RegistryError::UnknownModel(format!("{task} version {version} is not loaded")))?;
+            t.history.retain(|v| v != version);
+            if t.versions.is_empty() {
+                snap.tasks.remove(task);
+            }
+            Ok(m)
+        })
+    }
+
+    /// Applies an admin change to a copy of the snapshot and publishes it with one atomic
+    /// store; a failed change publishes nothing. Changes are serialised; readers never wait.
+    fn update<T>(&self, change: impl FnOnce(&mut Snapshot) -> Result<T, RegistryError>) -> Result<T, RegistryError> {
         let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
         let mut snap = (**self.snapshot.load()).clone();
-        let t = snap.tasks.get_mut(task).ok_or_else(|| RegistryError::UnknownModel(format!("task '{task}' has no loaded versions")))?;
-        if t.active.as_deref() == Some(version) {
-            return Err(RegistryError::Precondition(format!("{task} version {version} is active; activate another version first")));
-        }
-        let m = t.versions.remove(version).ok_or_else(|| RegistryError::UnknownModel(format!("{task} version {version} is not loaded")))?;
-        t.history.retain(|v| v != version);
-        if t.versions.is_empty() {
-            snap.tasks.remove(task);
-        }
+        let out = change(&mut snap)?;
         self.snapshot.store(Arc::new(snap));
-        Ok(m)
+        Ok(out)
     }
+}
+
+fn task_mut<'a>(snap: &'a mut Snapshot, task: &str) -> Result<&'a mut TaskModels, RegistryError> {
+    snap.tasks.get_mut(task).ok_or_else(|| RegistryError::UnknownModel(format!("task '{task}' has no loaded versions")))
 }
 
 fn set_active(t: &mut TaskModels, version: &str) {

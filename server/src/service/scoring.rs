@@ -94,9 +94,10 @@ impl Scorer {
         self.registry.active(task).ok_or_else(|| ServiceError::UnknownTask { task: clip(task), known: self.registry.tasks().join(", ") })
     }
 
-    /// Request-level checks, done before a request is queued.
-    pub fn check(&self, req: &proto::ScoreRequest) -> Result<(), ServiceError> {
-        self.model(&req.task)?;
+    /// Request-level checks, done when a request is queued and again when it is scored;
+    /// returns the task's active model.
+    pub fn check(&self, req: &proto::ScoreRequest) -> Result<Arc<LoadedModel>, ServiceError> {
+        let model = self.model(&req.task)?;
         if req.frames.is_empty() {
             return Err(ServiceError::InvalidArgument { field: "frames", reason: "no frames".into() });
         }
@@ -106,7 +107,7 @@ impl Scorer {
                 reason: format!("{} frames, at most {} per request", req.frames.len(), self.limits.max_frames),
             });
         }
-        Ok(())
+        Ok(model)
     }
 
     /// Scores one request on its own (blocking).
@@ -120,7 +121,7 @@ impl Scorer {
         let mut out: Vec<Result<proto::ScoreResponse, ServiceError>> = Vec::with_capacity(reqs.len());
         let mut actives: Vec<Option<Arc<LoadedModel>>> = Vec::with_capacity(reqs.len());
         for req in reqs {
-            match self.check(req).and_then(|()| self.model(&req.task)) {
+            match self.check(req) {
                 Ok(m) => {
                     out.push(Ok(proto::ScoreResponse { sequence: req.sequence, results: vec![proto::FrameResult::default(); req.frames.len()] }));
                     actives.push(Some(m));
@@ -166,7 +167,6 @@ impl Scorer {
             }
         }
         drop(episodes);
-        let frame_of = |p: &Pending| &reqs[p.req].frames[p.frame];
         let mut buffers = self.buffers.lock().ok().and_then(|mut b| b.pop()).unwrap_or_default();
         let outcome = progress(&mut buffers, reqs, &batches, &pending);
         if let Ok(mut b) = self.buffers.lock() {
@@ -175,7 +175,7 @@ impl Scorer {
         if let Ok(mut episodes) = self.lock() {
             for (p, (score, subtask, done_now, after)) in pending.iter().zip(&outcome) {
                 let (m, _) = &batches[p.batch];
-                let frame = frame_of(p);
+                let frame = &reqs[p.req].frames[p.frame];
                 if let Ok(resp) = &mut out[p.req] {
                     if !(score.reward.is_finite() && score.distance.is_finite() && score.goal_prob.is_finite()) {
                         // Never hand a NaN to an RL learner: refuse the frame instead.
@@ -395,23 +395,21 @@ fn score_missing(
     let mut keys: Vec<_> = need.keys().copied().collect();
     keys.sort_unstable();
     let (scratch, scores) = buffers;
-    {
-        for key @ (b, s) in keys {
-            let rows = &need[&key];
-            let (m, batch) = &batches[b];
-            let stage = &m.stages[s as usize];
-            if rows.len() == batch.len {
-                stage.score_fast(batch, scratch, scores);
-            } else {
-                let mut sub = GraphBatch::new(&m.model.scene);
-                for &r in rows {
-                    sub.extend_from(batch, r);
-                }
-                stage.score_fast(&sub, scratch, scores);
+    for key @ (b, s) in keys {
+        let rows = &need[&key];
+        let (m, batch) = &batches[b];
+        let stage = &m.stages[s as usize];
+        if rows.len() == batch.len {
+            stage.score_fast(batch, scratch, scores);
+        } else {
+            let mut sub = GraphBatch::new(&m.model.scene);
+            for &r in rows {
+                sub.extend_from(batch, r);
             }
-            for (&r, sc) in rows.iter().zip(scores.iter()) {
-                cache.insert((b, s, r), *sc);
-            }
+            stage.score_fast(&sub, scratch, scores);
+        }
+        for (&r, sc) in rows.iter().zip(scores.iter()) {
+            cache.insert((b, s, r), *sc);
         }
     }
 }
