@@ -13,7 +13,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.vector import VectorEnv, VectorWrapper
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
 from .client import Result, RewardClient
 from .scene import SceneObjects, info_scene
@@ -38,7 +38,10 @@ class _ScoredByService:
         task: str,
         scene_fn: Callable[[dict[str, Any]], SceneObjects],
         episode_prefix: str | None,
+        subtask: int | None = None,
     ) -> None:
+        #: Subtask every episode starts in (per-subtask training); None: the service's (0).
+        self.start_subtask = subtask
         self.client = target if isinstance(target, RewardClient) else RewardClient(target)
         self.task = task
         self.scene_fn = scene_fn
@@ -66,14 +69,17 @@ class LearnedReward(_ScoredByService, gym.Wrapper):
         *,
         scene_fn: Callable[[dict[str, Any]], SceneObjects] = info_scene,
         episode_prefix: str | None = None,
+        subtask: int | None = None,
     ) -> None:
         gym.Wrapper.__init__(self, env)
-        self._connect(target, task, scene_fn, episode_prefix)
+        self._connect(target, task, scene_fn, episode_prefix, subtask)
         self._episode = ""
         self._step = 0
 
     def _score(self, info: dict[str, Any], *, reset: bool, end: bool) -> Result:
         frame = {"episode": self._episode, "step": self._step, "objects": self.scene_fn(info), "reset": reset, "end": end}
+        if reset and self.start_subtask is not None:
+            frame["subtask"] = self.start_subtask
         return _check(self.client.score(self.task, [frame])[0])
 
     @staticmethod
@@ -106,8 +112,13 @@ class LearnedReward(_ScoredByService, gym.Wrapper):
 class LearnedRewardVector(_ScoredByService, VectorWrapper):
     """Vector-env wrapper: one ``Score`` call per step for every sub-env.
 
-    Handles gymnasium's default next-step autoreset: the step after an episode ends is the
-    first frame of the next episode (sent with ``reset``), and its reward is 0.
+    Handles both of gymnasium's autoreset modes:
+    - next-step (the default): the step after an episode ends is the first frame of the
+      next episode (sent with ``reset``), and its reward is 0;
+    - same-step (what stable-baselines3 expects): a sub-env that ends returns its reset
+      observation at once, with the final step's info in ``infos["final_info"]``; its final
+      frame (``end``) and the next episode's first frame (``reset``) go in the same call, and
+      the step's reward and ``info`` fields are the final frame's.
     """
 
     def __init__(
@@ -118,13 +129,15 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
         *,
         scene_fn: Callable[[dict[str, Any]], SceneObjects] = info_scene,
         episode_prefix: str | None = None,
+        subtask: int | None = None,
     ) -> None:
         VectorWrapper.__init__(self, env)
-        self._connect(target, task, scene_fn, episode_prefix)
+        self._connect(target, task, scene_fn, episode_prefix, subtask)
         n = self.num_envs
         self._episode = [""] * n
         self._step = np.zeros(n, dtype=np.int64)
         self._autoreset = np.zeros(n, dtype=bool)
+        self._same_step = env.metadata.get("autoreset_mode") == AutoresetMode.SAME_STEP
 
     def _new_episode(self, i: int) -> None:
         self._episode[i] = self._new_episode_id()
@@ -138,10 +151,7 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
 
     def _score_all(self, infos: dict[str, Any], resets: np.ndarray, ends: np.ndarray) -> list[Result]:
         scenes = self._scenes(infos)
-        frames = [
-            {"episode": self._episode[i], "step": int(self._step[i]), "objects": scenes[i], "reset": bool(resets[i]), "end": bool(ends[i])}
-            for i in range(self.num_envs)
-        ]
+        frames = [self._frame(i, scenes[i], reset=bool(resets[i]), end=bool(ends[i])) for i in range(self.num_envs)]
         return [_check(r) for r in self.client.score(self.task, frames)]
 
     @staticmethod
@@ -164,8 +174,40 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
         self._annotate(infos, self._score_all(infos, np.ones(n, dtype=bool), np.zeros(n, dtype=bool)))
         return obs, infos
 
+    def _frame(self, i: int, objects: SceneObjects, *, reset: bool, end: bool) -> dict[str, Any]:
+        frame = {"episode": self._episode[i], "step": int(self._step[i]), "objects": objects, "reset": reset, "end": end}
+        if reset and self.start_subtask is not None:
+            frame["subtask"] = self.start_subtask
+        return frame
+
+    def _step_same_step(self, obs, env_rewards, terminated, truncated, infos):
+        ended = np.logical_or(terminated, truncated)
+        scenes = self._scenes(infos)
+        final = infos.get("final_info", {}).get("scene") if ended.any() else None
+        frames, mine = [], []
+        for i in range(self.num_envs):
+            self._step[i] += 1
+            if ended[i]:
+                if final is None or final[i] is None:
+                    raise KeyError("same-step autoreset infos have no final_info['scene'] for an ended sub-env")
+                mine.append(len(frames))
+                frames.append(self._frame(i, self.scene_fn({"scene": final[i]}), reset=False, end=True))
+                self._new_episode(i)
+                frames.append(self._frame(i, scenes[i], reset=True, end=False))
+            else:
+                mine.append(len(frames))
+                frames.append(self._frame(i, scenes[i], reset=False, end=False))
+        results = [_check(r) for r in self.client.score(self.task, frames)]
+        step_results = [results[k] for k in mine]
+        infos["env_reward"] = np.asarray(env_rewards)
+        self._annotate(infos, step_results)
+        rewards = np.array([r.reward for r in step_results], dtype=np.float32)
+        return obs, rewards, terminated, truncated, infos
+
     def step(self, actions):
         obs, env_rewards, terminated, truncated, infos = self.env.step(actions)
+        if self._same_step:
+            return self._step_same_step(obs, env_rewards, terminated, truncated, infos)
         resets = self._autoreset.copy()
         for i in range(self.num_envs):
             if resets[i]:

@@ -1,0 +1,153 @@
+"""ManiSkill3 envs as the workers use them.
+
+:class:`ManiSkillEnv` makes a CPU ManiSkill3 env (``num_envs=1``, torch tensors) a plain
+numpy gymnasium env whose ``info`` carries the scene (``info["scene"]``), the stage
+predicates, ``success`` and the simulator's dense reward (``env_reward``), so
+:class:`~gordon_client.wrappers.LearnedReward` scores it like any other env.
+:func:`make_vector_env` runs several in ``AsyncVectorEnv(context="spawn")`` (ManiSkill's CPU
+backend refuses ``num_envs > 1``, and forked SAPIEN processes hang). For GPU-batched envs,
+:class:`ManiSkillSceneVector` adds the scenes of all sub-envs to a ``ManiSkillVectorEnv``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorWrapper
+
+from .scene import SceneExtractor
+from .stages import stage_predicates
+
+#: The tasks with motion-planning solutions, and the model name each one's bundle is served as.
+TASKS = {
+    "StackCube-v1": "stackcube",
+    "StackPyramid-v1": "stackpyramid",
+    "PegInsertionSide-v1": "peginsertionside",
+    "PlugCharger-v1": "plugcharger",
+    "PullCubeTool-v1": "pullcubetool",
+    "PlaceSphere-v1": "placesphere",
+    "PickCube-v1": "pickcube",
+    "PushCube-v1": "pushcube",
+}
+
+
+def task_name(env_id: str) -> str:
+    return TASKS.get(env_id) or env_id.split("-v")[0].lower()
+
+
+def _np(x: Any) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+
+class ManiSkillEnv(gym.Wrapper):
+    """A single CPU ManiSkill3 env with numpy I/O and the scene in ``info``."""
+
+    def __init__(self, env: gym.Env, scene_method: str | None = None) -> None:
+        super().__init__(env)
+        u = env.unwrapped
+        if int(getattr(u, "num_envs", 1)) != 1:
+            raise ValueError("ManiSkillEnv wraps one env; use ManiSkillSceneVector for GPU-batched envs")
+        self.observation_space = u.single_observation_space
+        self.action_space = u.single_action_space
+        self.extractor = SceneExtractor(env, scene_method)
+
+    def _info(self, raw: dict[str, Any], reward: Any = None) -> dict[str, Any]:
+        stages, success = stage_predicates(self.env, raw if "success" in raw else None)
+        info = {
+            "scene": self.extractor.extract()[0],
+            "stages": stages[0],
+            "success": bool(success[0]),
+            "elapsed_steps": int(_np(raw.get("elapsed_steps", 0)).reshape(-1)[0]),
+        }
+        if reward is not None:
+            info["env_reward"] = float(_np(reward).reshape(-1)[0])
+        return info
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, raw = self.env.reset(seed=seed, options=options)
+        return _np(obs).reshape(-1).astype(np.float32), self._info(raw)
+
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, raw = self.env.step(np.asarray(action, dtype=np.float32))
+        info = self._info(raw, reward)
+        return (
+            _np(obs).reshape(-1).astype(np.float32),
+            info["env_reward"],
+            bool(_np(terminated).reshape(-1)[0]),
+            bool(_np(truncated).reshape(-1)[0]),
+            info,
+        )
+
+    # The simulator state API, for demos' start states and subtask start states.
+    def get_state(self) -> np.ndarray:
+        return _np(self.env.unwrapped.get_state()).reshape(-1)
+
+    def set_state(self, state: np.ndarray) -> np.ndarray:
+        """Restores a state from :meth:`get_state`; returns the observation there."""
+        import torch
+
+        u = self.env.unwrapped
+        u.set_state(torch.as_tensor(np.asarray(state, dtype=np.float32)[None]))
+        return _np(u.get_obs()).reshape(-1).astype(np.float32)
+
+
+def make_env(
+    env_id: str,
+    *,
+    control_mode: str = "pd_joint_delta_pos",
+    reward_mode: str = "normalized_dense",
+    max_episode_steps: int | None = None,
+    scene_method: str | None = None,
+    **kwargs: Any,
+) -> ManiSkillEnv:
+    """One CPU ManiSkill3 env with state observations (importable for ``spawn``)."""
+    import mani_skill.envs  # noqa: F401  (registers the envs)
+
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
+    env = gym.make(
+        env_id,
+        obs_mode="state",
+        control_mode=control_mode,
+        reward_mode=reward_mode,
+        sim_backend="physx_cpu",
+        render_mode=None,
+        **kwargs,
+    )
+    return ManiSkillEnv(env, scene_method)
+
+
+def make_vector_env(env_id: str, num_envs: int, *, same_step: bool = True, **kwargs: Any) -> AsyncVectorEnv:
+    """``num_envs`` CPU envs in spawned processes. ``same_step`` autoreset (the default)
+    is what stable-baselines3 expects; the final frame's scene is in ``final_info``."""
+    fns = [functools.partial(make_env, env_id, **kwargs) for _ in range(num_envs)]
+    mode = AutoresetMode.SAME_STEP if same_step else AutoresetMode.NEXT_STEP
+    return AsyncVectorEnv(fns, context="spawn", autoreset_mode=mode, shared_memory=False)
+
+
+class ManiSkillSceneVector(VectorWrapper):
+    """GPU-batched ManiSkill3 (a ``ManiSkillVectorEnv``): adds ``infos["scene"]`` (one
+    object list per sub-env, from batched poses) and ``infos["stages"]`` every step."""
+
+    def __init__(self, env: Any, scene_method: str | None = None) -> None:
+        super().__init__(env)
+        self.extractor = SceneExtractor(env, scene_method)
+
+    def _add(self, infos: dict[str, Any]) -> dict[str, Any]:
+        infos["scene"] = self.extractor.extract()
+        infos["stages"], infos["success_flags"] = stage_predicates(self.env)
+        return infos
+
+    def reset(self, **kwargs: Any):
+        obs, infos = self.env.reset(**kwargs)
+        return obs, self._add(infos)
+
+    def step(self, actions: Any):
+        obs, rew, term, trunc, infos = self.env.step(actions)
+        return obs, rew, term, trunc, self._add(infos)

@@ -1,0 +1,82 @@
+"""The simulator's stage predicates per frame (evaluation only, never training input).
+
+Most tasks return their stage predicates from ``evaluate()``; StackPyramid-v1 computes
+"A next to B" and "C on A and B" inside ``evaluate()`` and returns only ``success``, so
+they are recomputed here with the env's own thresholds.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def _np(x: Any) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def _stack_pyramid(env: Any) -> dict[str, Any]:
+    import torch
+
+    pa, pb, pc = env.cubeA.pose.p, env.cubeB.pose.p, env.cubeC.pose.p
+    reach = torch.linalg.norm(2 * env.cube_half_size[:2]) + 0.005
+
+    def placed(offset: Any, cube: Any, on_top: bool) -> Any:
+        ok = torch.linalg.norm(offset[..., :2], axis=1) <= reach
+        if on_top:
+            ok = ok & (torch.abs(offset[..., 2]) > 0.02)
+        return ok & cube.is_static(lin_thresh=1e-2, ang_thresh=0.5) & ~env.agent.is_grasping(cube)
+
+    a_next_b = placed(pa - pb, env.cubeA, False)
+    c_on_b = placed(pb - pc, env.cubeC, True)
+    c_on_a = placed(pa - pc, env.cubeC, True)
+    return {
+        "is_cubeA_grasped": env.agent.is_grasping(env.cubeA),
+        "is_cubeA_next_to_cubeB": a_next_b,
+        "is_cubeC_grasped": env.agent.is_grasping(env.cubeC),
+        "is_cubeC_on_cubeA_and_cubeB": c_on_a & c_on_b,
+    }
+
+
+def _grasped(attr: str) -> Any:
+    def fn(env: Any) -> dict[str, Any]:
+        return {f"is_{attr}_grasped": env.agent.is_grasping(getattr(env, attr))}
+
+    return fn
+
+
+#: Extra predicates for tasks whose ``evaluate()`` hides them (or has none but success).
+HIDDEN_STAGES = {
+    "StackPyramid-v1": _stack_pyramid,
+    "PegInsertionSide-v1": _grasped("peg"),
+    "PlugCharger-v1": _grasped("charger"),
+    "PullCubeTool-v1": _grasped("l_shape_tool"),
+}
+
+
+def _is_stage(name: str) -> bool:
+    """Conditions that hold from the first frame (``*_static``) or restate success are not
+    stage endings."""
+    return "static" not in name and not name.startswith("success")
+
+
+def stage_predicates(env: Any, evaluation: dict[str, Any] | None = None) -> tuple[list[dict[str, bool]], np.ndarray]:
+    """Per sub-env: the boolean predicates (``success`` excluded) and the success flags."""
+    u = env.unwrapped
+    ev = dict(u.evaluate() if evaluation is None else evaluation)
+    env_id = u.spec.id if u.spec is not None else ""
+    if env_id in HIDDEN_STAGES:
+        ev.update(HIDDEN_STAGES[env_id](u))
+    n = int(getattr(u, "num_envs", 1))
+    success = _np(ev.pop("success")).reshape(-1).astype(bool)
+    flags = {}
+    for k, v in ev.items():
+        if not _is_stage(k):
+            continue
+        a = _np(v)
+        if a.dtype == np.bool_ and a.size == n:
+            flags[k] = a.reshape(n)
+    return [{k: bool(v[i]) for k, v in flags.items()} for i in range(n)], success
