@@ -243,6 +243,9 @@ class RewardClient:
         self.backoff = backoff
         #: Reconnects and resumptions so far (for logs and tests).
         self.reconnects = 0
+        #: Frames the service answered (scored or refused) and calls that carried them.
+        self.frames_scored = 0
+        self.score_calls = 0
         opts = [
             ("grpc.enable_retries", 1),
             ("grpc.service_config", _SERVICE_CONFIG),
@@ -275,6 +278,8 @@ class RewardClient:
         return [Result.from_proto(r) for r in resp.results]
 
     def _record(self, task: str, req: pb.ScoreRequest, resp: pb.ScoreResponse) -> None:
+        self.frames_scored += len(resp.results)
+        self.score_calls += 1
         if self.resume:
             self._episodes.record(task, req.frames, resp.results)
 

@@ -69,6 +69,8 @@ class SB3VecEnv(VecEnv):
         return [indices] if isinstance(indices, int) else list(indices)
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        if attr_name == "render_mode":  # asked by VecEnv.__init__; the workers do not render
+            return [None for _ in self._indices(indices)]
         values = self.env.get_attr(attr_name)
         return [values[i] for i in self._indices(indices)]
 

@@ -48,8 +48,21 @@ def _np(x: Any) -> np.ndarray:
 class ManiSkillEnv(gym.Wrapper):
     """A single CPU ManiSkill3 env with numpy I/O and the scene in ``info``."""
 
-    def __init__(self, env: gym.Env, scene_method: str | None = None) -> None:
+    def __init__(
+        self,
+        env: gym.Env,
+        scene_method: str | None = None,
+        *,
+        start_states: np.ndarray | None = None,
+        qpos_noise: float = 0.02,
+    ) -> None:
+        """``start_states`` (``(K, D)``, from :func:`~.starts.subtask_start_states`): every
+        reset restores one of them at random and perturbs the robot's joints by
+        ``N(0, qpos_noise)`` radians (subtask training from perturbed start states)."""
         super().__init__(env)
+        self.start_states = None if start_states is None else np.asarray(start_states, dtype=np.float32)
+        self.qpos_noise = qpos_noise
+        self._rng = np.random.default_rng()
         u = env.unwrapped
         if int(getattr(u, "num_envs", 1)) != 1:
             raise ValueError("ManiSkillEnv wraps one env; use ManiSkillSceneVector for GPU-batched envs")
@@ -71,7 +84,27 @@ class ManiSkillEnv(gym.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, raw = self.env.reset(seed=seed, options=options)
+        if self.start_states is not None:
+            if seed is not None:
+                self._rng = np.random.default_rng(seed)
+            obs = self._restart(self.start_states[self._rng.integers(len(self.start_states))])
+            raw = self.env.unwrapped.get_info()
         return _np(obs).reshape(-1).astype(np.float32), self._info(raw)
+
+    def _restart(self, state: np.ndarray) -> Any:
+        import torch
+
+        u = self.env.unwrapped
+        u.set_state(torch.as_tensor(state[None]))
+        if self.qpos_noise > 0:
+            robot = u.agent.robot
+            qpos = robot.get_qpos()
+            noise = torch.as_tensor(self._rng.normal(0.0, self.qpos_noise, tuple(qpos.shape)), dtype=qpos.dtype)
+            noise[..., -2:] = 0  # keep the gripper as it was (it may be holding the object)
+            robot.set_qpos(qpos + noise)
+            # Controllers track targets: start them at the perturbed pose, not the old one.
+            u.agent.controller.reset()
+        return u.get_obs()
 
     def step(self, action: Any):
         obs, reward, terminated, truncated, raw = self.env.step(np.asarray(action, dtype=np.float32))
@@ -104,6 +137,8 @@ def make_env(
     reward_mode: str = "normalized_dense",
     max_episode_steps: int | None = None,
     scene_method: str | None = None,
+    start_states: np.ndarray | None = None,
+    qpos_noise: float = 0.02,
     **kwargs: Any,
 ) -> ManiSkillEnv:
     """One CPU ManiSkill3 env with state observations (importable for ``spawn``)."""
@@ -120,7 +155,7 @@ def make_env(
         render_mode=None,
         **kwargs,
     )
-    return ManiSkillEnv(env, scene_method)
+    return ManiSkillEnv(env, scene_method, start_states=start_states, qpos_noise=qpos_noise)
 
 
 def make_vector_env(env_id: str, num_envs: int, *, same_step: bool = True, **kwargs: Any) -> AsyncVectorEnv:
