@@ -7,7 +7,8 @@ cd "$(dirname "$0")/.."
 source scripts/lib.sh
 # The same scripts the Docker images run (docker/*.Dockerfile).
 bash scripts/build-server.sh
-bash scripts/setup-python.sh
+# The Python client with the ManiSkill3 extra and the Vulkan driver SAPIEN needs.
+bash scripts/setup-maniskill.sh
 bash scripts/lint-docker.sh
 cargo test --release --locked --workspace
 "$PY" -m ruff check client-py tests

@@ -121,6 +121,15 @@ class Server:
         with urllib.request.urlopen(f"http://{self.metrics_target}/metrics", timeout=10) as r:
             return r.read().decode()
 
+    def metric(self, pattern: str) -> float:
+        """The value of the one sample matching ``pattern`` (a regex of name and labels)."""
+        import re
+
+        m = re.search(rf"^{pattern} (\S+)$", self.metrics(), re.M)
+        if m is None:
+            raise AssertionError(f"no {pattern} in metrics")
+        return float(m.group(1))
+
     def rss_kib(self) -> int:
         for line in pathlib.Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):

@@ -20,8 +20,8 @@ from gymnasium.vector import VectorEnv
 
 Policy = Any
 #: Called between subtasks with (env, env_index, next_subtask); may step the env (e.g. a
-#: motion-planned repositioning) and returns nothing.
-Reposition = Callable[[Any, int, int], None]
+#: motion-planned repositioning) and then returns the latest observation (else None).
+Reposition = Callable[[Any, int, int], Any]
 
 
 def _act(policy: Policy, obs: np.ndarray) -> np.ndarray:
@@ -100,7 +100,9 @@ class SequentialExecutor:
             if done_flags[i] and nxt < len(self.policies):
                 self.stats.switches.append(Switch(self.stats.steps, i, int(subtasks[i]), nxt))
                 if self.reposition is not None:
-                    self.reposition(self.env, i, nxt)
+                    moved = self.reposition(self.env, i, nxt)
+                    if moved is not None and not self.vector:
+                        obs = self._obs = moved
                 self.active[i] = nxt
                 self._start(i, nxt)
         return obs, reward, terminated, truncated, info

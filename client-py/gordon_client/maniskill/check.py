@@ -1,6 +1,6 @@
 """Set-up check: a ManiSkill3 env resets on the CPU backend and its scene extracts.
 
-    python -m gordon_client.maniskill.check [--env StackCube-v1]
+python -m gordon_client.maniskill.check [--env StackCube-v1]
 """
 
 from __future__ import annotations

@@ -37,7 +37,6 @@ from .envs import TASKS
 from .scene import SceneExtractor
 from .stages import stage_predicates
 
-
 FAILURE_SEED_OFFSET = 1_000_000
 
 
@@ -205,7 +204,9 @@ def collect(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m gordon_client.maniskill.collect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m gordon_client.maniskill.collect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--env", required=True, choices=sorted(TASKS))
     p.add_argument("--episodes", type=int, default=25, help="successful demonstrations")
     p.add_argument("--out", type=pathlib.Path, required=True)

@@ -44,7 +44,6 @@ def _np(x: Any) -> np.ndarray:
     return np.asarray(x)
 
 
-
 class ManiSkillEnv(gym.Wrapper):
     """A single CPU ManiSkill3 env with numpy I/O and the scene in ``info``."""
 

@@ -80,3 +80,35 @@ def stage_predicates(env: Any, evaluation: dict[str, Any] | None = None) -> tupl
         if a.dtype == np.bool_ and a.size == n:
             flags[k] = a.reshape(n)
     return [{k: bool(v[i]) for k, v in flags.items()} for i in range(n)], success
+
+
+#: Each task's stages in the order a solution passes them (success is the last stage).
+STAGE_ORDER = {
+    "StackCube-v1": ["is_cubeA_grasped", "is_cubeA_on_cubeB"],
+    "StackPyramid-v1": ["is_cubeA_grasped", "is_cubeA_next_to_cubeB", "is_cubeC_grasped", "is_cubeC_on_cubeA_and_cubeB"],
+    "PegInsertionSide-v1": ["is_peg_grasped"],
+    "PlugCharger-v1": ["is_charger_grasped"],
+    "PullCubeTool-v1": ["is_l_shape_tool_grasped"],
+    "PlaceSphere-v1": ["is_obj_grasped", "is_obj_on_bin"],
+    "PickCube-v1": ["is_grasped", "is_obj_placed"],
+    "PushCube-v1": [],
+}
+
+
+def cumulative_stages(env_id: str, stages: list[dict[str, bool]], success: list[bool]) -> list[bool]:
+    """For one episode: was stage 1 reached, then 1 → 2, …, then success, in order?
+
+    Stage ``k`` counts when every stage ``j ≤ k`` first held at a frame no earlier than
+    stage ``j − 1`` first held."""
+    order = STAGE_ORDER.get(env_id, [])
+    firsts: list[int | None] = []
+    for name in order:
+        firsts.append(next((t for t, s in enumerate(stages) if s.get(name, False)), None))
+    firsts.append(next((t for t, s in enumerate(success) if s), None))
+    out, last = [], -1
+    for t in firsts:
+        ok = t is not None and t >= last and (not out or out[-1])
+        out.append(ok)
+        if ok:
+            last = t
+    return out

@@ -90,7 +90,9 @@ def _episode_logger(out: pathlib.Path, n: int) -> Any:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m gordon_client.maniskill.train_sac", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m gordon_client.maniskill.train_sac", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--env", required=True, choices=sorted(TASKS))
     p.add_argument("--server", default="127.0.0.1:50051", help="reward service address (--reward learned)")
     p.add_argument("--task", help="served task name (default: the env's, e.g. stackcube)")

@@ -1,0 +1,154 @@
+"""ManiSkill3 smoke test (real simulator, real server, real SAC): motion-planned StackCube
+demos → a small model → served → a few hundred SAC steps whose every reward comes from the
+server → the learned reward rises along held-out demos; and the extracted boxes match
+the simulator's poses. Needs scripts/setup-maniskill.sh (CI runs it)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/setup-maniskill.sh")
+
+from gordon_client import RewardClient
+
+from conftest import CONFIGS, serve, train
+from stats import spearman_with_time
+
+ENV = "StackCube-v1"
+TASK = "stackcube"
+
+
+def run_module(module: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *args], check=True, capture_output=True, text=True, timeout=timeout)
+
+
+def read_episodes(path: pathlib.Path) -> dict[str, list[dict]]:
+    eps: dict[str, list[dict]] = {}
+    for line in path.read_text().splitlines():
+        fr = json.loads(line)
+        eps.setdefault(fr["episode"], []).append(fr)
+    return eps
+
+
+@pytest.fixture(scope="module")
+def stackcube(tmp_path_factory) -> dict:
+    base = tmp_path_factory.mktemp("maniskill")
+    demos, held_out = base / "demos", base / "held-out"
+    run_module("gordon_client.maniskill.collect", "--env", ENV, "--episodes", "5", "--failures", "3", "--out", str(demos), "--no-progress")
+    run_module(
+        "gordon_client.maniskill.collect", "--env", ENV, "--episodes", "2", "--seed", "9000", "--out", str(held_out), "--no-progress"
+    )
+    models = base / "models"
+    summary = train(demos, models / TASK, TASK, CONFIGS / "maniskill-smoke.json")
+    return {"base": base, "demos": demos, "held_out": held_out, "models": models, "summary": summary}
+
+
+def test_collected_demos_have_boxes_stages_and_states(stackcube):
+    demos = read_episodes(stackcube["demos"] / "demos.jsonl")
+    assert len(demos) == 5
+    states = np.load(stackcube["demos"] / "states.npz")
+    for ep, frames in demos.items():
+        assert frames[-1]["success"] and not frames[0]["success"]
+        assert [f["step"] for f in frames] == list(range(len(frames)))
+        ids = [o["id"] for o in frames[0]["objects"]]
+        assert {"cubeA", "cubeB", "table-workspace", "panda_hand"} <= set(ids) and "ground" not in ids
+        assert all([o["id"] for o in f["objects"]] == ids for f in frames), "ids are stable"
+        # The simulator's stage predicates: grasped at some point, A on B at the end.
+        assert any(f["stages"]["is_cubeA_grasped"] for f in frames)
+        assert frames[-1]["stages"]["is_cubeA_on_cubeB"]
+        assert states[ep].shape[0] == len(frames)
+    summary = json.loads((stackcube["demos"] / "collection.json").read_text())
+    assert summary["demos"] == 5 and summary["env"] == ENV
+
+
+def test_boxes_match_simulator_poses():
+    from gordon_client.maniskill.envs import make_env
+    from gordon_client.maniskill.scene import SceneExtractor
+
+    env = make_env(ENV)
+    rng = np.random.default_rng(0)
+    for seed in range(3):
+        env.reset(seed=seed)
+        for _ in range(5):
+            _, _, _, _, info = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        u = env.unwrapped
+        boxes = {o["id"]: o for o in info["scene"]}
+        for name in ("cubeA", "cubeB"):
+            actor = getattr(u, name)
+            p = actor.pose.p.numpy().reshape(-1)
+            w, x, y, z = actor.pose.q.numpy().reshape(-1)
+            half = float(u.cube_half_size[0])
+            o = boxes[name]
+            assert o["class"] == "cube" and o["robot"] is False
+            np.testing.assert_allclose(o["center"], p, atol=2e-4)
+            # A cube lying flat, turned by yaw θ: its AABB is h(|cos θ| + |sin θ|) wide.
+            assert abs(1 - 2 * (x * x + y * y)) > 0.999, "cube still flat on the table"
+            yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            wide = half * (abs(math.cos(yaw)) + abs(math.sin(yaw)))
+            np.testing.assert_allclose(o["half_extents"], [wide, wide, half], atol=3e-4)
+        links = {link.name for link in u.agent.robot.links if link._objs[0].get_collision_shapes()}
+        robot_ids = {o["id"] for o in info["scene"] if o["robot"]}
+        assert robot_ids == links and "panda_hand_tcp" not in robot_ids
+        # The GPU-sim method (local boxes moved by batched poses) bounds the exact boxes.
+        posed = {o["id"]: o for o in SceneExtractor(env, "posed").extract()[0]}
+        for oid, o in boxes.items():
+            lo, hi = np.subtract(o["center"], o["half_extents"]), np.add(o["center"], o["half_extents"])
+            plo = np.subtract(posed[oid]["center"], posed[oid]["half_extents"])
+            phi = np.add(posed[oid]["center"], posed[oid]["half_extents"])
+            assert (plo <= lo + 1e-4).all() and (phi >= hi - 1e-4).all(), oid
+    env.close()
+
+
+def test_sac_rewards_come_from_the_server_and_reward_rises_on_held_out_demos(stackcube):
+    base = stackcube["base"]
+    with serve(stackcube["models"]) as s:
+        frames_metric = rf'gordon_frames_scored_total\{{task="{TASK}",version="1"\}}'
+        run = base / "sac"
+        res = run_module(
+            "gordon_client.maniskill.train_sac",
+            "--env", ENV, "--server", s.target, "--task", TASK, "--steps", "300", "--num-envs", "2",
+            "--learning-starts", "100", "--batch-size", "64", "--max-episode-steps", "50",
+            "--checkpoint-every", "200", "--out", str(run),
+        )  # fmt: skip
+        summary = json.loads(res.stdout.strip().splitlines()[-1])
+        assert summary["env_steps"] == 300 and summary["reward"] == "learned"
+        # Every SAC step's reward came from the server: one frame per sub-env per step, plus
+        # the first frame of each episode (2 at the start, one more per ended episode).
+        episodes = list(csv.DictReader((run / "episodes.csv").open()))
+        assert len(episodes) == summary["episodes"] == 6  # 2 envs × 150 steps / 50
+        expected = summary["env_steps"] + 2 + len(episodes)
+        assert summary["frames_scored"] == expected
+        assert s.metric(frames_metric) == expected
+        # SAC's training return is the learned reward (negative distance), not the env's.
+        for ep in episodes:
+            assert float(ep["train_return"]) < 0 < float(ep["env_return"])
+        assert (run / "sac_final.zip").is_file() and (run / "progress.csv").is_file()
+        assert list((run / "checkpoints").glob("sac_*_steps.zip")) and list((run / "tb").rglob("events.*"))
+
+        # The learned reward rises along held-out motion-planned demos.
+        with RewardClient(s.target, resume=False) as c:
+            for ep, frames in read_episodes(stackcube["held_out"] / "demos.jsonl").items():
+                wire = [
+                    {"episode": f"held-{ep}", "step": f["step"], "objects": f["objects"], "reset": i == 0} for i, f in enumerate(frames)
+                ]
+                rewards = [r.reward for r in c.score(TASK, wire)]
+                rho = spearman_with_time(rewards)
+                assert rho >= 0.8, f"{ep}: Spearman {rho:.3f} of the learned reward with time"
+
+        # The trained policy evaluates with the simulator's predicates.
+        out = base / "eval.json"
+        run_module(
+            "gordon_client.maniskill.evaluate", "--env", ENV, "--policy", str(run / "sac_final.zip"),
+            "--episodes", "2", "--seeds", "0", "--max-episode-steps", "30", "--out", str(out), "--no-progress",
+        )  # fmt: skip
+        report = json.loads(out.read_text())
+        assert set(report["stages"]) == {"S1", "S1→S2", "success"}
+        assert report["per_seed"][0]["episodes"] == 2 and 0.0 <= report["success"]["mean"] <= 1.0
