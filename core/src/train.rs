@@ -136,6 +136,47 @@ fn goal_frames(len: usize, fraction: f32) -> usize {
     ((fraction * len as f32).ceil() as usize).clamp(1, len)
 }
 
+/// The training progress bar (hidden unless `progress`), prefixed `train {label}`.
+pub(crate) fn progress_bar(label: &str, steps: usize, progress: bool) -> ProgressBar {
+    let bar = if progress { ProgressBar::new(steps as u64) } else { ProgressBar::hidden() };
+    bar.set_style(ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:40} {pos}/{len} steps {msg}").unwrap());
+    bar.set_prefix(format!("train {label}"));
+    bar
+}
+
+/// One TCC batch: `b` distinct sequences (of lengths `lens`), each with `f` sorted frame
+/// indices (without replacement when the sequence is long enough).
+pub(crate) fn sample_batch(rng: &mut ChaCha8Rng, lens: &[usize], b: usize, f: usize) -> Vec<(usize, Vec<usize>)> {
+    index::sample(rng, lens.len(), b)
+        .into_iter()
+        .map(|demo| {
+            let len = lens[demo];
+            let mut idx: Vec<usize> = if len >= f { index::sample(rng, len, f).into_vec() } else { (0..f).map(|_| rng.random_range(0..len)).collect() };
+            idx.sort_unstable();
+            (demo, idx)
+        })
+        .collect()
+}
+
+/// `s = 1 / mean_k ‖z_k¹ − z_g‖` with `z_g` the mean final embedding (DESIGN 2.5), from
+/// each training sequence's embeddings. Returns `(z_g, s)`.
+pub fn goal_and_scale(train_z: &[Vec<Vec<f32>>]) -> (Vec<f32>, f32) {
+    let d = train_z[0][0].len();
+    let mut goal = vec![0.0f32; d];
+    for z in train_z {
+        for (gv, v) in goal.iter_mut().zip(z.last().unwrap()) {
+            *gv += v / train_z.len() as f32;
+        }
+    }
+    let start_dist = train_z.iter().map(|z| l2(&z[0], &goal)).sum::<f32>() / train_z.len() as f32;
+    (goal, 1.0 / start_dist.max(1e-6))
+}
+
+/// Euclidean distance.
+pub fn l2(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt()
+}
+
 /// Frames `start..=end` of an episode: a whole demo, or one subtask's segment of it.
 #[derive(Debug, Clone, Copy)]
 pub struct Segment<'a> {
@@ -193,9 +234,8 @@ fn fit_stage(
     let mut optim = AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay))).init();
     let b = cfg.batch_demos.min(prepared.len());
     let f = cfg.frames_per_demo;
-    let bar = if progress { ProgressBar::new(steps as u64) } else { ProgressBar::hidden() };
-    bar.set_style(ProgressStyle::with_template("{prefix} [{elapsed_precise}] {bar:40} {pos}/{len} steps {msg}").unwrap());
-    bar.set_prefix(format!("train {label}"));
+    let lens: Vec<usize> = prepared.iter().map(|(_, seg)| seg.len()).collect();
+    let bar = progress_bar(label, steps, progress);
     let mut losses = Vec::new();
     let mut acc = [0.0f32; 8];
     let mut acc_n = 0usize;
@@ -204,11 +244,9 @@ fn fit_stage(
     for step in 1..=steps {
         batch.clear();
         let (mut times, mut tb, mut tc, mut tp) = (Vec::with_capacity(b * f), vec![], vec![], vec![]);
-        for demo in index::sample(rng, prepared.len(), b) {
+        for (demo, idx) in sample_batch(rng, &lens, b, f) {
             let (p, seg) = &prepared[demo];
             let len = seg.len();
-            let mut idx: Vec<usize> = if len >= f { index::sample(rng, len, f).into_vec() } else { (0..f).map(|_| rng.random_range(0..len)).collect() };
-            idx.sort_unstable();
             for &k in &idx {
                 let i = seg.start + k;
                 batch.extend_from(&p.graphs, i);
@@ -264,16 +302,8 @@ fn fit_stage(
     let params = |distance_scale, goal_threshold, rule: &str| RewardParams { distance_scale, beta: cfg.beta, goal_threshold, threshold_rule: rule.into(), goal_fraction: q };
     let probe = RewardModel::new(spec.clone(), cfg.activity, params(1.0, 1.0, ""), vec![0.0; cfg.encoder.embedding], encoder.clone(), cls_cfg.init(&inf), inf.clone());
     let train_z: Vec<Vec<Vec<f32>>> = train.iter().map(|s| slice(probe.embed_trajectory(s.episode), s)).collect();
-    let d = cfg.encoder.embedding;
-    let mut goal = vec![0.0f32; d];
-    for z in &train_z {
-        for (gv, v) in goal.iter_mut().zip(z.last().unwrap()) {
-            *gv += v / train_z.len() as f32;
-        }
-    }
-    let dist = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f32>().sqrt();
-    let start_dist = train_z.iter().map(|z| dist(&z[0], &goal)).sum::<f32>() / train_z.len() as f32;
-    let distance_scale = 1.0 / start_dist.max(1e-6);
+    let (goal, distance_scale) = goal_and_scale(&train_z);
+    let dist = l2;
 
     // --- goal classifier on frozen embeddings ---
     let classifier = train_classifier(&train_z, cfg, &cls_cfg, rng);
@@ -377,9 +407,20 @@ fn segments<'a>(ep: &'a Episode, boundaries: &[usize]) -> Vec<Segment<'a>> {
 
 /// Trains a task model on `dataset` and writes `out/<version>/` (with one model per
 /// discovered subtask when `cfg.subtasks` is `auto`).
-pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progress: bool) -> Result<TrainOutcome, TrainError> {
+/// The trainer's view of a dataset: the seeded shuffle of successful demos split into
+/// training and held-out validation demos, the failures, and the scene spec fitted on
+/// every frame (each frame checked against it).
+pub(crate) struct Split<'a> {
+    pub train: Vec<&'a Episode>,
+    pub val: Vec<&'a Episode>,
+    pub failures: Vec<&'a Episode>,
+    pub spec: SceneSpec,
+}
+
+/// Validates `cfg`, seeds the run's RNG with `cfg.seed` and splits `dataset` as the trainer
+/// does. The RNG continues into training.
+pub(crate) fn split<'a>(dataset: &'a Dataset, cfg: &TrainConfig) -> Result<(Split<'a>, ChaCha8Rng), TrainError> {
     cfg.validate().map_err(TrainError::Config)?;
-    let started = Instant::now();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut successes: Vec<&Episode> = dataset.successes().filter(|e| e.len() >= 4).collect();
     let failures: Vec<&Episode> = dataset.failures().filter(|e| !e.is_empty()).collect();
@@ -392,6 +433,23 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
     let spec = SceneSpec::fit(dataset.box_dim, dataset.episodes.iter().flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice())));
     tracing::info!(train = train.len(), validation = val.len(), failures = failures.len(), classes = spec.classes.len(), slots = spec.slots.len(), nodes = spec.max_objects, "training on {dataset}");
     dataset.episodes.iter().flat_map(|e| &e.frames).try_for_each(|f| spec.check(&f.objects).map_err(|e| TrainError::Data(format!("episode '{}' step {}: {e}", f.episode, f.step))))?;
+    Ok((Split { train, val, failures, spec }, rng))
+}
+
+/// Trains the full-task model exactly as [`train`] does (same split, RNG stream and
+/// stages), without subtasks and without writing a bundle: the in-memory model holds the
+/// bytes the bundle would. `label` names the progress bar and log lines.
+pub fn train_model(dataset: &Dataset, cfg: &TrainConfig, label: &str, progress: bool) -> Result<(RewardModel, TrainReport), TrainError> {
+    let (Split { train, val, failures, spec }, mut rng) = split(dataset, cfg)?;
+    let (train_whole, val_whole): (Vec<Segment>, Vec<Segment>) = (train.iter().map(|e| Segment::whole(e)).collect(), val.iter().map(|e| Segment::whole(e)).collect());
+    let full = fit_stage(label, &train_whole, &val_whole, &failures, &spec, cfg, cfg.steps, cfg.classifier.negative_fraction, &mut rng, progress);
+    let model = RewardModel::new(spec, cfg.activity, full.params.clone(), full_goal(&full), full.encoder, full.head.classifier, device::inference());
+    Ok((model, full.report))
+}
+
+pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progress: bool) -> Result<TrainOutcome, TrainError> {
+    let started = Instant::now();
+    let (Split { train, val, failures, spec }, mut rng) = split(dataset, cfg)?;
 
     let (train_whole, val_whole): (Vec<Segment>, Vec<Segment>) = (train.iter().map(|e| Segment::whole(e)).collect(), val.iter().map(|e| Segment::whole(e)).collect());
     let full = fit_stage("full", &train_whole, &val_whole, &failures, &spec, cfg, cfg.steps, cfg.classifier.negative_fraction, &mut rng, progress);
