@@ -2,18 +2,21 @@
 //!
 //! Scene graphs of detected objects, activity-weighted pooling with robot masking, the
 //! GraphTransformer encoder, TCC + reconstruction training, the learned reward and the
-//! versioned model bundle. Nothing here knows about gRPC; the service crate builds on it.
+//! versioned model bundle; the evaluation harness (detection noise, the GraphIRL baseline, ρ). Nothing here knows about gRPC; the service crate builds on it.
 
 pub mod activity;
+pub mod baseline;
 pub mod bundle;
 pub mod config;
 pub mod dataset;
 pub mod device;
 pub mod discovery;
+pub mod eval;
 pub mod fast;
 pub mod loss;
 pub mod metrics;
 pub mod model;
+pub mod noise;
 pub mod reward;
 pub mod scene;
 pub mod train;
