@@ -32,6 +32,9 @@ enum Command {
     Profile(commands::profile::ProfileArgs),
     /// Discover subtasks from a full-task model's reward profiles over demos.
     Discover(commands::discover::DiscoverArgs),
+    /// Reward-quality report: ρ on validation successes vs failures, clean and under detection
+    /// noise, for ours, the robot-included ablation and a GraphIRL-style baseline.
+    Eval(commands::eval::EvalArgs),
     /// Load generator: N concurrent streams × batch B against a server; JSON summary last.
     BenchLoad(commands::bench_load::BenchLoadArgs),
 }
@@ -170,6 +173,7 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => commands::train::run(args),
         Command::Profile(args) => commands::profile::run(args),
         Command::Discover(args) => commands::discover::run(args),
+        Command::Eval(args) => commands::eval::run(args),
         Command::BenchLoad(args) => commands::bench_load::run(args),
         Command::Serve(args) => {
             let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
