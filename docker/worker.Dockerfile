@@ -5,7 +5,7 @@
 #   docker build -f docker/worker.Dockerfile --build-arg MANISKILL=1 -t gordon-worker:maniskill .
 FROM python:3.11-slim-bookworm
 
-# 1: also install the ManiSkill3 variant (Vulkan drivers, mani-skill, CPU torch, SB3).
+# 1: also install the ManiSkill3 variant (Vulkan drivers, mani-skill, torch, SB3).
 ARG MANISKILL=0
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -17,30 +17,15 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 RUN useradd --uid 10001 --user-group --create-home --shell /usr/sbin/nologin gordon
 
-# ManiSkill3 layer first: it is the heavy, slow-changing one, so client-py edits do not
-# rebuild it. Its Python packages go into the same venv client-py is installed into
-# (setup_python keeps an existing venv). mesa-vulkan-drivers (lavapipe, for SAPIEN's
-# Vulkan renderer) comes from bookworm-backports for its newer Mesa; it is not
-# version-pinned (DL3008) because backports drops superseded versions, so a pin would
-# break the build within weeks. torch is the CPU wheel, from PyTorch's own index.
-# hadolint ignore=DL3008
-RUN if [ "$MANISKILL" = 1 ]; then \
-      echo "deb http://deb.debian.org/debian bookworm-backports main" > /etc/apt/sources.list.d/backports.list \
-   && apt-get update \
-   && apt-get install -y --no-install-recommends -t bookworm-backports mesa-vulkan-drivers \
-   && rm -rf /var/lib/apt/lists/* \
-   && python -m venv "$GORDON_VENV" \
-   && "$GORDON_VENV/bin/python" -m pip install --no-cache-dir \
-        --index-url https://download.pytorch.org/whl/cpu torch==2.8.0 \
-   && "$GORDON_VENV/bin/python" -m pip install --no-cache-dir \
-        mani-skill==3.0.1 stable-baselines3==2.9.2 "numpy<2" ; \
-    fi
-
 WORKDIR /opt/gordon
-COPY scripts/lib.sh scripts/setup-python.sh scripts/
+COPY scripts/lib.sh scripts/setup-python.sh scripts/setup-maniskill.sh scripts/
 COPY client-py/ client-py/
-# The same install CI does (lib.sh's setup_python), into GORDON_VENV=/opt/venv.
-RUN bash scripts/setup-python.sh
+# The same install CI does, into GORDON_VENV=/opt/venv: lib.sh's setup_python, or with
+# MANISKILL=1 scripts/setup-maniskill.sh (Mesa >= 24.3 from bookworm-backports for SAPIEN's
+# Vulkan renderer, client-py[maniskill]: mani-skill 3.0.1, torch, SB3, numpy<2; then a
+# ManiSkill3 env reset as a check).
+RUN if [ "$MANISKILL" = 1 ]; then bash scripts/setup-maniskill.sh && rm -rf /var/lib/apt/lists/*; \
+    else bash scripts/setup-python.sh; fi
 
 USER 10001:10001
 WORKDIR /home/gordon
