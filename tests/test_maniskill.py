@@ -131,7 +131,7 @@ def test_sac_rewards_come_from_the_server_and_reward_rises_on_held_out_demos(sta
         for ep in episodes:
             assert float(ep["train_return"]) < 0 < float(ep["env_return"])
         assert (run / "sac_final.zip").is_file() and (run / "progress.csv").is_file()
-        assert list((run / "checkpoints").glob("sac_*_steps.zip")) and list((run / "tb").rglob("events.*"))
+        assert list((run / "checkpoints").glob("sac_*_steps.zip")) and list(run.glob("events.out.tfevents.*"))
 
         # The learned reward rises along held-out motion-planned demos.
         with RewardClient(s.target, resume=False) as c:
@@ -139,8 +139,12 @@ def test_sac_rewards_come_from_the_server_and_reward_rises_on_held_out_demos(sta
                 wire = [
                     {"episode": f"held-{ep}", "step": f["step"], "objects": f["objects"], "reset": i == 0} for i, f in enumerate(frames)
                 ]
-                rewards = [r.reward for r in c.score(TASK, wire)]
-                rho = spearman_with_time(rewards)
+                rewards = np.array([r.reward for r in c.score(TASK, wire)])
+                # Robot nodes are masked, so the reach phase (about half a demo) scores the
+                # same state: its rewards differ only by float rounding (~1e-7), which
+                # ranks would read as order. Differences under 1e-3 (0.1 % of the start-to-goal
+                # range) are ties.
+                rho = spearman_with_time(np.round(rewards, 3))
                 assert rho >= 0.8, f"{ep}: Spearman {rho:.3f} of the learned reward with time"
 
         # The trained policy evaluates with the simulator's predicates.
@@ -152,3 +156,43 @@ def test_sac_rewards_come_from_the_server_and_reward_rises_on_held_out_demos(sta
         report = json.loads(out.read_text())
         assert set(report["stages"]) == {"S1", "S1→S2", "success"}
         assert report["per_seed"][0]["episodes"] == 2 and 0.0 <= report["success"]["mean"] <= 1.0
+
+
+def test_demo_states_restore_the_recorded_scene(stackcube):
+    """Subtask start states: a recorded simulator state puts the boxes back where the demo
+    recorded them, and the perturbation moves only the arm."""
+    from gordon_client.maniskill.envs import make_env
+
+    demos = read_episodes(stackcube["demos"] / "demos.jsonl")
+    states = np.load(stackcube["demos"] / "states.npz")
+    ep, frames = next(iter(demos.items()))
+    k = len(frames) // 2
+    env = make_env(ENV, start_states=states[ep][k : k + 1], qpos_noise=0.0)
+    _, info = env.reset(seed=0)
+    got = {o["id"]: o for o in info["scene"]}
+    for o in frames[k]["objects"]:
+        np.testing.assert_allclose(got[o["id"]]["center"], o["center"], atol=1e-4, err_msg=o["id"])
+    env.qpos_noise = 0.05
+    _, info = env.reset(seed=1)
+    moved = {o["id"]: o for o in info["scene"]}
+    for name in ("cubeA", "cubeB"):
+        np.testing.assert_allclose(moved[name]["center"], got[name]["center"], atol=1e-4)
+    assert max(abs(moved["panda_hand"]["center"][d] - got["panda_hand"]["center"][d]) for d in range(3)) > 1e-3
+    env.close()
+
+
+def test_motion_planned_reposition_reaches_the_target_configuration():
+    from gordon_client.maniskill.envs import make_env
+    from gordon_client.maniskill.reposition import ARM_JOINTS, MotionPlannedReposition
+
+    env = make_env(ENV)
+    env.reset(seed=3)
+    start = env.unwrapped.agent.robot.get_qpos().numpy().reshape(-1)
+    target = start[:ARM_JOINTS] + np.array([0.4, -0.2, 0.3, 0.25, 0.0, -0.3, 0.4])
+    hook = MotionPlannedReposition({1: target})
+    obs = hook(env, 0, 1)
+    assert obs is not None and hook.log[0][:2] == (1, True) and hook.log[0][2] > 0
+    reached = env.unwrapped.agent.robot.get_qpos().numpy().reshape(-1)[:ARM_JOINTS]
+    assert np.max(np.abs(reached - target)) < 0.05, reached - target
+    assert hook(env, 0, 2) is None  # no target for subtask 2: nothing moves
+    env.close()

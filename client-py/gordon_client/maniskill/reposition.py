@@ -61,6 +61,7 @@ class MotionPlannedReposition:
 
     def _obstacles(self, u: Any, scene: list[dict[str, Any]]) -> np.ndarray:
         tcp = u.agent.tcp.pose.p.cpu().numpy().reshape(-1)
+        base = u.agent.robot.pose.p.cpu().numpy().reshape(-1)
         pts = []
         for o in scene:
             if o["robot"]:
@@ -68,11 +69,9 @@ class MotionPlannedReposition:
             c, h = np.asarray(o["center"]), np.asarray(o["half_extents"])
             if np.all(np.abs(tcp - c) <= h + 0.02):  # held (or touched) by the gripper
                 continue
-            if o["class"] == "table":  # only its top matters, and it is large
-                c, h = c.copy(), h.copy()
-                c[2] += h[2] - 0.005
-                h = np.array([min(h[0], 0.5), min(h[1], 0.5), 0.005])
-                pts.append(_box_points(c, h, 0.05))
+            if o["class"] == "table":  # only its top matters, and not under the robot's base
+                top = _box_points(np.array([c[0], c[1], c[2] + h[2] - 0.005]), np.array([min(h[0], 0.6), min(h[1], 0.6), 0.005]), 0.05)
+                pts.append(top[np.linalg.norm(top[:, :2] - base[:2], axis=1) > 0.25])
                 continue
             pts.append(_box_points(c, h))
         return np.concatenate(pts) if pts else np.zeros((0, 3))

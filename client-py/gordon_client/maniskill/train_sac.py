@@ -10,7 +10,7 @@ goes to the service in one ``Score`` call and the service's reward is what SAC l
 from. ``--reward env`` trains on the simulator's dense reward (the oracle baseline). Either
 way the env's own dense return and success are logged, per episode, to
 ``OUT/episodes.csv``, and SB3's progress to ``OUT/progress.csv`` and TensorBoard
-(``OUT/tb``); checkpoints go to ``OUT/checkpoints``; ``OUT/summary.json`` has the totals.
+(events in ``OUT``); checkpoints go to ``OUT/checkpoints``; ``OUT/summary.json`` has the totals.
 
 Long-horizon tasks with subtask bundles: ``--subtask M --demos DIR`` trains subpolicy M
 from the demos' simulator states at the discovered end of subtask M − 1 (robot joints

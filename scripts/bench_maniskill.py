@@ -1,0 +1,210 @@
+"""ManiSkill3 benchmark (BENCHMARKS.md, not CI): reward quality and RL with the learned reward.
+
+    .venv/bin/python scripts/bench_maniskill.py [--out work/bench-maniskill] [--sac-steps 15000]
+
+1. Demos: ``--demos`` motion-planned successes + interrupted negatives per task (train), and
+   a separate validation set (other seeds).
+2. ρ table (``gordon eval``: ours, robot included, GraphIRL-style; clean and with detection
+   noise) on StackCube-v1 and StackPyramid-v1.
+3. SAC at a fixed env-step budget on PickCube-v1, PushCube-v1, StackCube-v1 with the
+   learned reward (served by ``gordon serve``) and with the env's dense reward; success
+   rates from ``evaluate`` over 3 seeds; wall time and env steps/s.
+4. Long horizon: StackPyramid-v1 with discovered subtasks, one SAC subpolicy per subtask
+   from the demos' boundary states, chained by the executor with mplib repositioning.
+
+Every stage writes its JSON under OUT and is skipped when that JSON exists (rerun to resume).
+``tables.md`` is the summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+GORDON = ROOT / "target" / "release" / "gordon"
+PY = sys.executable
+CONFIG = ROOT / "models" / "maniskill.train.json"
+RL_TASKS = ["PickCube-v1", "PushCube-v1", "StackCube-v1"]
+RHO_TASKS = ["StackCube-v1", "StackPyramid-v1"]
+LONG = "StackPyramid-v1"
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def run(*args: str, out: pathlib.Path | None = None) -> str:
+    log(" ".join(str(a) for a in args))
+    res = subprocess.run([str(a) for a in args], capture_output=True, text=True)
+    if out is not None:
+        out.write_text(res.stdout + "\n--- stderr ---\n" + res.stderr[-20000:])
+    if res.returncode != 0:
+        raise SystemExit(f"failed ({res.returncode}): {' '.join(map(str, args))}\n{res.stderr[-3000:]}")
+    return res.stdout
+
+
+def last_json(text: str) -> dict:
+    return json.loads(text.strip().splitlines()[-1])
+
+
+def task_of(env_id: str) -> str:
+    sys.path.insert(0, str(ROOT / "client-py"))
+    from gordon_client.maniskill.envs import task_name
+
+    return task_name(env_id)
+
+
+def collect(out: pathlib.Path, env_id: str, episodes: int, failures: int, seed: int) -> pathlib.Path:
+    if not (out / "collection.json").exists():
+        run(
+            PY,
+            "-m",
+            "gordon_client.maniskill.collect",
+            "--env",
+            env_id,
+            "--episodes",
+            episodes,
+            "--failures",
+            failures,
+            "--seed",
+            seed,
+            "--out",
+            out,
+            "--no-progress",
+        )
+    return out
+
+
+def train(demos: pathlib.Path, models: pathlib.Path, task: str, *extra: str) -> dict:
+    summary = models / f"{task}.train.json"
+    if not summary.exists():
+        s = last_json(run(GORDON, "train", "--demos", demos, "--task", task, "--out", models / task, "--config", CONFIG, *extra))
+        summary.write_text(json.dumps(s, indent=2))
+    return json.loads(summary.read_text())
+
+
+class Server:
+    def __init__(self, models: pathlib.Path, log_path: pathlib.Path) -> None:
+        self.proc = subprocess.Popen(
+            [str(GORDON), "serve", "--models-dir", str(models), "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"],
+            stdout=subprocess.PIPE,
+            stderr=log_path.open("w"),
+            text=True,
+        )
+        for line in self.proc.stdout:
+            if line.startswith("listening on "):
+                self.target = line.split()[-1]
+                break
+        sys.path.insert(0, str(ROOT / "client-py"))
+        from gordon_client.client import wait_for_serving
+
+        wait_for_serving(self.target, timeout=120)
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=60)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=pathlib.Path, default=ROOT / "work" / "bench-maniskill")
+    p.add_argument("--demos", type=int, default=25)
+    p.add_argument("--failures", type=int, default=10)
+    p.add_argument("--val", type=int, default=10, help="validation successes (and as many interrupted failures)")
+    p.add_argument("--sac-steps", type=int, default=15_000)
+    p.add_argument("--subtask-steps", type=int, default=8_000)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--skip", nargs="*", default=[], choices=["rho", "sac", "long"])
+    a = p.parse_args()
+    out = a.out.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("PYTHONPATH", str(ROOT / "client-py"))
+    models = out / "models"
+    tasks = sorted(set(RL_TASKS + RHO_TASKS))
+    t0 = time.perf_counter()
+    data = {}
+    for env_id in tasks:
+        data[env_id] = (
+            collect(out / "demos" / env_id, env_id, a.demos, a.failures, 0),
+            collect(out / "val" / env_id, env_id, a.val, a.val, 50_000),
+        )
+
+    if "rho" not in a.skip:
+        for env_id in RHO_TASKS:
+            task = task_of(env_id)
+            train(data[env_id][0], models, task)
+            report = out / f"rho-{task}.json"
+            if not report.exists():
+                bundle = sorted((models / task).iterdir())[-1]
+                run(
+                    GORDON,
+                    "eval",
+                    "--demos",
+                    data[env_id][0],
+                    "--val",
+                    data[env_id][1],
+                    "--model",
+                    bundle,
+                    "--config",
+                    CONFIG,
+                    "--out",
+                    report,
+                    out=out / f"rho-{task}.log",
+                )
+
+    if "sac" not in a.skip:
+        for env_id in RL_TASKS:
+            train(data[env_id][0], models, task_of(env_id))
+        server = Server(models, out / "server.log")
+        try:
+            for env_id in RL_TASKS:
+                task = task_of(env_id)
+                for reward in ("learned", "env"):
+                    run_dir = out / "sac" / f"{task}-{reward}"
+                    if not (run_dir / "summary.json").exists():
+                        run(PY, "-m", "gordon_client.maniskill.train_sac", "--env", env_id, "--server", server.target, "--task", task, "--reward", reward,
+                            "--steps", a.sac_steps, "--num-envs", 2, "--max-episode-steps", 50, "--checkpoint-every", 0, "--out", run_dir,
+                            out=run_dir.with_suffix(".log"))  # fmt: skip
+                    ev = run_dir / "eval.json"
+                    if not ev.exists():
+                        run(PY, "-m", "gordon_client.maniskill.evaluate", "--env", env_id, "--policy", run_dir / "sac_final.zip",
+                            "--episodes", a.eval_episodes, "--seeds", 0, 1, 2, "--max-episode-steps", 50, "--out", ev, "--no-progress")  # fmt: skip
+        finally:
+            server.stop()
+
+    if "long" not in a.skip:
+        task = task_of(LONG) + "-subtasks"
+        summary = train(data[LONG][0], models, task, "--subtasks", "auto")
+        server = Server(models, out / "server-long.log")
+        try:
+            n = int(summary.get("subtasks") or 1)
+            policies = []
+            for m in range(n):
+                run_dir = out / "sac" / f"{task}-{m}"
+                if not (run_dir / "summary.json").exists():
+                    extra = ["--subtask", str(m), "--demos", str(data[LONG][0])]
+                    run(PY, "-m", "gordon_client.maniskill.train_sac", "--env", LONG, "--server", server.target, "--task", task,
+                        "--steps", a.subtask_steps, "--num-envs", 2, "--max-episode-steps", 50, "--checkpoint-every", 0,
+                        "--out", run_dir, *extra, out=run_dir.with_suffix(".log"))  # fmt: skip
+                policies += ["--policy", str(run_dir / "sac_final.zip")]
+            ev = out / "sac" / f"{task}-chain-eval.json"
+            if not ev.exists():
+                run(PY, "-m", "gordon_client.maniskill.evaluate", "--env", LONG, *policies, "--server", server.target, "--task", task,
+                    "--demos", data[LONG][0], "--episodes", a.eval_episodes, "--seeds", 0, 1, 2, "--max-episode-steps", 50,
+                    "--out", ev, "--no-progress")  # fmt: skip
+        finally:
+            server.stop()
+    log(f"done in {time.perf_counter() - t0:.0f} s")
+    run(PY, str(ROOT / "scripts" / "maniskill_tables.py"), out, out=out / "tables.md")
+    print((out / "tables.md").read_text().split("\n--- stderr ---")[0])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
