@@ -196,3 +196,37 @@ def test_motion_planned_reposition_reaches_the_target_configuration():
     assert np.max(np.abs(reached - target)) < 0.05, reached - target
     assert hook(env, 0, 2) is None  # no target for subtask 2: nothing moves
     env.close()
+
+
+def test_batched_maniskill_vector_env_is_scored_per_step(stackcube):
+    """The GPU-batched path (ManiSkillVectorEnv + ManiSkillSceneVector, boxes from batched
+    poses), run here on the CPU backend with one sub-env: every step and every reset is one
+    frame the server scores, and an ended episode's final scene is its own, not the reset's."""
+    import gymnasium as gym
+    import torch
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    from gordon_client.maniskill.envs import ManiSkillSceneVector
+    from gordon_client.wrappers import LearnedReward
+
+    raw = gym.make(ENV, num_envs=1, sim_backend="physx_cpu", obs_mode="state", control_mode="pd_joint_delta_pos", max_episode_steps=10)
+    with pytest.raises(ValueError, match="auto_reset=False"):
+        ManiSkillSceneVector(ManiSkillVectorEnv(raw, auto_reset=True))
+    vec = ManiSkillSceneVector(ManiSkillVectorEnv(raw, auto_reset=False), "posed")
+    with serve(stackcube["models"]) as s, RewardClient(s.target, resume=False) as c:
+        env = LearnedReward(vec, c, TASK)
+        env.reset(seed=0)
+        ended = 0
+        for _ in range(25):
+            action = torch.as_tensor(np.random.default_rng(ended).uniform(-1, 1, (1, 8)), dtype=torch.float32)
+            _, reward, term, trunc, info = env.step(action)
+            assert np.isfinite(reward).all() and info["scene"][0]
+            if "final_info" in info:
+                ended += 1
+                hand_final = next(o for o in info["final_info"]["scene"][0] if o["id"] == "panda_hand")
+                hand_reset = next(o for o in info["scene"][0] if o["id"] == "panda_hand")
+                assert hand_final["center"] != hand_reset["center"]
+        assert ended == 2
+        assert c.frames_scored == 25 + 1 + ended
+        assert s.metric(rf'gordon_frames_scored_total\{{task="{TASK}",version="1"\}}') == 25 + 1 + ended
+    vec.close()

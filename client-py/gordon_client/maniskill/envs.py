@@ -166,16 +166,31 @@ def make_vector_env(env_id: str, num_envs: int, *, same_step: bool = True, **kwa
 
 
 class ManiSkillSceneVector(VectorWrapper):
-    """GPU-batched ManiSkill3 (a ``ManiSkillVectorEnv``): adds ``infos["scene"]`` (one
-    object list per sub-env, from batched poses) and ``infos["stages"]`` every step."""
+    """GPU-batched ManiSkill3: a ``ManiSkillVectorEnv`` made with ``auto_reset=False``.
+
+    Adds ``infos["scene"]`` (one object list per sub-env, from the batched poses),
+    ``infos["stages"]`` and ``infos["success"]`` every step, and does gymnasium's
+    same-step autoreset itself, so that an ending sub-env's final scene is read *before*
+    its reset: it goes to ``infos["final_info"]`` (with the final stages, success and env
+    reward) and its final observation to ``infos["final_obs"]``. That is what
+    :class:`~gordon_client.wrappers.LearnedReward` and :class:`~gordon_client.sb3_vec_env.SB3VecEnv`
+    read."""
 
     def __init__(self, env: Any, scene_method: str | None = None) -> None:
+        if getattr(env, "auto_reset", False):
+            raise ValueError("make the ManiSkillVectorEnv with auto_reset=False: the final frame's scene must be read before the reset")
         super().__init__(env)
-        self.extractor = SceneExtractor(env, scene_method)
+        self.base = env.base_env
+        self.extractor = SceneExtractor(self.base, scene_method)
+        self._metadata = {**env.metadata, "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return self._metadata
 
     def _add(self, infos: dict[str, Any]) -> dict[str, Any]:
         infos["scene"] = self.extractor.extract()
-        infos["stages"], infos["success_flags"] = stage_predicates(self.env)
+        infos["stages"], infos["success"] = stage_predicates(self.base)
         return infos
 
     def reset(self, **kwargs: Any):
@@ -184,4 +199,15 @@ class ManiSkillSceneVector(VectorWrapper):
 
     def step(self, actions: Any):
         obs, rew, term, trunc, infos = self.env.step(actions)
-        return obs, rew, term, trunc, self._add(infos)
+        infos = self._add(dict(infos))
+        done = np.logical_or(_np(term), _np(trunc)).reshape(-1)
+        if done.any():
+            import torch
+
+            final = {"scene": infos["scene"], "stages": infos["stages"], "success": infos["success"], "env_reward": _np(rew)}
+            final_obs = obs.clone() if hasattr(obs, "clone") else np.copy(obs)
+            idx = torch.as_tensor(np.flatnonzero(done), device=self.base.device)
+            obs, reset_infos = self.env.reset(options={"env_idx": idx})
+            infos = self._add(dict(reset_infos))
+            infos["final_info"], infos["final_obs"] = final, final_obs
+        return obs, rew, term, trunc, infos
