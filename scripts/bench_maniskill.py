@@ -4,11 +4,11 @@
 
 1. Demos: ``--demos`` motion-planned successes + interrupted negatives per task (train), and
    a separate validation set (other seeds).
-2. ρ table (``gordon eval``: ours, robot included, GraphIRL-style; clean and with detection
-   noise) on StackCube-v1 and StackPyramid-v1.
-3. SAC at a fixed env-step budget on PickCube-v1, PushCube-v1, StackCube-v1 with the
+2. SAC at a fixed env-step budget on PickCube-v1, PushCube-v1, StackCube-v1 with the
    learned reward (served by ``gordon serve``) and with the env's dense reward; success
    rates from ``evaluate`` over 3 seeds; wall time and env steps/s.
+3. ρ table (``gordon eval``: ours, robot included, GraphIRL-style; clean and with detection
+   noise) on StackCube-v1 and StackPyramid-v1.
 4. Long horizon: StackPyramid-v1 with discovered subtasks, one SAC subpolicy per subtask
    from the demos' boundary states, chained by the executor with mplib repositioning.
 
@@ -120,6 +120,8 @@ def main() -> int:
     p.add_argument("--sac-steps", type=int, default=15_000)
     p.add_argument("--subtask-steps", type=int, default=8_000)
     p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--eval-steps", type=int, default=800, help="training steps of the robot-included and GraphIRL variants")
+    p.add_argument("--long-steps", type=int, default=800, help="full-task and per-subtask model steps for the long-horizon run")
     p.add_argument("--skip", nargs="*", default=[], choices=["rho", "sac", "long"])
     a = p.parse_args()
     out = a.out.resolve()
@@ -134,6 +136,26 @@ def main() -> int:
             collect(out / "demos" / env_id, env_id, a.demos, a.failures, 0),
             collect(out / "val" / env_id, env_id, a.val, a.val, 50_000),
         )
+
+    if "sac" not in a.skip:
+        for env_id in RL_TASKS:
+            train(data[env_id][0], models, task_of(env_id))
+        server = Server(models, out / "server.log")
+        try:
+            for env_id in RL_TASKS:
+                task = task_of(env_id)
+                for reward in ("learned", "env"):
+                    run_dir = out / "sac" / f"{task}-{reward}"
+                    if not (run_dir / "summary.json").exists():
+                        run(PY, "-m", "gordon_client.maniskill.train_sac", "--env", env_id, "--server", server.target, "--task", task, "--reward", reward,
+                            "--steps", a.sac_steps, "--num-envs", 2, "--max-episode-steps", 50, "--checkpoint-every", 0, "--out", run_dir,
+                            out=run_dir.with_suffix(".log"))  # fmt: skip
+                    ev = run_dir / "eval.json"
+                    if not ev.exists():
+                        run(PY, "-m", "gordon_client.maniskill.evaluate", "--env", env_id, "--policy", run_dir / "sac_final.zip",
+                            "--episodes", a.eval_episodes, "--seeds", 0, 1, 2, "--max-episode-steps", 50, "--out", ev, "--no-progress")  # fmt: skip
+        finally:
+            server.stop()
 
     if "rho" not in a.skip:
         for env_id in RHO_TASKS:
@@ -158,29 +180,9 @@ def main() -> int:
                     out=out / f"rho-{task}.log",
                 )
 
-    if "sac" not in a.skip:
-        for env_id in RL_TASKS:
-            train(data[env_id][0], models, task_of(env_id))
-        server = Server(models, out / "server.log")
-        try:
-            for env_id in RL_TASKS:
-                task = task_of(env_id)
-                for reward in ("learned", "env"):
-                    run_dir = out / "sac" / f"{task}-{reward}"
-                    if not (run_dir / "summary.json").exists():
-                        run(PY, "-m", "gordon_client.maniskill.train_sac", "--env", env_id, "--server", server.target, "--task", task, "--reward", reward,
-                            "--steps", a.sac_steps, "--num-envs", 2, "--max-episode-steps", 50, "--checkpoint-every", 0, "--out", run_dir,
-                            out=run_dir.with_suffix(".log"))  # fmt: skip
-                    ev = run_dir / "eval.json"
-                    if not ev.exists():
-                        run(PY, "-m", "gordon_client.maniskill.evaluate", "--env", env_id, "--policy", run_dir / "sac_final.zip",
-                            "--episodes", a.eval_episodes, "--seeds", 0, 1, 2, "--max-episode-steps", 50, "--out", ev, "--no-progress")  # fmt: skip
-        finally:
-            server.stop()
-
     if "long" not in a.skip:
         task = task_of(LONG) + "-subtasks"
-        summary = train(data[LONG][0], models, task, "--subtasks", "auto")
+        summary = train(data[LONG][0], models, task, "--subtasks", "auto", "--steps", str(a.long_steps))
         server = Server(models, out / "server-long.log")
         try:
             n = int(summary.get("subtasks") or 1)
