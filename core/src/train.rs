@@ -397,10 +397,28 @@ fn encoder_config(spec: &SceneSpec, cfg: &TrainConfig) -> GraphEncoderConfig {
         .with_embedding(cfg.encoder.embedding)
 }
 
-/// Segments of a demo from its boundary frames: `[0, b_0], [b_0, b_1], …, [b_{M−2}, T−1]`.
-fn segments<'a>(ep: &'a Episode, boundaries: &[usize]) -> Vec<Segment<'a>> {
+/// The `m` segments of a demo from its boundary frames: `[0, b_0], [b_0, b_1], …, [b_{M−2}, T−1]`.
+/// A demo with fewer than `m − 1` significant increases of its own gets the missing
+/// boundaries at evenly spaced times (`k/m`), so every demo has a segment for every subtask.
+fn segments<'a>(ep: &'a Episode, boundaries: &[usize], m: usize) -> Vec<Segment<'a>> {
+    let last = ep.len().saturating_sub(2).max(1);
+    let mut bs: Vec<usize> = boundaries.iter().map(|&b| b.clamp(1, last)).collect();
+    if bs.len() + 1 < m {
+        tracing::warn!(episode = %ep.id, found = bs.len(), needed = m - 1, "demo has fewer boundaries than subtasks: the missing ones are evenly spaced");
+        for k in 1..m {
+            if bs.len() + 1 >= m {
+                break;
+            }
+            let b = (k * (ep.len() - 1) / m).clamp(1, last);
+            if !bs.contains(&b) {
+                bs.push(b);
+            }
+        }
+        bs.sort_unstable();
+    }
+    bs.truncate(m.saturating_sub(1));
     let mut cuts = vec![0];
-    cuts.extend(boundaries.iter().map(|&b| b.clamp(1, ep.len() - 2)));
+    cuts.extend(bs);
     cuts.push(ep.len() - 1);
     cuts.windows(2).map(|w| Segment { episode: ep, start: w[0], end: w[1].max(w[0] + 1) }).collect()
 }
@@ -465,8 +483,8 @@ pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progr
         tracing::info!(subtasks = m, quality = ?result.quality, uvd_subtasks = uvd.subtasks, uvd_quality = ?uvd.quality, "discovered subtasks");
         if m >= 2 {
             let val_seg = discovery::run_with_count(&full_model, &val, &cfg.discovery, m);
-            let train_cuts: Vec<Vec<Segment>> = train.iter().zip(&result.demos).map(|(e, d)| segments(e, &d.boundary_frames)).collect();
-            let val_cuts: Vec<Vec<Segment>> = val.iter().zip(&val_seg.demos).map(|(e, d)| segments(e, &d.boundary_frames)).collect();
+            let train_cuts: Vec<Vec<Segment>> = train.iter().zip(&result.demos).map(|(e, d)| segments(e, &d.boundary_frames, m)).collect();
+            let val_cuts: Vec<Vec<Segment>> = val.iter().zip(&val_seg.demos).map(|(e, d)| segments(e, &d.boundary_frames, m)).collect();
             for k in 0..m {
                 let tr: Vec<Segment> = train_cuts.iter().map(|c| c[k]).collect();
                 let va: Vec<Segment> = val_cuts.iter().map(|c| c[k]).collect();
@@ -562,4 +580,28 @@ fn train_classifier(train_z: &[Vec<Vec<f32>>], cfg: &TrainConfig, cls_cfg: &Goal
         model = optim.step(cfg.classifier.learning_rate, model, grads);
     }
     reload_into(&model.valid(), cls_cfg.init(&device::inference()))
+}
+
+#[cfg(test)]
+mod segment_tests {
+    use super::*;
+    use crate::dataset::DatasetFrame;
+
+    fn episode(n: usize) -> Episode {
+        let frames =
+            (0..n).map(|i| DatasetFrame { episode: "e".into(), step: i as u64, objects: vec![], stages: Default::default(), success: None }).collect();
+        Episode { id: "e".into(), source: Default::default(), frames, success: true }
+    }
+
+    #[test]
+    fn every_demo_gets_one_segment_per_subtask() {
+        let ep = episode(100);
+        let cut = |b: &[usize], m| segments(&ep, b, m).iter().map(|s| (s.start, s.end)).collect::<Vec<_>>();
+        assert_eq!(cut(&[40, 70], 3), vec![(0, 40), (40, 70), (70, 99)]);
+        // One boundary short: the missing one is evenly spaced.
+        assert_eq!(cut(&[40], 3).len(), 3);
+        assert_eq!(cut(&[], 3), vec![(0, 33), (33, 66), (66, 99)]);
+        // More than needed: the first m − 1 are kept (discovery sorts them by time).
+        assert_eq!(cut(&[20, 40, 70], 3).len(), 3);
+    }
 }
