@@ -145,15 +145,17 @@ def make_env(
 
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
-    env = gym.make(
-        env_id,
-        obs_mode="state",
-        control_mode=control_mode,
-        reward_mode=reward_mode,
-        sim_backend="physx_cpu",
-        render_mode=None,
-        **kwargs,
-    )
+
+    def build(mode: str) -> gym.Env:
+        return gym.make(
+            env_id, obs_mode="state", control_mode=control_mode, reward_mode=mode, sim_backend="physx_cpu", render_mode=None, **kwargs
+        )
+
+    try:
+        env = build(reward_mode)
+    except NotImplementedError:
+        # Some tasks (StackPyramid-v1) define no dense reward: the oracle is then sparse.
+        env = build("sparse")
     return ManiSkillEnv(env, scene_method, start_states=start_states, qpos_noise=qpos_noise)
 
 
