@@ -19,6 +19,7 @@ import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorWrapper
 
 from .scene import SceneExtractor
+from .scene import as_numpy as _np
 from .stages import stage_predicates
 
 #: The tasks with motion-planning solutions, and the model name each one's bundle is served as.
@@ -36,12 +37,6 @@ TASKS = {
 
 def task_name(env_id: str) -> str:
     return TASKS.get(env_id) or env_id.split("-v")[0].lower()
-
-
-def _np(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
 
 
 class ManiSkillEnv(gym.Wrapper):

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from .scene import as_numpy
+
 log = logging.getLogger(__name__)
 
 #: pd_joint_delta_pos: one unit of action is this many radians.
@@ -52,10 +54,7 @@ class MotionPlannedReposition:
                 user_joint_names=[j.get_name() for j in robot.get_active_joints()],
                 move_group="panda_hand_tcp",
             )
-            pose = robot.pose
-            p = np.asarray(pose.p).reshape(-1)[:3] if not hasattr(pose.p, "cpu") else pose.p.cpu().numpy().reshape(-1)[:3]
-            q = np.asarray(pose.q).reshape(-1)[:4] if not hasattr(pose.q, "cpu") else pose.q.cpu().numpy().reshape(-1)[:4]
-            planner.set_base_pose(np.hstack([p, q]))
+            planner.set_base_pose(as_numpy(robot.pose.raw_pose).reshape(-1)[:7])
             self._planner = planner
         return self._planner
 

@@ -49,10 +49,11 @@ def link_class(name: str) -> str:
     return "robot_link"
 
 
-def _to_numpy(x: Any) -> np.ndarray:
+def as_numpy(x: Any) -> np.ndarray:
+    """A torch tensor (CPU or GPU) or array-like as a numpy array."""
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
-    return np.asarray(x, dtype=np.float64)
+    return np.asarray(x)
 
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -186,7 +187,7 @@ class SceneExtractor:
         idx = getattr(struct, "_scene_idxs", None)
         if idx is None:
             return list(range(len(struct._objs)))
-        return [int(i) for i in _to_numpy(idx).astype(np.int64)]
+        return [int(i) for i in as_numpy(idx).astype(np.int64)]
 
     @staticmethod
     def _local_boxes(body: Body) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -222,7 +223,7 @@ class SceneExtractor:
                 continue
             if body.local is None:
                 body.local = self._local_boxes(body)
-            raw = _to_numpy(body.struct.pose.raw_pose).reshape(-1, 7)  # (n, p xyz + q wxyz)
+            raw = as_numpy(body.struct.pose.raw_pose).astype(np.float64).reshape(-1, 7)  # (n, p xyz + q wxyz)
             rot = _quat_to_matrix(raw[:, 3:])
             for k, (c, h) in enumerate(body.local):
                 r = rot[k]

@@ -11,11 +11,7 @@ from typing import Any
 
 import numpy as np
 
-
-def _np(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
+from .scene import as_numpy as _np
 
 
 def _stack_pyramid(env: Any) -> dict[str, Any]:
