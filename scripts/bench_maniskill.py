@@ -123,12 +123,13 @@ def main() -> int:
     p.add_argument("--eval-steps", type=int, default=800, help="training steps of the robot-included and GraphIRL variants")
     p.add_argument("--long-steps", type=int, default=800, help="full-task and per-subtask model steps for the long-horizon run")
     p.add_argument("--skip", nargs="*", default=[], choices=["rho", "sac", "long"])
+    p.add_argument("--rl-tasks", nargs="+", default=RL_TASKS, choices=RL_TASKS, help="tasks of the SAC comparison")
     a = p.parse_args()
     out = a.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("PYTHONPATH", str(ROOT / "client-py"))
     models = out / "models"
-    tasks = sorted(set(RL_TASKS + RHO_TASKS))
+    tasks = sorted(set(a.rl_tasks + RHO_TASKS))
     t0 = time.perf_counter()
     data = {}
     for env_id in tasks:
@@ -138,11 +139,11 @@ def main() -> int:
         )
 
     if "sac" not in a.skip:
-        for env_id in RL_TASKS:
+        for env_id in a.rl_tasks:
             train(data[env_id][0], models, task_of(env_id))
         server = Server(models, out / "server.log")
         try:
-            for env_id in RL_TASKS:
+            for env_id in a.rl_tasks:
                 task = task_of(env_id)
                 for reward in ("learned", "env"):
                     run_dir = out / "sac" / f"{task}-{reward}"

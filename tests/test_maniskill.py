@@ -230,3 +230,128 @@ def test_batched_maniskill_vector_env_is_scored_per_step(stackcube):
         assert c.frames_scored == 25 + 1 + ended
         assert s.metric(rf'gordon_frames_scored_total\{{task="{TASK}",version="1"\}}') == 25 + 1 + ended
     vec.close()
+
+
+SUBTASKS = "stackcube-subtasks"
+
+
+@pytest.fixture(scope="module")
+def stackcube_subtasks(stackcube) -> dict:
+    """The same StackCube demos with discovered subtasks: one model per subtask."""
+    models = stackcube["base"] / "models-subtasks"
+    summary = train(stackcube["demos"], models / SUBTASKS, SUBTASKS, CONFIGS / "maniskill-subtasks-smoke.json", "--subtasks", "auto")
+    return {"models": models, "summary": summary}
+
+
+class DemoTracker:
+    """A scripted policy for ``pd_joint_delta_pos``: follows a demo's recorded joint path
+    one frame per step (closing the gripper where the demo closes it). Shared by both
+    subtasks, it picks the path up again after the repositioning."""
+
+    def __init__(self, env, qpos: np.ndarray) -> None:
+        from gordon_client.maniskill.reposition import ARM_JOINTS, DELTA_SCALE
+
+        self.env, self.qpos, self.t = env, qpos, 0
+        self.arm, self.scale = ARM_JOINTS, DELTA_SCALE
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        now = self.env.unwrapped.agent.robot.get_qpos().numpy().reshape(-1)
+        self.t = min(self.t + 1, len(self.qpos) - 1)
+        goal, prev = self.qpos[self.t], self.qpos[self.t - 1]
+        arm = np.clip((goal[: self.arm] - now[: self.arm]) / self.scale, -1, 1)
+        change = goal[-1] - prev[-1]
+        closed = change < -1e-4 or (abs(change) <= 1e-4 and goal[-1] < 0.035)
+        return np.concatenate([arm, [-1.0 if closed else 1.0]]).astype(np.float32)
+
+
+def test_subtask_chain_on_the_simulator(stackcube, stackcube_subtasks):
+    """Long horizon on the real simulator: discovered subtasks, subpolicy start states at the
+    service's boundaries, a SAC subpolicy trained from them, and the SequentialExecutor
+    switching on the service's signal with an mplib repositioning in between. The chained
+    policies here follow a demo's joint path (so the outcome does not depend on how well a
+    short SAC run learned); the switch, the repositioning and the task's success are real."""
+    from gordon_client.executor import SequentialExecutor
+    from gordon_client.maniskill.envs import make_env
+    from gordon_client.maniskill.reposition import ARM_JOINTS, MotionPlannedReposition
+    from gordon_client.maniskill.starts import subtask_boundaries, subtask_start_states
+    from gordon_client.wrappers import LearnedReward
+
+    assert stackcube_subtasks["summary"]["subtasks"] == 2  # reach + grasp, then stack
+    demos_dir = stackcube["demos"]
+    demos = read_episodes(demos_dir / "demos.jsonl")
+    states = np.load(demos_dir / "states.npz")
+    demo_frames = sum(len(f) for f in demos.values())
+    with serve(stackcube_subtasks["models"]) as s, RewardClient(s.target, resume=False) as c:
+        # The service's end of subtask 0 on each demo is inside it, where the cube is held.
+        ends = subtask_boundaries(c, SUBTASKS, demos_dir)
+        for ep, frames in demos.items():
+            assert ends[ep] and 0 < ends[ep][0] < len(frames) - 1, (ep, ends[ep])
+            assert frames[ends[ep][0]]["stages"]["is_cubeA_grasped"], (ep, ends[ep][0])
+
+        # Subpolicy 1 starts from those states, in subtask 1.
+        starts = subtask_start_states(c, SUBTASKS, demos_dir, 1)
+        assert len(starts) == len(demos)
+        env = LearnedReward(make_env(ENV, max_episode_steps=200, start_states=starts), c, SUBTASKS, subtask=1, episode_prefix="s1")
+        _, info = env.reset(seed=0)
+        assert info["subtask"] == 1
+        cube = next(o["center"] for o in info["scene"] if o["id"] == "cubeA")
+        at_ends = [next(o["center"] for o in demos[e][ends[e][0] + 1]["objects"] if o["id"] == "cubeA") for e in demos]
+        assert min(np.max(np.abs(np.subtract(cube, x))) for x in at_ends) < 1e-4  # a boundary state's scene
+        env.close()
+
+        run = stackcube["base"] / "sac-subtask-1"
+        res = run_module(
+            "gordon_client.maniskill.train_sac",
+            "--env", ENV, "--server", s.target, "--task", SUBTASKS, "--subtask", "1", "--demos", str(demos_dir),
+            "--steps", "100", "--num-envs", "2", "--learning-starts", "50", "--batch-size", "32",
+            "--max-episode-steps", "25", "--checkpoint-every", "0", "--out", str(run),
+        )  # fmt: skip
+        summary = json.loads(res.stdout.strip().splitlines()[-1])
+        assert summary["subtask"] == 1 and (run / "sac_final.zip").is_file()
+        # The demos were replayed once for the boundaries; then one frame per step and reset.
+        assert summary["frames_scored"] == demo_frames + summary["env_steps"] + 2 + summary["episodes"]
+
+        # The chain: demo 0's path from its first state, switched on the service's signal.
+        ep = next(iter(demos))
+        env = make_env(ENV, max_episode_steps=300, start_states=states[ep][:1], qpos_noise=0.0)
+
+        def arm_path(sim_states: np.ndarray) -> np.ndarray:
+            out = []
+            for st in sim_states:
+                env.set_state(st)
+                out.append(env.unwrapped.agent.robot.get_qpos().numpy().reshape(-1))
+            return np.array(out)
+
+        path = arm_path(states[ep])
+        target = arm_path(starts).mean(axis=0)[:ARM_JOINTS]  # subpolicy 1's mean start pose
+        env = LearnedReward(env, c, SUBTASKS, episode_prefix="chain")
+        tracker = DemoTracker(env, path)
+        reposition = MotionPlannedReposition({1: target})
+        after: dict = {}
+
+        def hook(e, i, m):
+            obs = reposition(e, i, m)
+            u = e.unwrapped
+            after["error"] = np.max(np.abs(u.agent.robot.get_qpos().numpy().reshape(-1)[:ARM_JOINTS] - target))
+            after["held"] = bool(u.agent.is_grasping(u.cubeA).reshape(-1)[0])
+            return obs
+
+        executor = SequentialExecutor(env, [tracker, tracker], reposition=hook)
+        before = c.frames_scored
+        executor.reset(seed=0)
+        steps = 0
+        while True:
+            _, reward, term, trunc, info = executor.step()
+            steps += 1
+            assert np.isfinite(reward)
+            if term or trunc:
+                break
+        switches = [(w.from_subtask, w.to_subtask) for w in executor.stats.switches]
+        assert switches == [(0, 1)]
+        assert executor.stats.switches[0].step >= ends[ep][0] - 5
+        assert reposition.log[0][:2] == (1, True) and reposition.log[0][2] > 0
+        assert after["error"] < 0.05 and after["held"], after  # at the start pose, cube still in hand
+        assert info["success"] and term and not trunc, info["stages"]
+        # Every frame was scored, the repositioning's included.
+        assert c.frames_scored - before == 1 + steps + reposition.log[0][2]
+        env.close()
