@@ -1,7 +1,9 @@
 """ManiSkill3 smoke test (real simulator, real server, real SAC): motion-planned StackCube
 demos → a small model → served → a few hundred SAC steps whose every reward comes from the
-server → the learned reward rises along held-out demos; and the extracted boxes match
-the simulator's poses. Needs scripts/setup-maniskill.sh (CI runs it)."""
+server → the learned reward rises along held-out demos; the extracted boxes match
+the simulator's poses; and the long-horizon chain (discovered subtasks, subpolicy start
+states, executor switches with mplib repositioning) runs on the simulator. Needs
+scripts/setup-maniskill.sh (CI runs it)."""
 
 from __future__ import annotations
 
