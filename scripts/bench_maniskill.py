@@ -120,7 +120,7 @@ def main() -> int:
     p.add_argument("--sac-steps", type=int, default=15_000)
     p.add_argument("--subtask-steps", type=int, default=8_000)
     p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--eval-steps", type=int, default=800, help="training steps of the robot-included and GraphIRL variants")
+    p.add_argument("--eval-steps", type=int, help="training steps of the robot-included and GraphIRL variants (default: the config's)")
     p.add_argument("--long-steps", type=int, default=800, help="full-task and per-subtask model steps for the long-horizon run")
     p.add_argument("--skip", nargs="*", default=[], choices=["rho", "sac", "long"])
     p.add_argument("--rl-tasks", nargs="+", default=RL_TASKS, choices=RL_TASKS, help="tasks of the SAC comparison")
@@ -129,7 +129,9 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("PYTHONPATH", str(ROOT / "client-py"))
     models = out / "models"
-    tasks = sorted(set(a.rl_tasks + RHO_TASKS))
+    # Only the demos of the stages that run.
+    needed = {"sac": a.rl_tasks, "rho": RHO_TASKS, "long": [LONG]}
+    tasks = sorted({env_id for stage, ids in needed.items() if stage not in a.skip for env_id in ids})
     t0 = time.perf_counter()
     data = {}
     for env_id in tasks:
@@ -178,6 +180,7 @@ def main() -> int:
                     CONFIG,
                     "--out",
                     report,
+                    *(["--steps", a.eval_steps] if a.eval_steps else []),
                     out=out / f"rho-{task}.log",
                 )
 
