@@ -251,19 +251,17 @@ class DemoTracker:
     subtasks, it picks the path up again after the repositioning."""
 
     def __init__(self, env, qpos: np.ndarray) -> None:
-        from gordon_client.maniskill.reposition import ARM_JOINTS, DELTA_SCALE
-
         self.env, self.qpos, self.t = env, qpos, 0
-        self.arm, self.scale = ARM_JOINTS, DELTA_SCALE
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
+        from gordon_client.maniskill.reposition import joint_delta_action
+
         now = self.env.unwrapped.agent.robot.get_qpos().numpy().reshape(-1)
         self.t = min(self.t + 1, len(self.qpos) - 1)
         goal, prev = self.qpos[self.t], self.qpos[self.t - 1]
-        arm = np.clip((goal[: self.arm] - now[: self.arm]) / self.scale, -1, 1)
         change = goal[-1] - prev[-1]
         closed = change < -1e-4 or (abs(change) <= 1e-4 and goal[-1] < 0.035)
-        return np.concatenate([arm, [-1.0 if closed else 1.0]]).astype(np.float32)
+        return joint_delta_action(now, goal, -1.0 if closed else 1.0)
 
 
 def test_subtask_chain_on_the_simulator(stackcube, stackcube_subtasks):
@@ -275,7 +273,7 @@ def test_subtask_chain_on_the_simulator(stackcube, stackcube_subtasks):
     from gordon_client.executor import SequentialExecutor
     from gordon_client.maniskill.envs import make_env
     from gordon_client.maniskill.reposition import ARM_JOINTS, MotionPlannedReposition
-    from gordon_client.maniskill.starts import subtask_boundaries, subtask_start_states
+    from gordon_client.maniskill.starts import joint_positions, subtask_boundaries, subtask_start_states
     from gordon_client.wrappers import LearnedReward
 
     assert stackcube_subtasks["summary"]["subtasks"] == 2  # reach + grasp, then stack
@@ -316,16 +314,8 @@ def test_subtask_chain_on_the_simulator(stackcube, stackcube_subtasks):
         # The chain: demo 0's path from its first state, switched on the service's signal.
         ep = next(iter(demos))
         env = make_env(ENV, max_episode_steps=300, start_states=states[ep][:1], qpos_noise=0.0)
-
-        def arm_path(sim_states: np.ndarray) -> np.ndarray:
-            out = []
-            for st in sim_states:
-                env.set_state(st)
-                out.append(env.unwrapped.agent.robot.get_qpos().numpy().reshape(-1))
-            return np.array(out)
-
-        path = arm_path(states[ep])
-        target = arm_path(starts).mean(axis=0)[:ARM_JOINTS]  # subpolicy 1's mean start pose
+        path = joint_positions(env, states[ep])
+        target = joint_positions(env, starts).mean(axis=0)[:ARM_JOINTS]  # subpolicy 1's mean start pose
         env = LearnedReward(env, c, SUBTASKS, episode_prefix="chain")
         tracker = DemoTracker(env, path)
         reposition = MotionPlannedReposition({1: target})

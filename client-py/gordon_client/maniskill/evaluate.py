@@ -137,16 +137,11 @@ def main(argv: list[str] | None = None) -> int:
     if len(policies) > 1:
         if a.demos is not None:
             from .reposition import MotionPlannedReposition
-            from .starts import subtask_start_states
+            from .starts import joint_positions, subtask_start_states
 
-            targets = {}
-            for m in range(1, len(policies)):
-                states = subtask_start_states(client, task, a.demos, m)
-                qs = []
-                for st in states:
-                    env.unwrapped.set_state(torch.as_tensor(st[None]))
-                    qs.append(env.unwrapped.agent.robot.get_qpos().cpu().numpy().reshape(-1))
-                targets[m] = np.mean(qs, axis=0)
+            targets = {
+                m: joint_positions(env, subtask_start_states(client, task, a.demos, m)).mean(axis=0) for m in range(1, len(policies))
+            }
             reposition = MotionPlannedReposition(targets)
         executor = SequentialExecutor(env, policies, reposition=reposition)
 

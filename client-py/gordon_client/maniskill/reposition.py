@@ -24,6 +24,13 @@ DELTA_SCALE = 0.1
 ARM_JOINTS = 7
 
 
+def joint_delta_action(qpos: np.ndarray, arm_target: np.ndarray, gripper: float) -> np.ndarray:
+    """The ``pd_joint_delta_pos`` action that moves the arm from ``qpos`` towards
+    ``arm_target`` (at most one action unit per joint), with the gripper command."""
+    arm = np.clip((np.asarray(arm_target)[:ARM_JOINTS] - np.asarray(qpos)[:ARM_JOINTS]) / DELTA_SCALE, -1, 1)
+    return np.concatenate([arm, [gripper]]).astype(np.float32)
+
+
 def _box_points(center: np.ndarray, half: np.ndarray, spacing: float = 0.02) -> np.ndarray:
     axes = [np.linspace(c - h, c + h, max(int(2 * h / spacing) + 1, 2)) for c, h in zip(center, half, strict=True)]
     g = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
@@ -102,8 +109,7 @@ class MotionPlannedReposition:
             now = u.agent.robot.get_qpos().cpu().numpy().reshape(-1)[:ARM_JOINTS]
             if np.max(np.abs(np.asarray(waypoint)[:ARM_JOINTS] - now)) < 1e-3 and steps > 0:
                 continue
-            arm = np.clip((np.asarray(waypoint)[:ARM_JOINTS] - now) / DELTA_SCALE, -1, 1)
-            obs = env.step(np.concatenate([arm, [gripper]]).astype(np.float32))[0]
+            obs = env.step(joint_delta_action(now, waypoint, gripper))[0]
             steps += 1
         self.log.append((subtask, True, steps))
         return obs

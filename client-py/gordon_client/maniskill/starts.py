@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..client import RewardClient
+from .scene import as_numpy
 
 
 def read_demos(demos: pathlib.Path) -> dict[str, list[dict[str, Any]]]:
@@ -58,3 +59,17 @@ def subtask_start_states(client: RewardClient, task: str, demos: pathlib.Path, s
     if not picks:
         raise ValueError(f"no demo in {demos} reaches the end of subtask {subtask - 1} according to task {task!r}")
     return np.stack(picks)
+
+
+def joint_positions(env: Any, states: np.ndarray) -> np.ndarray:
+    """``(K, dof)``: the robot's joint positions in each of ``states``, restored in turn on
+    ``env`` (a wrapped ManiSkill env, left in the last state). The mean over subtask ``m``'s
+    start states is where the arm is repositioned to before subpolicy ``m``."""
+    import torch
+
+    u = env.unwrapped
+    out = []
+    for st in states:
+        u.set_state(torch.as_tensor(np.asarray(st, dtype=np.float32)[None]))
+        out.append(as_numpy(u.agent.robot.get_qpos()).reshape(-1))
+    return np.array(out)
