@@ -152,6 +152,36 @@ def test_executor_completes_place3_on_service_signals(server3):
         assert [(a, b) for _, a, b in out["switches"]] == [(0, 1), (1, 2)], out
 
 
+def test_executor_reports_an_episode_that_ends_while_repositioning(server3):
+    """A repositioning that runs into the time limit: the executor returns that last step
+    (truncated) instead of stepping the ended episode, and the next episode starts cleanly
+    in subtask 0."""
+    limit, seed = 150, HELD_OUT[0]
+    env = LearnedReward(gym.make(PLACE3, max_episode_steps=limit), server3.target, "stub-place3")
+    moves = []
+
+    def run_out_the_clock(e, i, m):
+        while True:
+            last = e.step(np.zeros(e.action_space.shape, dtype=np.float32))
+            moves.append(m)
+            if last[2] or last[3]:
+                return last
+
+    executor = SequentialExecutor(env, [ScriptedSubpolicy(env, m, seed) for m in range(3)], reposition=run_out_the_clock)
+    executor.reset(seed=seed)
+    for _ in range(limit):
+        _, _, term, trunc, info = executor.step()
+        if term or trunc:
+            break
+    assert trunc and not term
+    assert [(w.from_subtask, w.to_subtask) for w in executor.stats.switches] == [(0, 1)]
+    assert moves and set(moves) == {1} and executor.stats.steps + len(moves) == limit
+    assert executor.active[0] == 0
+    executor.reset(seed=seed)
+    _, reward, _, _, info = executor.step()  # scored: the service saw the reset
+    assert np.isfinite(reward) and info["subtask"] == 0
+
+
 class ObsPlacer:
     """A stateless, observation-only controller for subtask m (an SB3-style batched policy):
     reach block m, grasp, carry to region m, release, then keep off it."""

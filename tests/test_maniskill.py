@@ -192,8 +192,8 @@ def test_motion_planned_reposition_reaches_the_target_configuration():
     start = env.unwrapped.agent.robot.get_qpos().numpy().reshape(-1)
     target = start[:ARM_JOINTS] + np.array([0.4, -0.2, 0.3, 0.25, 0.0, -0.3, 0.4])
     hook = MotionPlannedReposition({1: target})
-    obs = hook(env, 0, 1)
-    assert obs is not None and hook.log[0][:2] == (1, True) and hook.log[0][2] > 0
+    moved = hook(env, 0, 1)
+    assert moved is not None and not (moved[2] or moved[3]) and hook.log[0][:2] == (1, True) and hook.log[0][2] > 0
     reached = env.unwrapped.agent.robot.get_qpos().numpy().reshape(-1)[:ARM_JOINTS]
     assert np.max(np.abs(reached - target)) < 0.05, reached - target
     assert hook(env, 0, 2) is None  # no target for subtask 2: nothing moves
@@ -322,11 +322,11 @@ def test_subtask_chain_on_the_simulator(stackcube, stackcube_subtasks):
         after: dict = {}
 
         def hook(e, i, m):
-            obs = reposition(e, i, m)
+            moved = reposition(e, i, m)
             u = e.unwrapped
             after["error"] = np.max(np.abs(u.agent.robot.get_qpos().numpy().reshape(-1)[:ARM_JOINTS] - target))
             after["held"] = bool(u.agent.is_grasping(u.cubeA).reshape(-1)[0])
-            return obs
+            return moved
 
         executor = SequentialExecutor(env, [tracker, tracker], reposition=hook)
         before = c.frames_scored

@@ -20,7 +20,8 @@ from gymnasium.vector import VectorEnv
 
 Policy = Any
 #: Called between subtasks with (env, env_index, next_subtask); may step the env (e.g. a
-#: motion-planned repositioning) and then returns the latest observation (else None).
+#: motion-planned repositioning), stopping at once if a step ends the episode, and returns
+#: its last step's ``(obs, reward, terminated, truncated, info)`` (None when it did not step).
 Reposition = Callable[[Any, int, int], Any]
 
 
@@ -102,7 +103,13 @@ class SequentialExecutor:
                 if self.reposition is not None:
                     moved = self.reposition(self.env, i, nxt)
                     if moved is not None and not self.vector:
-                        obs = self._obs = moved
+                        obs = self._obs = moved[0]
+                        if moved[2] or moved[3]:
+                            # The episode ended while repositioning: report that step, so
+                            # the caller resets instead of stepping an ended episode.
+                            self.active[i] = 0
+                            self._start(i, 0)
+                            return moved
                 self.active[i] = nxt
                 self._start(i, nxt)
         return obs, reward, terminated, truncated, info

@@ -5,7 +5,7 @@ The target of subtask ``m`` is the mean arm configuration of its start states (t
 the discovered end of subtask ``m − 1``). Obstacles are the scene's non-robot boxes, as
 point clouds, except the object the gripper holds (it moves with the hand). The planned
 joint path is executed through the env's own controller (``pd_joint_delta_pos`` actions),
-so the reward service sees every frame of it.
+so the reward service sees every frame of it; it stops if a step ends the episode.
 """
 
 from __future__ import annotations
@@ -83,7 +83,8 @@ class MotionPlannedReposition:
         return np.concatenate(pts) if pts else np.zeros((0, 3))
 
     def __call__(self, env: Any, env_index: int, subtask: int) -> Any:
-        """Returns the observation after the move (None when nothing moved)."""
+        """Returns the move's last step, ``(obs, reward, terminated, truncated, info)``
+        (None when nothing moved)."""
         target = self.targets.get(subtask)
         if target is None:
             return None
@@ -102,17 +103,19 @@ class MotionPlannedReposition:
             self.log.append((subtask, False, 0))
             return None
         gripper = 1.0 if qpos[-1] > 0.035 else -1.0  # keep the gripper as it is
-        steps, obs = 0, None
+        steps, last = 0, None
         for waypoint in list(result["position"]) + [target] * 5:
             if steps >= self.max_steps:
                 break
             now = u.agent.robot.get_qpos().cpu().numpy().reshape(-1)[:ARM_JOINTS]
             if np.max(np.abs(np.asarray(waypoint)[:ARM_JOINTS] - now)) < 1e-3 and steps > 0:
                 continue
-            obs = env.step(joint_delta_action(now, waypoint, gripper))[0]
+            last = env.step(joint_delta_action(now, waypoint, gripper))
             steps += 1
+            if last[2] or last[3]:  # the episode ended (time limit): stop moving it
+                break
         self.log.append((subtask, True, steps))
-        return obs
+        return last
 
 
 def u_scene(env: Any) -> list[dict[str, Any]]:
