@@ -89,7 +89,8 @@ def test_boxes_match_simulator_poses():
             w, x, y, z = actor.pose.q.numpy().reshape(-1)
             half = float(u.cube_half_size[0])
             o = boxes[name]
-            assert o["class"] == "cube" and o["robot"] is False
+            # A detector that sees colour tells the red cube from the green one.
+            assert o["class"] == {"cubeA": "cube_red", "cubeB": "cube_green"}[name] and o["robot"] is False
             np.testing.assert_allclose(o["center"], p, atol=2e-4)
             # A cube lying flat, turned by yaw θ: its AABB is h(|cos θ| + |sin θ|) wide.
             assert abs(1 - 2 * (x * x + y * y)) > 0.999, "cube still flat on the table"

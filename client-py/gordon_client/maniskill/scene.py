@@ -11,6 +11,11 @@ Two ways to get a box, with the same result for unrotated bodies:
 
 Visual-only bodies (goal markers) have no collision shapes: their box comes from their
 render shapes. The ground is left out (it is infinite); the table is kept.
+
+Classes name what a detector that sees shape and colour would report: the actor's name
+without its instance suffix (``cubeA`` → ``cube``) and the colour name of its render
+material (``cube_red``, ``cube_green``, ``goal_site_green``), so that StackCube's two cubes,
+or StackPyramid's three, are different classes; ``classes="name"`` drops the colour.
 """
 
 from __future__ import annotations
@@ -35,6 +40,53 @@ def actor_class(name: str) -> str:
     base = name.split("-")[0]
     stripped = _SUFFIX.sub("", base)
     return (stripped or base).lower()
+
+
+#: Hue bins (degrees, upper bounds) and their colour names.
+_HUES = (
+    (15, "red"),
+    (45, "orange"),
+    (70, "yellow"),
+    (170, "green"),
+    (200, "cyan"),
+    (260, "blue"),
+    (300, "purple"),
+    (345, "magenta"),
+    (361, "red"),
+)
+
+
+def colour_name(rgb: Any) -> str:
+    """A colour word for an RGB(A) colour in [0, 1]: ``white``/``grey``/``black`` when
+    unsaturated, else the hue's name."""
+    import colorsys
+
+    r, g, b = (float(v) for v in list(rgb)[:3])
+    h, sat, v = colorsys.rgb_to_hsv(r, g, b)
+    if sat < 0.25:
+        return "white" if v > 0.85 else "grey" if v > 0.3 else "black"
+    deg = h * 360.0
+    return next(name for bound, name in _HUES if deg < bound)
+
+
+def _materials(rb: Any) -> list[Any]:
+    mats = []
+    for shape in rb.render_shapes:
+        parts = shape.parts if hasattr(shape, "parts") else [shape]
+        mats.extend(getattr(p, "material", None) for p in parts)
+    return [m for m in mats if m is not None]
+
+
+def appearance(entity: Any) -> str | None:
+    """The colour name of an entity's first untextured render material (None if it has
+    none: a textured surface has no single colour)."""
+    rb = _render_component(entity)
+    if rb is None:
+        return None
+    for m in _materials(rb):
+        if getattr(m, "base_color_texture", None) is None:
+            return colour_name(m.base_color)
+    return None
 
 
 def link_class(name: str) -> str:
@@ -147,7 +199,11 @@ class SceneExtractor:
     """Lists the bodies of a ManiSkill3 env once, then extracts every sub-env's objects per
     step: ``extract()`` → one :data:`SceneObjects` list per sub-env (``num_envs`` of them)."""
 
-    def __init__(self, env: Any, method: str | None = None) -> None:
+    def __init__(self, env: Any, method: str | None = None, classes: str = "appearance") -> None:
+        """``classes``: ``appearance`` (name and colour, the default) or ``name``."""
+        if classes not in ("appearance", "name"):
+            raise ValueError(f"classes must be 'appearance' or 'name', not {classes!r}")
+        self.classes = classes
         self.env = env.unwrapped
         gpu = bool(getattr(self.env, "gpu_sim_enabled", False))
         self.method = method or ("posed" if gpu else "tight")
@@ -173,7 +229,7 @@ class SceneExtractor:
                     if rb is None:
                         raise ValueError(f"actor {name!r} has neither collision nor render shapes")
                     tight.append(rb.compute_global_aabb_tight)
-            bodies.append(Body(name, actor_class(name), False, actor, tight, self._scene_idxs(actor)))
+            bodies.append(Body(name, self._actor_class(name, actor), False, actor, tight, self._scene_idxs(actor)))
         robot = self.env.agent.robot
         for link in robot.links:
             comps = link._objs
@@ -182,6 +238,11 @@ class SceneExtractor:
             tight = [c.compute_global_aabb_tight for c in comps]
             bodies.append(Body(link.name, link_class(link.name), True, link, tight, self._scene_idxs(link)))
         return bodies
+
+    def _actor_class(self, name: str, actor: Any) -> str:
+        cls = actor_class(name)
+        colour = appearance(actor._objs[0]) if self.classes == "appearance" else None
+        return f"{cls}_{colour}" if colour else cls
 
     def _scene_idxs(self, struct: Any) -> list[int]:
         idx = getattr(struct, "_scene_idxs", None)
