@@ -1,0 +1,122 @@
+"""Scripted ManiSkill3 negatives (gordon_client.maniskill.negatives) on StackCube-v1: each
+kind ends as the simulator says it should, none succeeds, and the frames are collect.py's
+format with its object ids. Needs scripts/setup-maniskill.sh (CI runs it)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/setup-maniskill.sh")
+
+ENV = "StackCube-v1"
+KINDS = ["wrong_order", "lift_hold", "arm_only", "misplaced"]
+SEED = 500_000
+H = 0.02  # StackCube's cube half size
+
+
+def read_episodes(path: pathlib.Path) -> dict[str, list[dict]]:
+    eps: dict[str, list[dict]] = {}
+    for line in path.read_text().splitlines():
+        fr = json.loads(line)
+        eps.setdefault(fr["episode"], []).append(fr)
+    return eps
+
+
+def center(frame: dict, oid: str) -> np.ndarray:
+    return np.asarray(next(o["center"] for o in frame["objects"] if o["id"] == oid))
+
+
+@pytest.fixture(scope="module")
+def negatives(tmp_path_factory) -> dict:
+    import torch
+
+    from gordon_client.maniskill import collect, negatives
+
+    torch.set_num_threads(1)
+    base = tmp_path_factory.mktemp("negatives")
+    negatives.main(
+        ["--env", ENV, "--kinds", ",".join(KINDS), "--episodes", "2", "--seed", str(SEED), "--out", str(base / "neg"), "--no-progress"]
+    )
+    collect.collect(ENV, 1, base / "demos", seed=0, progress=False)
+    return {
+        "kinds": {k: read_episodes(base / "neg" / f"{k}.jsonl") for k in KINDS},
+        "summary": json.loads((base / "neg" / "negatives.json").read_text()),
+        "demo": next(iter(read_episodes(base / "demos" / "demos.jsonl").values())),
+        "length": negatives.DEMO_LENGTHS[ENV],
+    }
+
+
+def test_every_kind_made_and_summarised(negatives):
+    summary = negatives["summary"]
+    for kind in KINDS:
+        eps = negatives["kinds"][kind]
+        assert sorted(eps) == [f"{kind}-{SEED + i:06d}" for i in range(2)], (kind, summary["kinds"][kind])
+        assert summary["kinds"][kind]["episodes"] == 2
+        assert summary["kinds"][kind]["frames"] == sum(map(len, eps.values()))
+
+
+def test_frames_are_the_demos_format(negatives):
+    demo = negatives["demo"]
+    ids = [o["id"] for o in demo[0]["objects"]]
+    for kind, eps in negatives["kinds"].items():
+        for ep, frames in eps.items():
+            assert [fr["step"] for fr in frames] == list(range(len(frames)))
+            assert len(frames) >= negatives["length"], (ep, len(frames))  # padded to a demo's length
+            for fr in frames:
+                assert set(fr) == set(demo[0]), kind
+                assert fr["episode"] == ep
+                assert [o["id"] for o in fr["objects"]] == ids
+                # (a fresh env's first reset also reports "reconfigure", in demos and negatives alike)
+                assert set(fr["stages"]) - {"reconfigure"} == set(demo[1]["stages"])
+                assert set(fr["objects"][0]) == set(demo[0]["objects"][0])
+
+
+def test_no_negative_succeeds(negatives):
+    for eps in negatives["kinds"].values():
+        for ep, frames in eps.items():
+            assert not frames[-1]["success"], ep
+            assert not any(fr["success"] for fr in frames), ep
+
+
+def test_wrong_order_ends_with_cube_b_on_cube_a(negatives):
+    for ep, frames in negatives["kinds"]["wrong_order"].items():
+        a, b = center(frames[-1], "cubeA"), center(frames[-1], "cubeB")
+        assert np.linalg.norm((b - a)[:2]) < 0.02, ep
+        assert abs((b - a)[2] - 2 * H) < 0.005, ep
+        assert np.linalg.norm(a - center(frames[0], "cubeA")) < 0.01, ep  # cubeA stayed put
+        assert not frames[-1]["stages"]["is_cubeA_on_cubeB"], ep
+
+
+def test_lift_hold_ends_grasped_high_not_over_b(negatives):
+    for ep, frames in negatives["kinds"]["lift_hold"].items():
+        last = frames[-1]
+        assert last["stages"]["is_cubeA_grasped"], ep
+        a, b = center(last, "cubeA"), center(last, "cubeB")
+        assert a[2] > H + 0.08, ep
+        assert np.linalg.norm((a - b)[:2]) > 0.05, ep
+        # held still: the last frames barely differ
+        assert np.linalg.norm(a - center(frames[-10], "cubeA")) < 0.002, ep
+
+
+def test_arm_only_moves_the_arm_not_the_cubes(negatives):
+    for ep, frames in negatives["kinds"]["arm_only"].items():
+        for cube in ("cubeA", "cubeB"):
+            start = center(frames[0], cube)
+            assert max(np.linalg.norm(center(fr, cube) - start) for fr in frames) <= 1e-3, (ep, cube)
+        hand = np.array([center(fr, "panda_hand") for fr in frames])
+        assert np.linalg.norm(hand - hand[0], axis=1).max() > 0.05, ep  # the arm did move
+        assert not any(fr["stages"]["is_cubeA_grasped"] for fr in frames[1:]), ep
+
+
+def test_misplaced_puts_cube_a_on_the_table_beside_b(negatives):
+    for ep, frames in negatives["kinds"]["misplaced"].items():
+        last = frames[-1]
+        a, b = center(last, "cubeA"), center(last, "cubeB")
+        assert abs(a[2] - H) < 0.005, ep
+        assert 0.07 <= np.linalg.norm((a - b)[:2]) <= 0.13, ep
+        assert not last["stages"]["is_cubeA_grasped"], ep
+        assert np.linalg.norm(a - center(frames[0], "cubeA")) > 0.03, ep  # it was moved
