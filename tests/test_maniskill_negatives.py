@@ -70,8 +70,8 @@ def test_frames_are_the_demos_format(negatives):
                 assert set(fr) == set(demo[0]), kind
                 assert fr["episode"] == ep
                 assert [o["id"] for o in fr["objects"]] == ids
-                # (a fresh env's first reset also reports "reconfigure", in demos and negatives alike)
-                assert set(fr["stages"]) - {"reconfigure"} == set(demo[1]["stages"])
+                # (collect.py's first reset frame also has the reset's "reconfigure" flag)
+                assert set(fr["stages"]) == set(demo[1]["stages"])
                 assert set(fr["objects"][0]) == set(demo[0]["objects"][0])
 
 

@@ -51,6 +51,7 @@ from tqdm import tqdm
 
 from ..collect import write_jsonl
 from .collect import DemoRecorder, attempt, interrupted, make_demo_env, solutions
+from .scene import SceneExtractor
 
 KINDS = ("wrong_order", "misplaced", "lift_hold", "arm_only", "interrupted", "wrong_goal")
 
@@ -71,6 +72,26 @@ FINGER_LENGTH = 0.025
 MAX_PLAN_STEPS = 100
 #: Seeds for ``--length auto`` (apart from any episode's).
 MEASURE_SEED = 3_000_000
+
+
+class Recorder(DemoRecorder):
+    """collect.py's recorder, but a reset that rebuilds the scene (PegInsertionSide-v1
+    reconfigures on every reset: new peg and box actors) also rebuilds the extractor, which
+    would otherwise keep reading the first episode's (removed) bodies: their boxes never move."""
+
+    def reset(self, **kwargs: Any):
+        obs, info = self.env.reset(**kwargs)
+        if bool(_np(info.get("reconfigure", False)).any()):
+            self.extractor = SceneExtractor(self.env)
+        self.frames, self.states = [], []
+        self._record(info)
+        # The reset's info also has a boolean "reconfigure", which is no stage.
+        self.frames[0]["stages"].pop("reconfigure", None)
+        return obs, info
+
+
+def make_recorder(env_id: str) -> Recorder:
+    return Recorder(make_demo_env(env_id).env)
 
 
 class Skip(Exception):
@@ -461,6 +482,8 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
         if np.linalg.norm(s.pos(spec.mover)[:2] - s.start[spec.mover][:2]) < 0.03:
             return "the cube was hardly pushed"
     elif kind == "wrong_goal":
+        if any(fr["success"] or fr["stages"].get("is_obj_placed") for fr in frames):
+            return "passed through the goal"
         dist = float(np.linalg.norm(s.pos(spec.mover) - _np(s.actor(spec.goal).pose.p)))
         if not 0.09 <= dist <= 0.15:
             return f"{spec.mover} ended {dist:.3f} m from the goal"
@@ -518,7 +541,7 @@ def generate(
 
     torch.set_num_threads(1)
     out.mkdir(parents=True, exist_ok=True)
-    env = make_demo_env(env_id)
+    env = make_recorder(env_id)
     t0 = time.perf_counter()
     if length is None:
         with contextlib.redirect_stdout(io.StringIO()):
