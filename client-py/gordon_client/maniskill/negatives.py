@@ -320,7 +320,7 @@ def misplaced(s: Script, spec: Task, i: int) -> None:
         goal = _np(s.actor(spec.goal).pose.p)
         spot = s.table_spot(s.start[m], 0.10, m, away=[goal], min_away=0.08)
     else:
-        spot = s.table_spot(s.pos(spec.target), 0.10, m, away=s.others(m), min_away=0.07)
+        spot = s.table_spot(s.pos(spec.target), 0.10, m, away=[*s.others(m), s.start[m]], min_away=0.07)
     spot[2] = _table_z(s, m)
     s.place(m, spot, f"put {m} down")
 
@@ -478,6 +478,8 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
             return f"{spec.mover} still grasped"
         if abs(s.pos(spec.mover)[2] - s.start[spec.mover][2]) > 0.01:
             return f"{spec.mover} not on the table"
+        if np.linalg.norm(s.pos(spec.mover) - s.start[spec.mover]) < 0.05:
+            return f"{spec.mover} put down where it was"
     elif kind in ("misplaced", "wrong_goal") and spec.style == "push":
         if np.linalg.norm(s.pos(spec.mover)[:2] - s.start[spec.mover][:2]) < 0.03:
             return "the cube was hardly pushed"
