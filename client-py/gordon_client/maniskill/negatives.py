@@ -22,7 +22,8 @@ Kinds:
 - ``interrupted``: the task's solution stopped at 30–85 % and held (:func:`.collect.interrupted`).
 - ``wrong_goal`` (tasks with a goal marker): the object brought to ~12 cm from it (PickCube:
   carried in the air to a point 12 cm from ``goal_site``; PushCube: pushed to a point 12 cm
-  sideways of the goal region's centre, outside its 10 cm radius).
+  from the goal region's centre, off to a side (90–150° from the push direction), outside
+  its 10 cm radius). An episode whose path passes through the goal is dropped.
 
 Episode ``i`` of a kind uses seed ``seed + i`` and has id ``<kind>-<seed:06d>``. Every
 episode is padded, holding the last action (the arm still), to ``--length`` frames (default:
