@@ -3,7 +3,11 @@
 //! `active_{t,i} = 1[‖c_t − c_{t−k}‖ / diag_t > τ]`, compared with the object's first frame
 //! while it has fewer than `k` frames of history; an object turns active only after the
 //! criterion held for `m` consecutive frames, and then stays active for the episode.
-//! Per object the state is a ring of its last `k` centres, allocated once.
+//! With `average = a > 1` both ends of the comparison are means of `a` consecutive centres
+//! (`c̄_t` of frames `t−a+1..t`, against `c̄_{t−k}`), which divides a detector's jitter by
+//! `√a`: σ = 1 cm of centre noise is far above `τ·diag` for small `τ`, so noisy detections
+//! need both a larger `τ` and averaging. Per object the state is a ring of its last
+//! `k + a` centres, allocated once.
 
 use std::collections::HashMap;
 
@@ -22,18 +26,28 @@ pub struct ActivityConfig {
     pub smoothing: usize,
     /// Pooling weight `α` of active objects.
     pub alpha: f32,
+    /// Centres averaged at each end of the comparison (1 = the paper's criterion).
+    #[serde(default = "one")]
+    pub average: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Default for ActivityConfig {
     fn default() -> Self {
-        Self { window: 40, threshold: 0.005, smoothing: 3, alpha: 2.0 }
+        Self { window: 40, threshold: 0.005, smoothing: 3, alpha: 2.0, average: 1 }
     }
 }
 
 /// History of one object id.
 #[derive(Debug, Clone)]
 struct Track {
+    /// The last `k + a` centres (`k` the window, `a` the averaging length).
     ring: Box<[[f32; 3]]>,
+    window: usize,
+    average: usize,
     /// Frames observed so far.
     seen: usize,
     /// Consecutive frames the criterion held.
@@ -42,25 +56,36 @@ struct Track {
 }
 
 impl Track {
-    fn new(window: usize) -> Self {
-        Self { ring: vec![[0.0; 3]; window.max(1)].into_boxed_slice(), seen: 0, run: 0, active: false }
+    fn new(window: usize, average: usize) -> Self {
+        let (window, average) = (window.max(1), average.max(1));
+        Self { ring: vec![[0.0; 3]; window + average].into_boxed_slice(), window, average, seen: 0, run: 0, active: false }
+    }
+
+    /// Mean of the `a` centres ending at frame `t` (fewer at the start of the episode).
+    fn mean_ending_at(&self, t: usize) -> [f32; 3] {
+        let from = (t + 1).saturating_sub(self.average);
+        let mut m = [0.0f32; 3];
+        for f in from..=t {
+            let c = self.ring[f % self.ring.len()];
+            for (mv, cv) in m.iter_mut().zip(c) {
+                *mv += cv;
+            }
+        }
+        m.map(|v| v / (t + 1 - from) as f32)
     }
 
     /// Returns (active, moved since the previous frame).
     fn observe(&mut self, cfg: &ActivityConfig, center: [f32; 3], diag: f32) -> (bool, bool) {
-        let k = self.ring.len();
         let dist = |a: [f32; 3], b: [f32; 3]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
-        let stepped = self.seen > 0 && dist(center, self.ring[(self.seen - 1) % k]) / diag.max(1e-9) > cfg.threshold;
-        let moved = if self.seen == 0 {
-            false
-        } else {
-            // Before k frames of history, ring[0] still holds the first frame; after, the
-            // slot about to be overwritten holds c_{t−k}.
-            let reference = if self.seen < k { self.ring[0] } else { self.ring[self.seen % k] };
-            dist(center, reference) / diag.max(1e-9) > cfg.threshold
-        };
-        self.ring[self.seen % k] = center;
+        let t = self.seen;
+        self.ring[t % self.ring.len()] = center;
         self.seen += 1;
+        let (k, a) = (self.window, self.average);
+        let now = self.mean_ending_at(t);
+        let stepped = t > 0 && dist(now, self.mean_ending_at(t - 1)) / diag.max(1e-9) > cfg.threshold;
+        // c̄_{t−k}; before k frames of history, the mean of the first a frames.
+        let reference = self.mean_ending_at(t.saturating_sub(k).max(a - 1).min(t));
+        let moved = t > 0 && dist(now, reference) / diag.max(1e-9) > cfg.threshold;
         self.run = if moved { self.run + 1 } else { 0 };
         if self.run >= cfg.smoothing.max(1) {
             self.active = true;
@@ -125,10 +150,10 @@ impl EpisodeActivity {
                 h2 += o.half_extents[k] * o.half_extents[k];
             }
             let diag = 2.0 * h2.sqrt();
-            let window = self.cfg.window;
+            let (window, average) = (self.cfg.window, self.cfg.average);
             let track = match self.tracks.get_mut(&o.id) {
                 Some(t) => t,
-                None => self.tracks.entry(o.id.clone()).or_insert_with(|| Track::new(window)),
+                None => self.tracks.entry(o.id.clone()).or_insert_with(|| Track::new(window, average)),
             };
             let (active, stepped) = track.observe(&self.cfg, c, diag);
             self.moving |= stepped;
@@ -165,7 +190,40 @@ mod tests {
     }
 
     fn cfg(window: usize, threshold: f32, smoothing: usize) -> ActivityConfig {
-        ActivityConfig { window, threshold, smoothing, alpha: 2.0 }
+        ActivityConfig { window, threshold, smoothing, alpha: 2.0, average: 1 }
+    }
+
+    #[test]
+    fn averaging_ignores_jitter_and_keeps_real_motion() {
+        // ±0.4 jitter around 0 (0.28 of the 1.414 diagonal per frame, 0.57 peak to peak):
+        // the paper's criterion fires, means of 4 frames do not.
+        let jitter: Vec<f32> = (0..30).map(|t| if t % 2 == 0 { 0.4 } else { -0.4 }).collect();
+        let raw = ActivityConfig { threshold: 0.3, ..cfg(5, 0.3, 3) };
+        assert!(run(raw, &jitter).iter().any(|a| *a));
+        let averaged = ActivityConfig { average: 4, ..raw };
+        assert!(run(averaged, &jitter).iter().all(|a| !a));
+        // The same jitter on top of a steady 0.2 per frame: over k = 5 frames the means
+        // move 1.0, 0.71 of the diagonal.
+        let moving: Vec<f32> = jitter.iter().enumerate().map(|(t, j)| 0.2 * t as f32 + j).collect();
+        assert!(run(averaged, &moving)[12..].iter().all(|a| *a));
+    }
+
+    #[test]
+    fn average_of_one_is_the_paper_criterion() {
+        let xs: Vec<f32> = (0..12).map(|t| ((t * 7919) % 13) as f32 * 0.05).collect();
+        for (k, tau, m) in [(1, 0.02, 1), (3, 0.05, 2), (10, 0.1, 3)] {
+            let a = run(cfg(k, tau, m), &xs);
+            // A direct transcription of eq. 3 with smoothing and persistence.
+            let (mut run_len, mut active, mut expect) = (0, false, vec![]);
+            for t in 0..xs.len() {
+                let r = if t < k { 0 } else { t - k };
+                let moved = t > 0 && (xs[t] - xs[r]).abs() / 2f32.sqrt() > tau;
+                run_len = if moved { run_len + 1 } else { 0 };
+                active |= run_len >= m;
+                expect.push(active);
+            }
+            assert_eq!(a, expect, "k={k} τ={tau} m={m}");
+        }
     }
 
     #[test]

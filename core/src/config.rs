@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use crate::activity::ActivityConfig;
 use crate::discovery::DiscoveryConfig;
 use crate::loss::{ReconWeights, TccVariant};
+use crate::scene::GraphFeatures;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -40,6 +41,49 @@ pub struct ClassifierSettings {
     pub min_threshold: f32,
 }
 
+/// Training-time augmentation (off by default: DESIGN trains on the demos as recorded).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AugmentSettings {
+    /// Probability that a demo sampled into an encoder batch is seen through detection
+    /// noise (fresh noise each time; activity recomputed on the noisy trajectory). The
+    /// reconstruction targets stay the clean boxes, so the encoder learns to see through
+    /// the noise.
+    pub noise_probability: f32,
+    /// Centre noise σ per axis (dataset units) and half-extent scale noise σ.
+    pub center_sigma: f32,
+    pub extent_sigma: f32,
+    /// Noisy copies of every training demo the goal classifier trains on besides the
+    /// clean one.
+    pub classifier_copies: usize,
+    /// Per training demo, copies of its goal frames with one manipulated object (one that
+    /// moved more than `manipulated_move` during the demo) displaced, as goal-classifier
+    /// negatives: the goal is where objects are relative to each other, so the same
+    /// scene with the object elsewhere is not the goal.
+    pub displaced_copies: usize,
+    /// Horizontal displacement range and largest lift (dataset units, metres on ManiSkill).
+    pub displace_min: f32,
+    pub displace_max: f32,
+    pub displace_lift: f32,
+    pub manipulated_move: f32,
+}
+
+impl Default for AugmentSettings {
+    fn default() -> Self {
+        Self {
+            noise_probability: 0.0,
+            center_sigma: 0.01,
+            extent_sigma: 0.05,
+            classifier_copies: 0,
+            displaced_copies: 0,
+            displace_min: 0.05,
+            displace_max: 0.15,
+            displace_lift: 0.1,
+            manipulated_move: 0.02,
+        }
+    }
+}
+
 impl Default for ClassifierSettings {
     fn default() -> Self {
         Self { hidden: 64, steps: 1000, learning_rate: 1e-3, goal_fraction: 0.03, negative_fraction: 0.5, min_threshold: 0.5 }
@@ -63,6 +107,9 @@ pub struct TrainConfig {
     pub lambda_rec: f32,
     pub recon: ReconWeights,
     pub activity: ActivityConfig,
+    /// Node and edge features of the task's graphs.
+    pub graph: GraphFeatures,
+    pub augment: AugmentSettings,
     pub encoder: EncoderSettings,
     pub classifier: ClassifierSettings,
     /// Terminal bonus `β`.
@@ -100,6 +147,8 @@ impl Default for TrainConfig {
             lambda_rec: 0.5,
             recon: ReconWeights::default(),
             activity: ActivityConfig::default(),
+            graph: GraphFeatures::default(),
+            augment: AugmentSettings::default(),
             encoder: EncoderSettings::default(),
             classifier: ClassifierSettings::default(),
             beta: 5.0,
@@ -133,6 +182,16 @@ impl TrainConfig {
         }
         if self.temperature <= 0.0 {
             return Err("temperature must be > 0".into());
+        }
+        let a = &self.augment;
+        if !(0.0..=1.0).contains(&a.noise_probability) || a.center_sigma < 0.0 || a.extent_sigma < 0.0 {
+            return Err("augment: noise_probability must be in [0, 1] and the sigmas >= 0".into());
+        }
+        if !(0.0 <= a.displace_min && a.displace_min <= a.displace_max && a.displace_lift >= 0.0) {
+            return Err("augment: need 0 <= displace_min <= displace_max and displace_lift >= 0".into());
+        }
+        if self.activity.average == 0 {
+            return Err("activity.average must be >= 1".into());
         }
         Ok(())
     }

@@ -140,6 +140,11 @@ impl RewardModel {
         self.embed(&self.trajectory_batch(&ep.frames.iter().map(|f| f.objects.as_slice()).collect::<Vec<_>>()))
     }
 
+    /// Embeddings of a trajectory's frames (activity computed as the server would).
+    pub fn embed_frames(&self, frames: &[&[ObjectBox]]) -> Vec<Vec<f32>> {
+        self.embed(&self.trajectory_batch(frames))
+    }
+
     /// Graphs of a whole trajectory, activity computed in order as the server would.
     fn trajectory_batch(&self, frames: &[&[ObjectBox]]) -> GraphBatch {
         let activity = EpisodeActivity::for_trajectory(self.activity, frames.iter().copied());

@@ -2,8 +2,12 @@
 //!
 //! A frame becomes a fully connected graph over its objects. Node features are a class id
 //! (embedded by the encoder) and the box `[c, h]` normalised by the task's workspace; edge
-//! features are the centre distance and the surface gap of the two boxes. Robot nodes are
-//! masked (features zeroed, no edges, pooling weight 0).
+//! features are the centre distance and the surface gap of the two boxes, and with
+//! [`EdgeSet::Relational`] also where one box is relative to the other (signed centre offset
+//! and signed gap per axis: above / beside / touching). [`NodePosition::Height`] zeroes the
+//! horizontal centre coordinates of the nodes, so that a graph depends on where objects
+//! are relative to each other and to the table's height, not where the scene sits on the
+//! table. Robot nodes are masked (features zeroed, no edges, pooling weight 0).
 
 use std::collections::{HashMap, HashSet};
 use std::fmt;
@@ -12,8 +16,68 @@ use serde::{Deserialize, Serialize};
 
 use crate::dataset::ObjectBox;
 
-/// Edge features per ordered pair: centre distance, surface gap.
+/// Edge features per ordered pair of [`EdgeSet::Distance`]: centre distance, surface gap.
 pub const EDGE_FEATURES: usize = 2;
+
+/// Widest edge feature vector (relational, 3D): distance, gap, offset ×3, signed gap ×3.
+pub const MAX_EDGE_FEATURES: usize = 8;
+
+/// Which edge features a graph carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EdgeSet {
+    /// Centre distance and surface gap (DESIGN 2.1).
+    #[default]
+    Distance,
+    /// Distance and gap, then per axis the centre offset `c_j − c_i` and the signed surface
+    /// gap `sign(c_j − c_i)·max(|c_j − c_i| − h_i − h_j, 0)`: distance alone cannot say
+    /// which of two boxes is on top.
+    Relational,
+}
+
+/// What a node says of its own position.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NodePosition {
+    /// The normalised centre.
+    #[default]
+    Absolute,
+    /// Only the vertical coordinate (the last axis of a 3D box); the horizontal ones are 0.
+    /// A planar translation of the whole scene then changes no feature.
+    Height,
+}
+
+/// The graph's feature choices, fixed per task (stored in the bundle's scene spec).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GraphFeatures {
+    pub edges: EdgeSet,
+    pub position: NodePosition,
+    /// Length unit of the features (metres), instead of the half-range of every box in
+    /// the data: a table 2.4 m long would make a 4 cm cube offset 0.03 units.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scale: Option<f32>,
+}
+
+impl GraphFeatures {
+    /// Edge feature width for boxes of `box_dim` dimensions.
+    pub fn edge_width(&self, box_dim: usize) -> usize {
+        match self.edges {
+            EdgeSet::Distance => EDGE_FEATURES,
+            EdgeSet::Relational => EDGE_FEATURES + 2 * box_dim,
+        }
+    }
+
+    pub fn validate(&self, box_dim: usize) -> Result<(), String> {
+        if self.position == NodePosition::Height && box_dim != 3 {
+            return Err(format!("graph.position 'height' needs 3D boxes (the data has {box_dim}D)"));
+        }
+        if self.scale.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
+            return Err(format!("graph.scale must be finite and > 0 (got {:?})", self.scale));
+        }
+        Ok(())
+    }
+}
 
 /// A frame's problem, naming the offending field (`objects[3].center[1]`).
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -113,6 +177,10 @@ pub struct SceneSpec {
     /// Workspace normalisation: `c' = (c - origin) / scale`, `h' = h / scale`.
     pub origin: Vec<f32>,
     pub scale: f32,
+    /// Bundles written before the field existed use the defaults (distance edges,
+    /// absolute positions).
+    #[serde(default)]
+    pub graph: GraphFeatures,
     #[serde(skip)]
     class_index: HashMap<String, usize>,
     #[serde(skip)]
@@ -121,7 +189,7 @@ pub struct SceneSpec {
 
 impl SceneSpec {
     pub fn new(box_dim: usize, classes: Vec<String>, slots: Vec<String>, max_objects: usize, origin: Vec<f32>, scale: f32) -> Self {
-        let mut s = Self { box_dim, classes, slots, max_objects, origin, scale, class_index: HashMap::new(), slot_index: HashMap::new() };
+        let mut s = Self { box_dim, classes, slots, max_objects, origin, scale, graph: GraphFeatures::default(), class_index: HashMap::new(), slot_index: HashMap::new() };
         s.reindex();
         s
     }
@@ -207,9 +275,23 @@ impl SceneSpec {
         Ok(())
     }
 
+    /// With these graph features (and their length unit, when they set one).
+    pub fn with_graph(mut self, graph: GraphFeatures) -> Self {
+        self.graph = graph;
+        if let Some(scale) = graph.scale {
+            self.scale = scale;
+        }
+        self
+    }
+
     /// Node geometry width: `[c, h]`.
     pub fn geometry_width(&self) -> usize {
         2 * self.box_dim
+    }
+
+    /// Edge feature width.
+    pub fn edge_width(&self) -> usize {
+        self.graph.edge_width(self.box_dim)
     }
 }
 
@@ -224,19 +306,31 @@ pub struct GraphBatch {
     pub class_ids: Vec<i64>,
     /// `[B, N, 2·dim]` normalised `[c, h]`, zero on robot and padding nodes.
     pub geometry: Vec<f32>,
-    /// `[B, N, N, 2]` centre distance and surface gap, zero on masked pairs.
+    /// `[B, N, N, E]` edge features (see [`EdgeSet`]), zero on masked pairs.
     pub edges: Vec<f32>,
+    /// `E`, the edge feature width.
+    pub edge_width: usize,
     /// `[B, N]` 1 for a real non-robot node.
     pub node_mask: Vec<f32>,
     /// `[B, N]` pooling weight `(1 + (α−1)·active)·(1 − robot)`.
     pub pool_weight: Vec<f32>,
     /// `[B, N]` reconstruction slot of the node, −1 when it has none.
     pub slots: Vec<i64>,
+    /// Robot objects left out and the others packed to the front (see [`Self::compact`]).
+    pub compact: bool,
 }
 
 impl GraphBatch {
     pub fn new(spec: &SceneSpec) -> Self {
-        Self { nodes: spec.max_objects, box_dim: spec.box_dim, ..Default::default() }
+        Self { nodes: spec.max_objects, box_dim: spec.box_dim, edge_width: spec.edge_width(), ..Default::default() }
+    }
+
+    /// A batch without robot nodes, `nodes` wide (the most non-robot objects a frame has).
+    /// Robot nodes are masked out of everything (no features, no edges, pooling weight 0),
+    /// so the encoder's output is the same as on a full batch, at a fraction of the work:
+    /// StackCube's graphs have 3 task objects and 12 robot links.
+    pub fn compact(spec: &SceneSpec, nodes: usize) -> Self {
+        Self { nodes: nodes.max(1), compact: true, ..Self::new(spec) }
     }
 
     pub fn clear(&mut self) {
@@ -251,7 +345,7 @@ impl GraphBatch {
 
     /// Appends one checked frame (`spec.check` passed). `active[i]` is object i's activity.
     pub fn push(&mut self, spec: &SceneSpec, objects: &[ObjectBox], active: &[bool], alpha: f32) {
-        debug_assert!(objects.len() <= self.nodes && active.len() == objects.len());
+        debug_assert!(active.len() == objects.len() && (self.compact || objects.len() <= self.nodes));
         let (n, d, g) = (self.nodes, spec.box_dim, spec.geometry_width());
         let inv = 1.0 / spec.scale;
         let base_geo = self.geometry.len();
@@ -261,37 +355,64 @@ impl GraphBatch {
         self.pool_weight.resize(base_node + n, 0.0);
         self.slots.resize(base_node + n, -1);
         self.geometry.resize(base_geo + n * g, 0.0);
-        for (i, o) in objects.iter().enumerate() {
-            self.class_ids[base_node + i] = spec.class_id(&o.class).unwrap_or(0) as i64;
+        // Node position of each object: its index, or in a compact batch its index among the
+        // non-robot objects.
+        let compact = self.compact;
+        let mut next = 0;
+        for (k, o) in objects.iter().enumerate() {
+            let i = if compact { next } else { k };
+            if !(compact && o.robot) {
+                self.class_ids[base_node + i] = spec.class_id(&o.class).unwrap_or(0) as i64;
+            }
             if o.robot {
                 continue; // masked: zero features, no edges, zero weight
             }
+            next += 1;
+            assert!(i < n, "frame has more objects than the batch has nodes");
             self.node_mask[base_node + i] = 1.0;
-            self.pool_weight[base_node + i] = if active[i] { alpha } else { 1.0 };
+            self.pool_weight[base_node + i] = if active[k] { alpha } else { 1.0 };
             self.slots[base_node + i] = spec.slot(&o.id).map_or(-1, |s| s as i64);
             let row = &mut self.geometry[base_geo + i * g..base_geo + (i + 1) * g];
+            let horizontal = if spec.graph.position == NodePosition::Height { d - 1 } else { 0 };
             for k in 0..d {
-                row[k] = (o.center[k] - spec.origin[k]) * inv;
+                row[k] = if k < horizontal { 0.0 } else { (o.center[k] - spec.origin[k]) * inv };
                 row[d + k] = o.half_extents[k] * inv;
             }
         }
+        let ew = self.edge_width;
         let base_edge = self.edges.len();
-        self.edges.resize(base_edge + n * n * EDGE_FEATURES, 0.0);
-        for (i, a) in objects.iter().enumerate() {
+        self.edges.resize(base_edge + n * n * ew, 0.0);
+        let position = |k: usize| if compact { objects[..k].iter().filter(|o| !o.robot).count() } else { k };
+        for (ka, a) in objects.iter().enumerate() {
             if a.robot {
                 continue;
             }
-            for (j, b) in objects.iter().enumerate() {
-                if i == j || b.robot {
+            let i = position(ka);
+            for (kb, b) in objects.iter().enumerate() {
+                if ka == kb || b.robot {
                     continue;
                 }
-                let (dist, gap) = box_distances(a, b);
-                let e = base_edge + (i * n + j) * EDGE_FEATURES;
-                self.edges[e] = dist * inv;
-                self.edges[e + 1] = gap * inv;
+                let j = position(kb);
+                let e = base_edge + (i * n + j) * ew;
+                edge_features(a, b, spec.graph.edges, inv, &mut self.edges[e..e + ew]);
             }
         }
         self.len += 1;
+    }
+}
+
+/// Features of the edge `a → b`, scaled by `inv` (1 / workspace scale), into `out`.
+pub fn edge_features(a: &ObjectBox, b: &ObjectBox, set: EdgeSet, inv: f32, out: &mut [f32]) {
+    let (dist, gap) = box_distances(a, b);
+    out[0] = dist * inv;
+    out[1] = gap * inv;
+    if set == EdgeSet::Relational {
+        let d = a.center.len();
+        for k in 0..d {
+            let dc = b.center[k] - a.center[k];
+            out[2 + k] = dc * inv;
+            out[2 + d + k] = (dc.abs() - a.half_extents[k] - b.half_extents[k]).max(0.0).copysign(dc) * inv;
+        }
     }
 }
 
@@ -299,7 +420,7 @@ impl GraphBatch {
     /// Appends row `row` of `other` (same spec).
     pub fn extend_from(&mut self, other: &GraphBatch, row: usize) {
         let (n, g) = (other.nodes, 2 * other.box_dim);
-        let e = n * n * EDGE_FEATURES;
+        let e = n * n * other.edge_width;
         self.class_ids.extend_from_slice(&other.class_ids[row * n..(row + 1) * n]);
         self.node_mask.extend_from_slice(&other.node_mask[row * n..(row + 1) * n]);
         self.pool_weight.extend_from_slice(&other.pool_weight[row * n..(row + 1) * n]);
@@ -358,6 +479,61 @@ mod tests {
         d3[0].center.push(0.0);
         d3[0].half_extents.push(0.0);
         assert_eq!(spec.check(&d3).unwrap_err().field, "objects[0].center");
+    }
+
+    fn frame3(dx: f32, dy: f32) -> Vec<ObjectBox> {
+        let h = [0.02, 0.02, 0.02];
+        vec![
+            obj("a", "cube_red", false, &[0.1 + dx, 0.0 + dy, 0.06], &h),
+            obj("b", "cube_green", false, &[0.1 + dx, 0.0 + dy, 0.02], &h),
+            obj("t", "table", false, &[0.0 + dx, 0.0 + dy, -0.5], &[1.0, 1.0, 0.5]),
+            obj("g", "robot_hand", true, &[0.3, 0.2, 0.3], &h),
+        ]
+    }
+
+    #[test]
+    fn relational_edges_say_which_box_is_on_top() {
+        let frame = frame3(0.0, 0.0);
+        let graph = GraphFeatures { edges: EdgeSet::Relational, position: NodePosition::Absolute, scale: None };
+        let spec = SceneSpec::fit(3, std::iter::once(frame.as_slice())).with_graph(graph);
+        assert_eq!(spec.edge_width(), 8);
+        let mut e = [0.0f32; 8];
+        // a → b: b is 4 cm below a, touching (gap 0 on every axis).
+        edge_features(&frame[0], &frame[1], EdgeSet::Relational, 1.0, &mut e);
+        assert!((e[0] - 0.04).abs() < 1e-6 && e[1] == 0.0);
+        assert!((e[4] + 0.04).abs() < 1e-6 && e[2].abs() < 1e-6 && e[3].abs() < 1e-6, "offset {e:?}");
+        assert!(e[5..].iter().all(|v| *v == 0.0));
+        // b → a, with a lifted 10 cm: a is above b with a 6 cm gap along z, signed up.
+        let mut lifted = frame[0].clone();
+        lifted.center[2] += 0.06;
+        edge_features(&frame[1], &lifted, EdgeSet::Relational, 1.0, &mut e);
+        assert!((e[7] - 0.06).abs() < 1e-6 && (e[4] - 0.1).abs() < 1e-6, "{e:?}");
+        // The distance set is the first two features.
+        let mut d = [0.0f32; 2];
+        edge_features(&frame[1], &lifted, EdgeSet::Distance, 1.0, &mut d);
+        assert_eq!(d, [e[0], e[1]]);
+        let mut b = GraphBatch::new(&spec);
+        b.push(&spec, &frame, &[false; 4], 2.0);
+        assert_eq!(b.edges.len(), 4 * 4 * 8);
+        assert!(b.edges[3 * 4 * 8..].iter().all(|v| *v == 0.0), "robot row is masked");
+    }
+
+    #[test]
+    fn height_position_makes_graphs_invariant_to_planar_translation() {
+        let graph = GraphFeatures { edges: EdgeSet::Relational, position: NodePosition::Height, scale: None };
+        let spec = SceneSpec::fit(3, std::iter::once(frame3(0.0, 0.0).as_slice())).with_graph(graph);
+        let batch = |dx, dy| {
+            let mut b = GraphBatch::new(&spec);
+            b.push(&spec, &frame3(dx, dy), &[true, false, false, false], 2.0);
+            b
+        };
+        let (a, moved) = (batch(0.0, 0.0), batch(0.25, -0.13));
+        for (x, y) in a.geometry.iter().zip(&moved.geometry).chain(a.edges.iter().zip(&moved.edges)) {
+            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+        }
+        // Heights still count.
+        assert!(a.geometry[2] != 0.0 && a.geometry[0] == 0.0);
+        assert!(GraphFeatures { position: NodePosition::Height, ..graph }.validate(2).is_err());
     }
 
     #[test]

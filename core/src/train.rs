@@ -18,10 +18,12 @@ use serde::Serialize;
 use serde_json::json;
 
 use crate::activity::EpisodeActivity;
+use crate::augment::{displaced, manipulated, noisy_frames, Displacement};
 use crate::bundle::{goal_head, reload_into, Bundle, BundleError, DiscoveryRecord, Manifest, Progression, StageWeights, SubtaskManifest, FORMAT_VERSION};
-use crate::config::{SubtaskMode, TrainConfig};
+use crate::config::{AugmentSettings, SubtaskMode, TrainConfig};
 use crate::discovery::{self, Method, UvdConfig};
-use crate::dataset::{Dataset, Episode};
+use crate::dataset::{Dataset, Episode, ObjectBox};
+use crate::noise::DetectionNoise;
 use crate::device;
 use crate::loss::{reconstruction_loss, tcc_loss, ReconTargets};
 use crate::metrics::{discrimination, precision_recall, spearman_with_time, PrecisionRecall};
@@ -58,21 +60,51 @@ struct Prepared {
     present: Vec<f32>,
 }
 
+/// A batch of training graphs: compact (robot nodes left out; a frame has at most one
+/// node per slot, since ids are unique in a frame).
+fn training_batch(spec: &SceneSpec) -> GraphBatch {
+    GraphBatch::compact(spec, spec.slots.len())
+}
+
+/// Graphs of every frame of a trajectory, with activity over the whole of it.
+fn trajectory_graphs(frames: &[&[ObjectBox]], spec: &SceneSpec, cfg: &TrainConfig) -> GraphBatch {
+    let activity = EpisodeActivity::for_trajectory(cfg.activity, frames.iter().copied());
+    let mut graphs = training_batch(spec);
+    for (objects, active) in frames.iter().zip(&activity) {
+        graphs.push(spec, objects, active, cfg.activity.alpha);
+    }
+    graphs
+}
+
+/// Detection noise for one augmented view of a demo, or `None` (drawn from the training
+/// RNG only when augmentation is on, so configs without it keep their RNG stream).
+fn augment_noise(aug: &AugmentSettings, rng: &mut ChaCha8Rng) -> Option<DetectionNoise> {
+    if aug.noise_probability <= 0.0 || rng.random::<f32>() >= aug.noise_probability {
+        return None;
+    }
+    Some(DetectionNoise { center_sigma: aug.center_sigma, scale_sigma: aug.extent_sigma, seed: rng.random() })
+}
+
+/// Graphs of `ep` through fresh augmentation noise, or `None` when this view is clean.
+fn augmented_graphs(ep: &Episode, spec: &SceneSpec, cfg: &TrainConfig, rng: &mut ChaCha8Rng) -> Option<GraphBatch> {
+    let noise = augment_noise(&cfg.augment, rng)?;
+    let frames = noisy_frames(ep, &noise);
+    let views: Vec<&[ObjectBox]> = frames.iter().map(Vec::as_slice).collect();
+    Some(trajectory_graphs(&views, spec, cfg))
+}
+
 impl Prepared {
     fn new(ep: &Episode, spec: &SceneSpec, cfg: &TrainConfig) -> Self {
         let frames: Vec<&[_]> = ep.frames.iter().map(|f| f.objects.as_slice()).collect();
-        let activity = EpisodeActivity::for_trajectory(cfg.activity, frames.iter().copied());
-        let mut graphs = GraphBatch::new(spec);
+        let graphs = trajectory_graphs(&frames, spec, cfg);
         let (s, g) = (spec.slots.len().max(1), spec.geometry_width());
         let (mut target_boxes, mut target_classes, mut present) = (vec![], vec![], vec![]);
-        for (objects, active) in frames.iter().zip(&activity) {
-            graphs.push(spec, objects, active, cfg.activity.alpha);
-            let row = graphs.len - 1;
+        for row in 0..frames.len() {
             let (tb, tc, tp) = (target_boxes.len(), target_classes.len(), present.len());
             target_boxes.resize(tb + s * g, 0.0);
             target_classes.resize(tc + s, 0);
             present.resize(tp + s, 0.0);
-            for i in 0..objects.len() {
+            for i in 0..graphs.nodes {
                 let node = row * graphs.nodes + i;
                 let slot = graphs.slots[node];
                 if slot < 0 {
@@ -239,7 +271,7 @@ fn fit_stage(
     let mut losses = Vec::new();
     let mut acc = [0.0f32; 8];
     let mut acc_n = 0usize;
-    let mut batch = GraphBatch::new(spec);
+    let mut batch = training_batch(spec);
     let (s, g) = (spec.slots.len().max(1), spec.geometry_width());
     for step in 1..=steps {
         batch.clear();
@@ -247,9 +279,11 @@ fn fit_stage(
         for (demo, idx) in sample_batch(rng, &lens, b, f) {
             let (p, seg) = &prepared[demo];
             let len = seg.len();
+            let noisy = augmented_graphs(seg.episode, spec, cfg, rng);
+            let graphs = noisy.as_ref().unwrap_or(&p.graphs);
             for &k in &idx {
                 let i = seg.start + k;
-                batch.extend_from(&p.graphs, i);
+                batch.extend_from(graphs, i);
                 times.push(k as f32 / len as f32);
                 tb.extend_from_slice(&p.target_boxes[i * s * g..(i + 1) * s * g]);
                 tc.extend_from_slice(&p.target_classes[i * s..(i + 1) * s]);
@@ -306,7 +340,8 @@ fn fit_stage(
     let dist = l2;
 
     // --- goal classifier on frozen embeddings ---
-    let classifier = train_classifier(&train_z, cfg, &cls_cfg, rng);
+    let examples = classifier_examples(&probe, train, &train_z, cfg, rng);
+    let classifier = train_classifier(&examples, cfg, &cls_cfg, rng);
     let scorer = RewardModel::new(spec.clone(), cfg.activity, params(distance_scale, 1.0, ""), goal.clone(), encoder.clone(), classifier.clone(), inf.clone());
 
     // --- τ_c on held-out segments (and failures as negatives) ---
@@ -395,6 +430,7 @@ fn encoder_config(spec: &SceneSpec, cfg: &TrainConfig) -> GraphEncoderConfig {
         .with_heads(cfg.encoder.heads)
         .with_class_embedding(cfg.encoder.class_embedding)
         .with_embedding(cfg.encoder.embedding)
+        .with_edge_features(spec.edge_width())
 }
 
 /// The `m` segments of a demo from its boundary frames: `[0, b_0], [b_0, b_1], …, [b_{M−2}, T−1]`.
@@ -448,7 +484,8 @@ pub(crate) fn split<'a>(dataset: &'a Dataset, cfg: &TrainConfig) -> Result<(Spli
     if train.len() < 2 {
         return Err(TrainError::Data(format!("{} successful demos with >= 4 frames; need at least 2 for training", train.len())));
     }
-    let spec = SceneSpec::fit(dataset.box_dim, dataset.episodes.iter().flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice())));
+    cfg.graph.validate(dataset.box_dim).map_err(TrainError::Config)?;
+    let spec = SceneSpec::fit(dataset.box_dim, dataset.episodes.iter().flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice()))).with_graph(cfg.graph);
     tracing::info!(train = train.len(), validation = val.len(), failures = failures.len(), classes = spec.classes.len(), slots = spec.slots.len(), nodes = spec.max_objects, "training on {dataset}");
     dataset.episodes.iter().flat_map(|e| &e.frames).try_for_each(|f| spec.check(&f.objects).map_err(|e| TrainError::Data(format!("episode '{}' step {}: {e}", f.episode, f.step))))?;
     Ok((Split { train, val, failures, spec }, rng))
@@ -549,17 +586,50 @@ fn next_up(x: f32) -> f32 {
     }
 }
 
-/// Class-balanced BCE on frozen embeddings: the final `q` of each demo are positives.
-fn train_classifier(train_z: &[Vec<Vec<f32>>], cfg: &TrainConfig, cls_cfg: &GoalClassifierConfig, rng: &mut ChaCha8Rng) -> GoalClassifier {
+/// Embedded frames and their goal labels.
+type Labelled = (Vec<Vec<f32>>, Vec<bool>);
+
+/// The goal classifier's training set: each training segment (its final `q` positive),
+/// its noisy copies, and its goal frames with a manipulated object displaced (negatives).
+fn classifier_examples(probe: &RewardModel, train: &[Segment], train_z: &[Vec<Vec<f32>>], cfg: &TrainConfig, rng: &mut ChaCha8Rng) -> Vec<Labelled> {
+    let q = cfg.classifier.goal_fraction;
+    let labels = |len: usize| -> Vec<bool> { (0..len).map(|i| i >= len - goal_frames(len, q)).collect() };
+    let mut out: Vec<Labelled> = train_z.iter().map(|z| (z.clone(), labels(z.len()))).collect();
+    let a = &cfg.augment;
+    let embed = |frames: &[Vec<ObjectBox>]| probe.embed_frames(&frames.iter().map(Vec::as_slice).collect::<Vec<_>>());
+    for _ in 0..a.classifier_copies {
+        for seg in train {
+            let noise = DetectionNoise { center_sigma: a.center_sigma, scale_sigma: a.extent_sigma, seed: rng.random() };
+            let z = slice(embed(&noisy_frames(seg.episode, &noise)), seg);
+            out.push((z.clone(), labels(z.len())));
+        }
+    }
+    let how = Displacement { min: a.displace_min, max: a.displace_max, lift: a.displace_lift };
+    for _ in 0..a.displaced_copies {
+        for seg in train {
+            let moved = manipulated(seg.episode, seg.start, seg.end, a.manipulated_move);
+            if moved.is_empty() {
+                continue;
+            }
+            let id = &moved[rng.random_range(0..moved.len())];
+            let from = seg.end + 1 - goal_frames(seg.len(), q);
+            let z = embed(&displaced(seg.episode, seg.end, from, id, how, rng))[from..].to_vec();
+            out.push((z.clone(), vec![false; z.len()]));
+        }
+    }
+    out
+}
+
+/// Class-balanced BCE on frozen embeddings.
+fn train_classifier(examples: &[Labelled], cfg: &TrainConfig, cls_cfg: &GoalClassifierConfig, rng: &mut ChaCha8Rng) -> GoalClassifier {
     let dev = device::training();
     dev.seed(rng.random());
     let d = cls_cfg.embedding;
     let (mut xs, mut ys) = (vec![], vec![]);
-    for z in train_z {
-        let pos_from = z.len() - goal_frames(z.len(), cfg.classifier.goal_fraction);
-        for (i, v) in z.iter().enumerate() {
+    for (z, labels) in examples {
+        for (v, goal) in z.iter().zip(labels) {
             xs.extend_from_slice(v);
-            ys.push(if i >= pos_from { 1.0f32 } else { 0.0 });
+            ys.push(if *goal { 1.0f32 } else { 0.0 });
         }
     }
     let n = ys.len();

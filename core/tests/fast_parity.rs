@@ -12,7 +12,7 @@ use gordon_core::activity::ActivityConfig;
 use gordon_core::fast::{FastClassifier, FastEncoder, Isa, Scratch};
 use gordon_core::model::{GoalClassifier, GoalClassifierConfig, GraphEncoder, GraphEncoderConfig, GraphInput};
 use gordon_core::reward::{FrameScore, RewardModel, RewardParams};
-use gordon_core::scene::{GraphBatch, SceneSpec};
+use gordon_core::scene::{EdgeSet, GraphBatch, GraphFeatures, NodePosition, SceneSpec};
 use gordon_core::{device, ObjectBox};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -84,7 +84,10 @@ fn frame(rng: &mut ChaCha8Rng, spec: &SceneSpec, real: usize, robots: usize) -> 
 
 /// Graphs of every size `0..=max_objects` (with and without robots), then random ones.
 fn batch(rng: &mut ChaCha8Rng, spec: &SceneSpec, extra: usize) -> GraphBatch {
-    let mut b = GraphBatch::new(spec);
+    batch_into(rng, spec, extra, GraphBatch::new(spec))
+}
+
+fn batch_into(rng: &mut ChaCha8Rng, spec: &SceneSpec, extra: usize, mut b: GraphBatch) -> GraphBatch {
     let m = spec.max_objects;
     let mut sizes: Vec<(usize, usize)> = (0..=m).map(|n| (n, 0)).collect();
     sizes.extend((0..m).map(|n| (n, 1)));
@@ -125,7 +128,11 @@ struct Model {
 }
 
 fn model(box_dim: usize, max_objects: usize, hidden: usize, layers: usize, heads: usize, embedding: usize, seed: u64) -> Model {
-    let spec = spec(box_dim, max_objects);
+    model_with(spec(box_dim, max_objects), hidden, layers, heads, embedding, seed)
+}
+
+fn model_with(spec: SceneSpec, hidden: usize, layers: usize, heads: usize, embedding: usize, seed: u64) -> Model {
+    let box_dim = spec.box_dim;
     let dev = device::inference();
     dev.seed(seed);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -133,7 +140,8 @@ fn model(box_dim: usize, max_objects: usize, hidden: usize, layers: usize, heads
         .with_hidden(hidden)
         .with_layers(layers)
         .with_heads(heads)
-        .with_embedding(embedding);
+        .with_embedding(embedding)
+        .with_edge_features(spec.edge_width());
     let encoder = randomise_norms(cfg.init(&dev), &mut rng);
     let classifier = GoalClassifierConfig::new(embedding).init(&dev);
     Model { spec, encoder, classifier }
@@ -225,6 +233,34 @@ fn odd_shapes_match_burn() {
     // One node per graph at most.
     let m = model(2, 1, 32, 1, 2, 8, 16);
     check(&m, 6, 5);
+}
+
+#[test]
+fn relational_edges_match_burn() {
+    // 8 edge features (3D: distance, gap, offset ×3, signed gap ×3) and 6 (2D).
+    for (dim, nodes, seed) in [(3, 12, 21), (2, 7, 22)] {
+        let graph = GraphFeatures { edges: EdgeSet::Relational, position: NodePosition::Absolute, scale: None };
+        let m = model_with(spec(dim, nodes).with_graph(graph), 64, 2, 4, 16, seed);
+        assert_eq!(m.spec.edge_width(), 2 + 2 * dim);
+        check(&m, seed + 100, 30);
+    }
+}
+
+#[test]
+fn compact_batches_embed_as_full_ones() {
+    // Training batches leave robot nodes out; the embedding must not change.
+    let graph = GraphFeatures { edges: EdgeSet::Relational, position: NodePosition::Height, scale: None };
+    let m = model_with(spec(3, 12).with_graph(graph), 64, 2, 4, 16, 23);
+    let mut rng = ChaCha8Rng::seed_from_u64(24);
+    let full = batch(&mut rng, &m.spec, 20);
+    let mut rng = ChaCha8Rng::seed_from_u64(24);
+    let compact = batch_into(&mut rng, &m.spec, 20, GraphBatch::compact(&m.spec, m.spec.slots.len()));
+    // Robots sit at shuffled positions in the full batch and are packed out of the compact one.
+    assert!(full.node_mask.iter().sum::<f32>() == compact.node_mask.iter().sum::<f32>() && full.len == compact.len);
+    let dev = device::inference();
+    let embed = |b: &GraphBatch| m.encoder.forward(GraphInput::from_batch(b, &dev)).embedding.into_data().try_to_vec::<f32>().unwrap();
+    let e = max_err(&embed(&full), &embed(&compact));
+    assert!(e <= 1e-5, "compact vs full: {e}");
 }
 
 fn reward_model(m: Model) -> RewardModel {

@@ -3,7 +3,7 @@
 use super::kernels::{self, dispatch, Act, Gemm, Isa, Kernel, Packed};
 use super::{Scratch, Weights};
 use crate::model::GraphEncoder;
-use crate::scene::{GraphBatch, EDGE_FEATURES};
+use crate::scene::{GraphBatch, MAX_EDGE_FEATURES};
 
 /// burn's `LayerNormConfig` default, which the encoder uses.
 const LN_EPS: f32 = 1e-5;
@@ -21,9 +21,8 @@ struct Layer {
     mlp_out: Packed,
     ln1: (Vec<f32>, Vec<f32>),
     ln2: (Vec<f32>, Vec<f32>),
-    /// Edge projection rows `W_e[0]`, `W_e[1]` and bias `b_e`, each `[H]`.
-    we0: Vec<f32>,
-    we1: Vec<f32>,
+    /// Edge projection rows `W_e[c]` (`E` of them) and bias `b_e`, each `[H]`.
+    we: Vec<Vec<f32>>,
     be: Vec<f32>,
 }
 
@@ -35,6 +34,8 @@ pub struct FastEncoder {
     heads: usize,
     embedding: usize,
     geometry: usize,
+    /// Edge feature width `E`.
+    edges: usize,
     num_classes: usize,
     /// `[C, H]`: `E W_in[:ce] + b_in`, the input layer's class part per class.
     class_table: Vec<f32>,
@@ -68,7 +69,7 @@ impl FastEncoder {
             }
         }
         let geo_w = win[ce * hidden..].to_vec();
-        let mut layers = Vec::new();
+        let mut layers: Vec<Layer> = Vec::new();
         while w.opt(&format!("layers.{}.query.weight", layers.len())).is_some() {
             let p = format!("layers.{}", layers.len());
             let (q, qb, _, _) = w.linear(&format!("{p}.query"));
@@ -84,7 +85,8 @@ impl FastEncoder {
             let zeros = vec![0.0f32; h];
             let bqkv: Vec<f32> = [qb, kb, vb].iter().flat_map(|b| b.as_deref().unwrap_or(&zeros).to_vec()).collect();
             let (we, eb, ek, en) = w.linear(&format!("{p}.edge"));
-            assert!(ek == EDGE_FEATURES && en == h, "edge projection must be [{EDGE_FEATURES}, {h}]");
+            assert!((1..=MAX_EDGE_FEATURES).contains(&ek) && en == h, "edge projection must be [E <= {MAX_EDGE_FEATURES}, {h}], not [{ek}, {en}]");
+            assert!(layers.first().is_none_or(|l| l.we.len() == ek), "layers disagree on the edge width");
             let norm = |n: &str| {
                 let g = w.get(&format!("{p}.{n}.gamma")).1.to_vec();
                 let b = w.opt(&format!("{p}.{n}.beta")).map_or_else(|| vec![0.0; h], |b| b.to_vec());
@@ -97,11 +99,11 @@ impl FastEncoder {
                 mlp_out: w.packed(&format!("{p}.mlp_out")),
                 ln1: norm("norm1"),
                 ln2: norm("norm2"),
-                we0: we[..h].to_vec(),
-                we1: we[h..2 * h].to_vec(),
+                we: we.chunks(h).map(<[f32]>::to_vec).collect(),
                 be: eb.unwrap_or_else(|| vec![0.0; h]),
             });
         }
+        let edges = layers.first().map_or(2, |l| l.we.len());
         let head_in = w.packed("head_in");
         let head_out = w.packed("head_out");
         Self {
@@ -110,6 +112,7 @@ impl FastEncoder {
             heads,
             embedding: head_out.n,
             geometry,
+            edges,
             num_classes,
             class_table,
             geo_w,
@@ -153,7 +156,8 @@ impl FastEncoder {
                 && batch.node_mask.len() == b * n
                 && batch.pool_weight.len() == b * n
                 && batch.geometry.len() == b * n * self.geometry
-                && batch.edges.len() == b * n * n * EDGE_FEATURES,
+                && batch.edge_width == self.edges
+                && batch.edges.len() == b * n * n * self.edges,
             "inconsistent GraphBatch buffers"
         );
         if b == 0 {
@@ -195,15 +199,15 @@ impl FastEncoder {
         }
         s.rows.push(s.idx.len());
         let m = s.idx.len();
-        let Scratch { x, qkv, agg, mid, tmp, et0, et1, att, pooled, hid, rows, idx, eoff, .. } = s;
+        let Scratch { x, qkv, agg, mid, tmp, et, att, pooled, hid, rows, idx, eoff, .. } = s;
         let (rows, idx, eoff) = (&rows[..], &idx[..], &eoff[..]);
         let x = x.get(m * h);
         let qkv = qkv.get(m * 3 * h);
         let agg = agg.get(m * h);
         let mid = mid.get(m * 2 * h);
         let tmp = tmp.get(m * h);
-        let et0 = et0.get(eo);
-        let et1 = et1.get(eo);
+        let ne = self.edges;
+        let et = et.get(ne * eo);
         let dh = h / self.heads;
         let att = att.get(dh * L + n * L);
 
@@ -221,7 +225,8 @@ impl FastEncoder {
                 }
             }
         }
-        // Edge tables, transposed: et[j][i] = feature of the edge i → j (query i, key j).
+        // Edge tables, transposed, one per feature c (at c·eo): et_c[j][i] = feature c of the
+        // edge i → j (query i, key j).
         for (gi, gb) in (g0..g1).enumerate() {
             let (r0, nn) = (rows[gi], rows[gi + 1] - rows[gi]);
             let np = nn.div_ceil(L) * L;
@@ -229,13 +234,9 @@ impl FastEncoder {
                 let oj = idx[r0 + j] as usize;
                 for i in 0..np {
                     let t = eoff[gi] + j * np + i;
-                    if i < nn {
-                        let e = ((gb * n + idx[r0 + i] as usize) * n + oj) * EDGE_FEATURES;
-                        et0[t] = bt.edges[e];
-                        et1[t] = bt.edges[e + 1];
-                    } else {
-                        et0[t] = 0.0;
-                        et1[t] = 0.0;
+                    let e = ((gb * n + idx[r0 + i.min(nn - 1)] as usize) * n + oj) * ne;
+                    for c in 0..ne {
+                        et[c * eo + t] = if i < nn { bt.edges[e + c] } else { 0.0 };
                     }
                 }
             }
@@ -243,7 +244,7 @@ impl FastEncoder {
 
         for l in &self.layers {
             K::gemm(&Gemm { m, a: x, lda: h, w: &l.qkv, res: None, act: Act::None }, qkv, 3 * h);
-            self.attention::<K>(l, qkv, agg, rows, eoff, et0, et1, att);
+            self.attention::<K>(l, qkv, agg, rows, eoff, (et, eo), att);
             K::gemm(&Gemm { m, a: agg, lda: h, w: &l.out, res: Some((x, h)), act: Act::None }, tmp, h);
             kernels::layer_norm(tmp, x, h, &l.ln1.0, &l.ln1.1, LN_EPS);
             K::gemm(&Gemm { m, a: x, lda: h, w: &l.mlp_in, res: None, act: Act::Gelu }, mid, 2 * h);
@@ -285,8 +286,7 @@ impl FastEncoder {
         agg: &mut [f32],
         rows: &[usize],
         eoff: &[usize],
-        et0: &[f32],
-        et1: &[f32],
+        (et, eo): (&[f32], usize),
         att: &mut [f32],
     ) {
         let h = self.hidden;
@@ -306,14 +306,16 @@ impl FastEncoder {
                 continue;
             }
             let np = nn.div_ceil(L) * L;
-            let (e0g, e1g) = (et0[eoff[gi]..eoff[gi] + nn * np].as_ptr(), et1[eoff[gi]..eoff[gi] + nn * np].as_ptr());
+            let ne = l.we.len();
+            let eg: [*const f32; MAX_EDGE_FEATURES] = std::array::from_fn(|c| if c < ne { et[c * eo + eoff[gi]..c * eo + eoff[gi] + nn * np].as_ptr() } else { std::ptr::null() });
             // SAFETY: every pointer below stays inside the slices bounded above: rows
             // r0..r0+nn of qkv / agg, nn·np edge entries, dh·16 + nn·16 floats of att.
             unsafe {
                 let row = |r: usize| qkv.as_ptr().add((r0 + r) * ld);
                 for hd in 0..heads {
                     let off = hd * dh;
-                    let (we0, we1, be) = (&l.we0[off..off + dh], &l.we1[off..off + dh], &l.be[off..off + dh]);
+                    let we: [&[f32]; MAX_EDGE_FEATURES] = std::array::from_fn(|c| if c < ne { &l.we[c][off..off + dh] } else { &[][..] });
+                    let be = &l.be[off..off + dh];
                     for ib in (0..nn).step_by(L) {
                         let ni = L.min(nn - ib);
                         let block: u16 = if ni == L { u16::MAX } else { (1u16 << ni) - 1 };
@@ -329,25 +331,29 @@ impl FastEncoder {
                         }
                         // u_c = q · W_e[c], q · b_e: two chains each (even / odd d).
                         let z = K::vsplat(0.0);
-                        let (mut u0, mut u1, mut ub, mut v0, mut v1, mut vb) = (z, z, z, z, z, z);
+                        let (mut u, mut ub, mut v, mut vb) = ([z; MAX_EDGE_FEATURES], z, [z; MAX_EDGE_FEATURES], z);
                         let mut d = 0;
                         while d + 1 < dh {
                             let (qa, qb) = (K::vload(qt.add(d * L)), K::vload(qt.add((d + 1) * L)));
-                            u0 = K::vfma(K::vsplat(we0[d]), qa, u0);
-                            u1 = K::vfma(K::vsplat(we1[d]), qa, u1);
+                            for c in 0..ne {
+                                u[c] = K::vfma(K::vsplat(we[c][d]), qa, u[c]);
+                                v[c] = K::vfma(K::vsplat(we[c][d + 1]), qb, v[c]);
+                            }
                             ub = K::vfma(K::vsplat(be[d]), qa, ub);
-                            v0 = K::vfma(K::vsplat(we0[d + 1]), qb, v0);
-                            v1 = K::vfma(K::vsplat(we1[d + 1]), qb, v1);
                             vb = K::vfma(K::vsplat(be[d + 1]), qb, vb);
                             d += 2;
                         }
                         if d < dh {
                             let qa = K::vload(qt.add(d * L));
-                            u0 = K::vfma(K::vsplat(we0[d]), qa, u0);
-                            u1 = K::vfma(K::vsplat(we1[d]), qa, u1);
+                            for c in 0..ne {
+                                u[c] = K::vfma(K::vsplat(we[c][d]), qa, u[c]);
+                            }
                             ub = K::vfma(K::vsplat(be[d]), qa, ub);
                         }
-                        let (u0, u1, ub) = (K::vadd(u0, v0), K::vadd(u1, v1), K::vadd(ub, vb));
+                        for c in 0..ne {
+                            u[c] = K::vadd(u[c], v[c]);
+                        }
+                        let ub = K::vadd(ub, vb);
                         // Logits (q·k + q·e) / √dh of four keys at a time; row maxima.
                         let scale = K::vsplat(inv_sqrt_dh);
                         let ninf = K::vsplat(f32::NEG_INFINITY);
@@ -365,9 +371,10 @@ impl FastEncoder {
                             }
                             for (t, acc) in [a0, a1, a2, a3].into_iter().enumerate().take(nj) {
                                 let j = j0 + t;
-                                let e0 = K::vload(e0g.add(j * np + ib));
-                                let e1 = K::vload(e1g.add(j * np + ib));
-                                let qe = K::vfma(e0, u0, K::vfma(e1, u1, ub));
+                                let mut qe = ub;
+                                for c in (0..ne).rev() {
+                                    qe = K::vfma(K::vload(eg[c].add(j * np + ib)), u[c], qe);
+                                }
                                 let v = K::vblend(valid(j), K::vmul(K::vadd(acc, qe), scale), ninf);
                                 mx = K::vmax(mx, v);
                                 K::vstore(lt.add(j * L), v);
@@ -382,31 +389,31 @@ impl FastEncoder {
                             total = K::vadd(total, p);
                         }
                         let inv = K::vblend(block, K::vdiv(K::vsplat(1.0), total), z);
-                        let (mut s0, mut s1, mut ss) = (z, z, z);
+                        let (mut sv, mut ss) = ([z; MAX_EDGE_FEATURES], z);
                         for j in 0..nn {
                             let a = K::vmul(K::vload(lt.add(j * L)), inv);
                             K::vstore(lt.add(j * L), a);
-                            s0 = K::vfma(a, K::vload(e0g.add(j * np + ib)), s0);
-                            s1 = K::vfma(a, K::vload(e1g.add(j * np + ib)), s1);
+                            for c in 0..ne {
+                                sv[c] = K::vfma(a, K::vload(eg[c].add(j * np + ib)), sv[c]);
+                            }
                             ss = K::vadd(ss, a);
                         }
-                        let (mut s0a, mut s1a, mut ssa) = ([0.0f32; L], [0.0f32; L], [0.0f32; L]);
-                        K::vstore(s0a.as_mut_ptr(), s0);
-                        K::vstore(s1a.as_mut_ptr(), s1);
+                        let (mut sa, mut ssa) = ([[0.0f32; L]; MAX_EDGE_FEATURES], [0.0f32; L]);
+                        for c in 0..ne {
+                            K::vstore(sa[c].as_mut_ptr(), sv[c]);
+                        }
                         K::vstore(ssa.as_mut_ptr(), ss);
-                        // out_i = Σ_j a_ij v_j + s0_i W_e0 + s1_i W_e1 + s_i b_e: four queries
+                        // out_i = Σ_j a_ij v_j + Σ_c s_ci W_ec + s_i b_e: four queries
                         // and 16 features at a time.
                         for i0 in (0..ni).step_by(4) {
                             let nr = 4.min(ni - i0);
                             let lis = [0, 1, 2, 3].map(|t| i0 + t.min(nr - 1));
-                            let init = |li: usize, d: usize| {
-                                K::madd(s0a[li], we0[d], K::madd(s1a[li], we1[d], ssa[li] * be[d]))
-                            };
+                            let init = |li: usize, d: usize| (0..ne).rev().fold(ssa[li] * be[d], |acc, c| K::madd(sa[c][li], we[c][d], acc));
                             let mut dc = 0;
                             while dc + 16 <= dh {
-                                let (w0, w1, wb) = (K::vload(we0[dc..].as_ptr()), K::vload(we1[dc..].as_ptr()), K::vload(be[dc..].as_ptr()));
+                                let wb = K::vload(be[dc..].as_ptr());
                                 let mut acc = lis.map(|li| {
-                                    K::vfma(K::vsplat(s0a[li]), w0, K::vfma(K::vsplat(s1a[li]), w1, K::vmul(K::vsplat(ssa[li]), wb)))
+                                    (0..ne).rev().fold(K::vmul(K::vsplat(ssa[li]), wb), |acc, c| K::vfma(K::vsplat(sa[c][li]), K::vload(we[c][dc..].as_ptr()), acc))
                                 });
                                 for j in 0..nn {
                                     let v = K::vload(row(j).add(2 * h + off + dc));

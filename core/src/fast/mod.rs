@@ -43,8 +43,8 @@ pub struct Scratch {
     pub(crate) agg: ABuf,
     pub(crate) mid: ABuf,
     pub(crate) tmp: ABuf,
-    pub(crate) et0: ABuf,
-    pub(crate) et1: ABuf,
+    /// Edge tables, one per edge feature, back to back.
+    pub(crate) et: ABuf,
     pub(crate) att: ABuf,
     pub(crate) pooled: ABuf,
     pub(crate) hid: ABuf,
@@ -67,7 +67,7 @@ impl Scratch {
 
     /// Floats currently held (for memory accounting).
     pub fn floats(&self) -> usize {
-        [&self.x, &self.qkv, &self.agg, &self.mid, &self.tmp, &self.et0, &self.et1, &self.att, &self.pooled, &self.hid, &self.cls]
+        [&self.x, &self.qkv, &self.agg, &self.mid, &self.tmp, &self.et, &self.att, &self.pooled, &self.hid, &self.cls]
             .iter()
             .map(|b| b.capacity())
             .sum::<usize>()

@@ -10,7 +10,6 @@ use burn::tensor::{Device, Tensor};
 
 use super::attention::{masked_softmax, merge_heads, split_heads};
 use super::input::GraphInput;
-use crate::scene::EDGE_FEATURES;
 
 #[derive(Config, Debug, PartialEq)]
 pub struct GraphEncoderConfig {
@@ -28,6 +27,9 @@ pub struct GraphEncoderConfig {
     /// Embedding size D.
     #[config(default = 32)]
     pub embedding: usize,
+    /// Edge feature width `E` (the scene's edge set; 2 = distance and gap).
+    #[config(default = 2)]
+    pub edge_features: usize,
 }
 
 /// One TransformerConv layer: attention of each node over the other unmasked nodes with
@@ -47,13 +49,13 @@ pub struct GraphTransformerLayer {
 }
 
 impl GraphTransformerLayer {
-    fn new(hidden: usize, heads: usize, device: &Device) -> Self {
+    fn new(hidden: usize, heads: usize, edge_features: usize, device: &Device) -> Self {
         let lin = |i, o| LinearConfig::new(i, o).init(device);
         Self {
             query: lin(hidden, hidden),
             key: lin(hidden, hidden),
             value: lin(hidden, hidden),
-            edge: lin(EDGE_FEATURES, hidden),
+            edge: lin(edge_features, hidden),
             out: lin(hidden, hidden),
             norm1: LayerNormConfig::new(hidden).init(device),
             mlp_in: lin(hidden, 2 * hidden),
@@ -63,7 +65,7 @@ impl GraphTransformerLayer {
         }
     }
 
-    /// `x: [B, N, H]`, `edges: [B, N, N, 2]`, `adjacency: [B, 1, N, N]` (1 = i attends to j).
+    /// `x: [B, N, H]`, `edges: [B, N, N, E]`, `adjacency: [B, 1, N, N]` (1 = i attends to j).
     fn forward(&self, x: Tensor<3>, edges: Tensor<4>, adjacency: Tensor<4>) -> Tensor<3> {
         let [b, n, h] = x.dims();
         let (heads, dh) = (self.heads, h / self.heads);
@@ -113,7 +115,7 @@ impl GraphEncoderConfig {
         GraphEncoder {
             class_embedding: EmbeddingConfig::new(self.num_classes.max(1), self.class_embedding).init(device),
             input: LinearConfig::new(self.class_embedding + 2 * self.box_dim, self.hidden).init(device),
-            layers: (0..self.layers).map(|_| GraphTransformerLayer::new(self.hidden, self.heads, device)).collect(),
+            layers: (0..self.layers).map(|_| GraphTransformerLayer::new(self.hidden, self.heads, self.edge_features, device)).collect(),
             head_in: LinearConfig::new(self.hidden, self.hidden).init(device),
             head_out: LinearConfig::new(self.hidden, self.embedding).init(device),
         }

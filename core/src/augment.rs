@@ -1,0 +1,124 @@
+//! Training-time views of demos (issue "a reward whose optimum is the task"): demos seen
+//! through detection noise, and goal frames with the manipulated object displaced, which
+//! the goal classifier learns are not the goal. Seeded from the trainer's RNG.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::dataset::{Episode, ObjectBox};
+use crate::noise::DetectionNoise;
+
+/// Every frame of `ep` seen through `noise`.
+pub fn noisy_frames(ep: &Episode, noise: &DetectionNoise) -> Vec<Vec<ObjectBox>> {
+    let mut rng = noise.episode_rng(&ep.id);
+    ep.frames
+        .iter()
+        .map(|f| {
+            let mut objects = f.objects.clone();
+            noise.perturb(&mut objects, &mut rng);
+            objects
+        })
+        .collect()
+}
+
+/// How far a displaced goal object moves (metres, or the dataset's unit).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Displacement {
+    /// Horizontal distance, drawn uniformly from `[min, max]` in a uniform direction.
+    pub min: f32,
+    pub max: f32,
+    /// Largest upward shift (drawn uniformly from `[0, lift]`; 3D boxes only).
+    pub lift: f32,
+}
+
+/// Non-robot objects of `ep` between `start` and `end` that moved by more than `min_move`:
+/// the ones the demonstrator manipulated.
+pub fn manipulated(ep: &Episode, start: usize, end: usize, min_move: f32) -> Vec<String> {
+    let first = &ep.frames[start].objects;
+    ep.frames[end]
+        .objects
+        .iter()
+        .filter(|o| !o.robot)
+        .filter(|o| {
+            first.iter().find(|f| f.id == o.id).is_some_and(|f| {
+                let d2: f32 = f.center.iter().zip(&o.center).map(|(a, b)| (a - b) * (a - b)).sum();
+                d2.sqrt() > min_move
+            })
+        })
+        .map(|o| o.id.clone())
+        .collect()
+}
+
+/// Frames `0..=end` of `ep` with object `id` shifted by one random offset from frame
+/// `from` on: a goal arrangement with that object put somewhere else.
+pub fn displaced(ep: &Episode, end: usize, from: usize, id: &str, how: Displacement, rng: &mut ChaCha8Rng) -> Vec<Vec<ObjectBox>> {
+    let angle = rng.random::<f32>() * std::f32::consts::TAU;
+    let dist = how.min + (how.max - how.min) * rng.random::<f32>();
+    let lift = how.lift * rng.random::<f32>();
+    ep.frames[..=end]
+        .iter()
+        .enumerate()
+        .map(|(t, f)| {
+            let mut objects = f.objects.clone();
+            if t >= from {
+                for o in objects.iter_mut().filter(|o| o.id == id) {
+                    o.center[0] += dist * angle.cos();
+                    o.center[1] += dist * angle.sin();
+                    if let Some(z) = o.center.get_mut(2) {
+                        *z += lift;
+                    }
+                }
+            }
+            objects
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+
+    use super::*;
+    use crate::dataset::DatasetFrame;
+
+    fn episode(xs: &[f32]) -> Episode {
+        let frames = xs
+            .iter()
+            .enumerate()
+            .map(|(i, x)| DatasetFrame {
+                episode: "e".into(),
+                step: i as u64,
+                objects: vec![
+                    ObjectBox { id: "a".into(), class: "c".into(), robot: false, center: vec![*x, 0.0, 0.0], half_extents: vec![0.1; 3] },
+                    ObjectBox { id: "b".into(), class: "c".into(), robot: false, center: vec![1.0, 0.0, 0.0], half_extents: vec![0.1; 3] },
+                    ObjectBox { id: "r".into(), class: "r".into(), robot: true, center: vec![*x * 3.0, 0.0, 0.0], half_extents: vec![0.1; 3] },
+                ],
+                stages: Default::default(),
+                success: None,
+            })
+            .collect();
+        Episode { id: "e".into(), source: Default::default(), frames, success: true }
+    }
+
+    #[test]
+    fn manipulated_objects_are_the_ones_that_moved() {
+        let ep = episode(&[0.0, 0.2, 0.5]);
+        assert_eq!(manipulated(&ep, 0, 2, 0.02), vec!["a".to_string()]);
+        assert!(manipulated(&ep, 0, 0, 0.02).is_empty());
+    }
+
+    #[test]
+    fn displacement_moves_one_object_within_its_range_from_a_frame_on() {
+        let ep = episode(&[0.0, 0.2, 0.5, 0.5]);
+        let how = Displacement { min: 0.05, max: 0.15, lift: 0.1 };
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let out = displaced(&ep, 3, 2, "a", how, &mut rng);
+        assert_eq!(out.len(), 4);
+        assert_eq!(out[1], ep.frames[1].objects, "frames before `from` are untouched");
+        let (a, b) = (&out[3][0].center, &ep.frames[3].objects[0].center);
+        let horizontal = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        assert!((0.05..=0.15).contains(&horizontal) && (0.0..=0.1).contains(&(a[2] - b[2])), "{a:?}");
+        assert_eq!(out[2][0].center, out[3][0].center, "one offset for every displaced frame");
+        assert_eq!(out[3][1], ep.frames[3].objects[1], "other objects stay");
+    }
+}
