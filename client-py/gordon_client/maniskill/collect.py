@@ -33,7 +33,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..collect import write_jsonl
-from .envs import TASKS
+from .envs import TASKS, current_extractor
 from .scene import SceneExtractor
 from .stages import stage_predicates
 
@@ -58,6 +58,8 @@ class DemoRecorder(gym.Wrapper):
         self.last_action: Any = None
 
     def _record(self, raw: dict[str, Any]) -> None:
+        # A reset that reconfigured (PegInsertionSide-v1: every reset) rebuilt the scene.
+        self.extractor = current_extractor(self.extractor)
         stages, success = stage_predicates(self.env, raw if "success" in raw else None)
         self.frames.append(
             {

@@ -39,6 +39,19 @@ def task_name(env_id: str) -> str:
     return TASKS.get(env_id) or env_id.split("-v")[0].lower()
 
 
+def current_extractor(extractor: SceneExtractor) -> SceneExtractor:
+    """``extractor`` while its env still has the scene it was built on, else a new one (same
+    method and classes). A reset that reconfigures (PegInsertionSide-v1's does, every time:
+    the peg's shape changes) replaces the whole ``ManiSkillScene``, actors and robot; an
+    extractor built before keeps reading the removed bodies (their boxes never move). The
+    check is two identity tests, so call it whenever a scene is read."""
+    u = extractor.env
+    bodies = extractor.bodies
+    if bodies and bodies[0].struct.scene is u.scene and bodies[-1].struct.scene is u.scene:
+        return extractor
+    return SceneExtractor(u, extractor.method, extractor.classes)
+
+
 class ManiSkillEnv(gym.Wrapper):
     """A single CPU ManiSkill3 env with numpy I/O and the scene in ``info``."""
 
@@ -65,6 +78,7 @@ class ManiSkillEnv(gym.Wrapper):
         self.extractor = SceneExtractor(env, scene_method)
 
     def _info(self, raw: dict[str, Any], reward: Any = None) -> dict[str, Any]:
+        self.extractor = current_extractor(self.extractor)
         stages, success = stage_predicates(self.env, raw if "success" in raw else None)
         info = {
             "scene": self.extractor.extract()[0],
@@ -186,6 +200,7 @@ class ManiSkillSceneVector(VectorWrapper):
         return self._metadata
 
     def _add(self, infos: dict[str, Any]) -> dict[str, Any]:
+        self.extractor = current_extractor(self.extractor)
         infos["scene"] = self.extractor.extract()
         infos["stages"], infos["success"] = stage_predicates(self.base)
         return infos
