@@ -60,7 +60,12 @@ class DemoRecorder(gym.Wrapper):
     def _record(self, raw: dict[str, Any]) -> None:
         # A reset that reconfigured (PegInsertionSide-v1: every reset) rebuilt the scene.
         self.extractor = current_extractor(self.extractor)
-        stages, success = stage_predicates(self.env, raw if "success" in raw else None)
+        if not self.frames:
+            # The reset frame: the predicates of the fresh state, not the reset's info (which
+            # has "reconfigure", and contacts, e.g. a grasp, left over from the last episode).
+            stages, success = stage_predicates(self.env, just_reset=True)
+        else:
+            stages, success = stage_predicates(self.env, raw if "success" in raw else None)
         self.frames.append(
             {
                 "episode": self.episode_id,

@@ -77,9 +77,11 @@ class ManiSkillEnv(gym.Wrapper):
         self.action_space = u.single_action_space
         self.extractor = SceneExtractor(env, scene_method)
 
-    def _info(self, raw: dict[str, Any], reward: Any = None) -> dict[str, Any]:
+    def _info(self, raw: dict[str, Any], reward: Any = None, *, reset: bool = False) -> dict[str, Any]:
+        """``reset``: right after a reset (the predicates are evaluated on the fresh state,
+        not taken from the reset's info, whose contacts are the last episode's)."""
         self.extractor = current_extractor(self.extractor)
-        stages, success = stage_predicates(self.env, raw if "success" in raw else None)
+        stages, success = stage_predicates(self.env, raw if "success" in raw else None, just_reset=reset)
         info = {
             "scene": self.extractor.extract()[0],
             "stages": stages[0],
@@ -97,7 +99,7 @@ class ManiSkillEnv(gym.Wrapper):
                 self._rng = np.random.default_rng(seed)
             obs = self._restart(self.start_states[self._rng.integers(len(self.start_states))])
             raw = self.env.unwrapped.get_info()
-        return _np(obs).reshape(-1).astype(np.float32), self._info(raw)
+        return _np(obs).reshape(-1).astype(np.float32), self._info(raw, reset=True)
 
     def _restart(self, state: np.ndarray) -> Any:
         import torch
@@ -199,15 +201,17 @@ class ManiSkillSceneVector(VectorWrapper):
     def metadata(self) -> dict[str, Any]:
         return self._metadata
 
-    def _add(self, infos: dict[str, Any]) -> dict[str, Any]:
+    def _add(self, infos: dict[str, Any], just_reset: Any = False) -> dict[str, Any]:
+        """``just_reset``: True or the sub-envs just reset (see :func:`~.stages.stage_predicates`)."""
         self.extractor = current_extractor(self.extractor)
         infos["scene"] = self.extractor.extract()
-        infos["stages"], infos["success"] = stage_predicates(self.base)
+        infos["stages"], infos["success"] = stage_predicates(self.base, just_reset=just_reset)
         return infos
 
     def reset(self, **kwargs: Any):
         obs, infos = self.env.reset(**kwargs)
-        return obs, self._add(infos)
+        idx = (kwargs.get("options") or {}).get("env_idx")
+        return obs, self._add(infos, True if idx is None else idx)
 
     def step(self, actions: Any):
         obs, rew, term, trunc, infos = self.env.step(actions)
@@ -220,6 +224,6 @@ class ManiSkillSceneVector(VectorWrapper):
             final_obs = obs.clone() if hasattr(obs, "clone") else np.copy(obs)
             idx = torch.as_tensor(np.flatnonzero(done), device=self.base.device)
             obs, reset_infos = self.env.reset(options={"env_idx": idx})
-            infos = self._add(dict(reset_infos))
+            infos = self._add(dict(reset_infos), idx)
             infos["final_info"], infos["final_obs"] = final, final_obs
         return obs, rew, term, trunc, infos

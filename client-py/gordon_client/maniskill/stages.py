@@ -3,10 +3,17 @@
 Most tasks return their stage predicates from ``evaluate()``; StackPyramid-v1 computes
 "A next to B" and "C on A and B" inside ``evaluate()`` and returns only ``success``, so
 they are recomputed here with the env's own thresholds.
+
+Right after a reset the simulator has not stepped yet, so its contact data are the
+previous episode's last step (the cube still "grasped" at the reset of an env whose last
+episode ended holding it): ``just_reset`` evaluates with no contacts for the sub-envs that
+were reset, as the fresh state has none simulated yet.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -53,19 +60,64 @@ HIDDEN_STAGES = {
 }
 
 
+#: Keys of a step's or reset's info that are no predicates (``reconfigure``: the reset
+#: rebuilt the scene).
+NOT_STAGES = frozenset({"reconfigure", "elapsed_steps"})
+
+
 def _is_stage(name: str) -> bool:
     """Conditions that hold from the first frame (``*_static``) or restate success are not
-    stage endings."""
-    return "static" not in name and not name.startswith("success")
+    stage endings, and neither are the info's bookkeeping flags (:data:`NOT_STAGES`)."""
+    return name not in NOT_STAGES and "static" not in name and not name.startswith("success")
 
 
-def stage_predicates(env: Any, evaluation: dict[str, Any] | None = None) -> tuple[list[dict[str, bool]], np.ndarray]:
-    """Per sub-env: the boolean predicates (``success`` excluded) and the success flags."""
+@contextlib.contextmanager
+def _no_contacts(u: Any, env_idx: Any) -> Iterator[None]:
+    """Contact queries (``scene.get_pairwise_contact_impulses`` / ``_forces``, which
+    ``agent.is_grasping`` reads, and ``scene.get_contacts``) answer "no contact" for the
+    sub-envs ``env_idx`` (all: ``True``) while inside."""
+    import torch
+
+    scene = u.scene
+    n = int(getattr(u, "num_envs", 1))
+    reset = np.zeros(n, dtype=bool)
+    reset[slice(None) if env_idx is True else _np(env_idx).astype(np.int64).reshape(-1)] = True
+    original = scene.get_pairwise_contact_impulses
+
+    def impulses(obj1: Any, obj2: Any) -> Any:
+        out = original(obj1, obj2)
+        keep = torch.as_tensor(~reset, device=out.device)
+        return out * keep.reshape(-1, *([1] * (out.ndim - 1))).to(out.dtype)
+
+    # Instance attributes shadow the scene's methods (get_pairwise_contact_forces calls
+    # self.get_pairwise_contact_impulses, so it is covered too).
+    scene.get_pairwise_contact_impulses = impulses
+    if reset.all():
+        scene.get_contacts = list
+    try:
+        yield
+    finally:
+        scene.__dict__.pop("get_pairwise_contact_impulses", None)
+        scene.__dict__.pop("get_contacts", None)
+
+
+def stage_predicates(
+    env: Any, evaluation: dict[str, Any] | None = None, *, just_reset: Any = False
+) -> tuple[list[dict[str, bool]], np.ndarray]:
+    """Per sub-env: the boolean predicates (``success`` excluded) and the success flags.
+
+    ``evaluation``: the info of the step just taken (its predicates are used; None: the
+    env is evaluated now). ``just_reset``: ``True`` (every sub-env) or the indices of the
+    sub-envs reset since the last step: the env is evaluated now, with no contacts for
+    them (their contact data are stale, see the module's docstring); ``evaluation`` is
+    then ignored."""
     u = env.unwrapped
-    ev = dict(u.evaluate() if evaluation is None else evaluation)
-    env_id = u.spec.id if u.spec is not None else ""
-    if env_id in HIDDEN_STAGES:
-        ev.update(HIDDEN_STAGES[env_id](u))
+    fresh = just_reset is not False and just_reset is not None
+    with _no_contacts(u, just_reset) if fresh else contextlib.nullcontext():
+        ev = dict(u.evaluate() if evaluation is None or fresh else evaluation)
+        env_id = u.spec.id if u.spec is not None else ""
+        if env_id in HIDDEN_STAGES:
+            ev.update(HIDDEN_STAGES[env_id](u))
     n = int(getattr(u, "num_envs", 1))
     success = _np(ev.pop("success")).reshape(-1).astype(bool)
     flags = {}
