@@ -1,6 +1,7 @@
 //! The reward-quality report (DESIGN 2.8, `gordon eval`): reward discrimination ρ on
 //! validation successes vs failures, on clean frames and under detection noise, for ours,
-//! the robot-included ablation and the GraphIRL-style baseline.
+//! the robot-included ablation and the GraphIRL-style baseline; with `--negatives`, hard
+//! negatives by kind against fresh successes ([`negatives`]).
 //!
 //! ρ is [`discrimination`] of the per-episode summed dense reward `−s·‖z − z_g‖`, exactly as
 //! `gordon profile` computes it. Everything in [`EvalReport`] is a function of the inputs and
@@ -20,6 +21,10 @@ use crate::noise::DetectionNoise;
 use crate::reward::RewardModel;
 use crate::scene::SceneSpec;
 use crate::train::{train_model, TrainError, TrainReport};
+
+pub mod negatives;
+
+use negatives::{evaluate_variant, model_scores, EpisodeScores, NegativeSet, NegativesReport, Prepared, VariantNegatives};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -53,6 +58,9 @@ pub enum EvalError {
     Train(String),
     #[error("{variant}: {source}")]
     Variant { variant: &'static str, source: TrainError },
+    /// A frame of the fresh successes or of a negatives file (the message names the file).
+    #[error("{0}")]
+    Negatives(String),
 }
 
 /// A copy of `data` in which no object is a robot.
@@ -129,6 +137,10 @@ pub struct EvalReport {
     pub config: TrainConfig,
     pub episodes: Vec<EpisodeInfo>,
     pub variants: BTreeMap<String, VariantReport>,
+    /// With `--negatives`: per variant, per kind, end_win, ρ and goal_fp, and the fresh
+    /// successes' goal recall and Spearman ([`negatives`]). Absent otherwise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub negatives: Option<NegativesReport>,
 }
 
 #[derive(Debug, Clone, Copy, Serialize)]
@@ -154,6 +166,8 @@ pub struct EvalInput<'a> {
     pub cfg: &'a TrainConfig,
     pub noise: DetectionNoise,
     pub variants: &'a [Variant],
+    /// Fresh successes and hard negatives by kind (`--negatives`).
+    pub negatives: Option<&'a NegativeSet>,
     pub progress: bool,
 }
 
@@ -170,8 +184,89 @@ fn trained_info(r: &TrainReport) -> serde_json::Value {
     })
 }
 
-/// Runs every requested variant.
-pub fn evaluate(input: EvalInput) -> Result<EvalOutcome, EvalError> {
+/// The validation set and, with `--negatives`, the negatives set, clean and noisy, as
+/// each kind of variant scores them.
+struct Inputs<'a> {
+    val: &'a Dataset,
+    noisy: Dataset,
+    val_cleared: Dataset,
+    noisy_cleared: Dataset,
+    negatives: Option<Prepared>,
+    negatives_cleared: Option<Prepared>,
+}
+
+impl<'a> Inputs<'a> {
+    fn new(val: &'a Dataset, noise: &DetectionNoise, negatives: Option<&NegativeSet>) -> Self {
+        let noisy = noise.apply(val);
+        let (val_cleared, noisy_cleared) = (without_robot_flags(val), without_robot_flags(&noisy));
+        let negatives = negatives.map(|n| Prepared::new(n, noise));
+        let negatives_cleared = negatives.as_ref().map(Prepared::cleared);
+        Self { val, noisy, val_cleared, noisy_cleared, negatives, negatives_cleared }
+    }
+}
+
+/// One variant's numbers, with the time its training took and when scoring started.
+struct Scored {
+    train_seconds: f64,
+    score_started: Instant,
+    clean: Discrimination,
+    noise: Discrimination,
+    scale: f32,
+    info: serde_json::Value,
+    negatives: Option<VariantNegatives>,
+}
+
+fn check_negatives(set: Option<&Prepared>, spec: &SceneSpec, name: &str) -> Result<(), EvalError> {
+    set.map_or(Ok(()), |s| s.check(spec)).map_err(|e| EvalError::Negatives(format!("{name}: {e}")))
+}
+
+/// Ours or the robot-included ablation: a [`RewardModel`], given or trained.
+fn score_reward_model(v: Variant, input: &EvalInput, cfg: &TrainConfig, sets: &Inputs, started: Instant) -> Result<Scored, EvalError> {
+    let name = v.name();
+    let trained;
+    let (model, info) = match (&input.model, v) {
+        (Some((m, info)), Variant::Ours) => (*m, info.clone()),
+        _ => {
+            let data = if v == Variant::Robot { without_robot_flags(input.train) } else { input.train.clone() };
+            let (m, report) = train_model(&data, cfg, name, input.progress).map_err(|source| EvalError::Variant { variant: name, source })?;
+            trained = m;
+            (&trained, trained_info(&report))
+        }
+    };
+    let train_seconds = started.elapsed().as_secs_f64();
+    let score_started = Instant::now();
+    let robot = v == Variant::Robot;
+    let (clean_val, noisy_val) = if robot { (&sets.val_cleared, &sets.noisy_cleared) } else { (sets.val, &sets.noisy) };
+    check_frames(&model.scene, clean_val, "validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
+    check_frames(&model.scene, noisy_val, "noisy validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
+    let negatives = if robot { sets.negatives_cleared.as_ref() } else { sets.negatives.as_ref() };
+    check_negatives(negatives, &model.scene, name)?;
+    let clean = discrimination_of(clean_val, |ep| dense_reward(model, ep));
+    let noise = discrimination_of(noisy_val, |ep| dense_reward(model, ep));
+    let negatives = negatives.map(|n| evaluate_variant(n, model.params.goal_fraction, |ep| model_scores(model, ep)));
+    Ok(Scored { train_seconds, score_started, clean, noise, scale: model.params.distance_scale, info, negatives })
+}
+
+/// The GraphIRL-style baseline: trained, no goal classifier.
+fn score_graphirl(input: &EvalInput, cfg: &TrainConfig, sets: &Inputs, started: Instant) -> Result<Scored, EvalError> {
+    let name = Variant::Graphirl.name();
+    let (model, report) = train_graphirl(input.train, cfg, input.progress).map_err(|source| EvalError::Variant { variant: name, source })?;
+    let train_seconds = started.elapsed().as_secs_f64();
+    let score_started = Instant::now();
+    check_frames(&model.scene, sets.val, "validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
+    check_frames(&model.scene, &sets.noisy, "noisy validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
+    check_negatives(sets.negatives.as_ref(), &model.scene, name)?;
+    let clean = discrimination_of(sets.val, |ep| model.dense(ep));
+    let noise = discrimination_of(&sets.noisy, |ep| model.dense(ep));
+    let goal_fraction = cfg.classifier.goal_fraction;
+    let negatives = sets.negatives.as_ref().map(|n| evaluate_variant(n, goal_fraction, |ep| EpisodeScores { id: ep.id.clone(), dense: model.dense(ep), goal: None }));
+    let mut info = serde_json::to_value(&report).expect("report serialises");
+    info["source"] = json!("trained");
+    info["encoder"] = json!({"hidden": model.config.hidden, "embedding": model.config.embedding, "classes": "one-hot"});
+    Ok(Scored { train_seconds, score_started, clean, noise, scale: model.distance_scale, info, negatives })
+}
+
+fn check_inputs(input: &EvalInput) -> Result<(), EvalError> {
     let val = input.val;
     let (n_pos, n_neg) = (val.successes().count(), val.failures().count());
     if n_neg == 0 {
@@ -186,75 +281,60 @@ pub fn evaluate(input: EvalInput) -> Result<EvalOutcome, EvalError> {
     if input.train.box_dim != val.box_dim {
         return Err(EvalError::Validation(format!("{}D boxes, the training set has {}D boxes", val.box_dim, input.train.box_dim)));
     }
+    if let Some(n) = input.negatives {
+        let sets = std::iter::once((&n.fresh_source, &n.fresh)).chain(n.kinds.iter().map(|k| (&k.file, &k.data)));
+        for (path, d) in sets {
+            if d.box_dim != input.train.box_dim {
+                return Err(EvalError::Negatives(format!("{}: {}D boxes, the training set has {}D boxes", path.display(), d.box_dim, input.train.box_dim)));
+            }
+        }
+    }
     let needs_training = input.variants.iter().any(|v| *v != Variant::Ours) || input.model.is_none();
     if needs_training && input.train.successes().next().is_none() {
         return Err(EvalError::Train("no successful demos".into()));
     }
+    Ok(())
+}
+
+/// Runs every requested variant.
+pub fn evaluate(input: EvalInput) -> Result<EvalOutcome, EvalError> {
+    check_inputs(&input)?;
+    let val = input.val;
     // Only the full-task model's dense reward enters ρ.
     let mut cfg = input.cfg.clone();
     cfg.subtasks = SubtaskMode::Off;
-    let noisy = input.noise.apply(val);
-    let (val_cleared, noisy_cleared) = (without_robot_flags(val), without_robot_flags(&noisy));
-    let mut variants = BTreeMap::new();
-    let mut timings = BTreeMap::new();
+    let sets = Inputs::new(val, &input.noise, input.negatives);
+    let (mut variants, mut timings) = (BTreeMap::new(), BTreeMap::new());
+    let mut negatives = input.negatives.map(NegativesReport::new);
     let mut order: Vec<Variant> = input.variants.to_vec();
     order.sort();
     order.dedup();
     for v in order {
         let name = v.name();
-        let err = |source| EvalError::Variant { variant: name, source };
         let started = Instant::now();
         tracing::info!(variant = name, "evaluating");
-        // (clean scores, noisy scores, scale, info), timed apart from training.
-        let (train_seconds, score_started, clean, noise, scale, info) = match v {
-            Variant::Ours | Variant::Robot => {
-                let trained;
-                let (model, info) = match (&input.model, v) {
-                    (Some((m, info)), Variant::Ours) => (*m, info.clone()),
-                    _ => {
-                        let data = if v == Variant::Robot { without_robot_flags(input.train) } else { input.train.clone() };
-                        let (m, report) = train_model(&data, &cfg, name, input.progress).map_err(err)?;
-                        trained = m;
-                        (&trained, trained_info(&report))
-                    }
-                };
-                let train_seconds = started.elapsed().as_secs_f64();
-                let score_started = Instant::now();
-                let (clean_val, noisy_val) = if v == Variant::Robot { (&val_cleared, &noisy_cleared) } else { (val, &noisy) };
-                check_frames(&model.scene, clean_val, "validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
-                check_frames(&model.scene, noisy_val, "noisy validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
-                let clean = discrimination_of(clean_val, |ep| dense_reward(model, ep));
-                let noise = discrimination_of(noisy_val, |ep| dense_reward(model, ep));
-                (train_seconds, score_started, clean, noise, model.params.distance_scale, info)
-            }
-            Variant::Graphirl => {
-                let (model, report) = train_graphirl(input.train, &cfg, input.progress).map_err(err)?;
-                let train_seconds = started.elapsed().as_secs_f64();
-                let score_started = Instant::now();
-                check_frames(&model.scene, val, "validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
-                check_frames(&model.scene, &noisy, "noisy validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
-                let clean = discrimination_of(val, |ep| model.dense(ep));
-                let noise = discrimination_of(&noisy, |ep| model.dense(ep));
-                let mut info = serde_json::to_value(&report).expect("report serialises");
-                info["source"] = json!("trained");
-                info["encoder"] = json!({"hidden": model.config.hidden, "embedding": model.config.embedding, "classes": "one-hot"});
-                (train_seconds, score_started, clean, noise, model.distance_scale, info)
-            }
+        let s = match v {
+            Variant::Ours | Variant::Robot => score_reward_model(v, &input, &cfg, &sets, started)?,
+            Variant::Graphirl => score_graphirl(&input, &cfg, &sets, started)?,
         };
-        let score_seconds = score_started.elapsed().as_secs_f64();
-        tracing::info!(variant = name, rho = ?clean.rho, rho_noise = ?noise.rho, train_seconds, score_seconds, "evaluated");
+        let (train_seconds, score_seconds) = (s.train_seconds, s.score_started.elapsed().as_secs_f64());
+        tracing::info!(variant = name, rho = ?s.clean.rho, rho_noise = ?s.noise.rho, train_seconds, score_seconds, "evaluated");
         timings.insert(name.to_string(), Timing { train_seconds, score_seconds });
-        variants.insert(name.to_string(), VariantReport { rho: clean.rho, rho_noise: noise.rho, clean, noise, distance_scale: scale, model: info });
+        if let (Some(report), Some(n)) = (negatives.as_mut(), s.negatives) {
+            report.variants.insert(name.to_string(), n);
+        }
+        variants.insert(name.to_string(), VariantReport { rho: s.clean.rho, rho_noise: s.noise.rho, clean: s.clean, noise: s.noise, distance_scale: s.scale, model: s.info });
     }
     let report = EvalReport {
-        val_successes: n_pos,
-        val_failures: n_neg,
+        val_successes: val.successes().count(),
+        val_failures: val.failures().count(),
         train_successes: input.train.successes().count(),
         train_failures: input.train.failures().count(),
         noise: input.noise,
         config: cfg,
         episodes: val.episodes.iter().map(|e| EpisodeInfo { id: e.id.clone(), success: e.success, frames: e.len() }).collect(),
         variants,
+        negatives,
     };
     Ok(EvalOutcome { report, timings })
 }
@@ -289,7 +369,7 @@ mod tests {
     fn validation_without_failures_is_refused_by_name() {
         let val = Dataset { episodes: vec![episode("s", true, 4)], box_dim: 2 };
         let cfg = TrainConfig::default();
-        let input = EvalInput { train: &val, val: &val, model: None, cfg: &cfg, noise: DetectionNoise::default(), variants: &Variant::ALL, progress: false };
+        let input = EvalInput { train: &val, val: &val, model: None, cfg: &cfg, noise: DetectionNoise::default(), variants: &Variant::ALL, negatives: None, progress: false };
         let e = evaluate(input).err().expect("no failures").to_string();
         assert!(e.starts_with("validation set: no failed episodes"), "{e}");
     }

@@ -1,11 +1,13 @@
 //! `gordon eval`: the reward-quality report (DESIGN 2.8): ρ on validation successes vs
 //! failures, clean and under detection noise, for ours, the robot-included ablation and
-//! the GraphIRL-style baseline.
+//! the GraphIRL-style baseline; with `--negatives DIR`, hard negatives by kind against
+//! fresh successes (end_win, ρ, goal_fp; goal recall and Spearman on the successes).
 use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::ValueEnum;
+use gordon_core::eval::negatives::{CleanNoisy, NegativeSet, NegativesReport};
 use gordon_core::eval::{evaluate, EvalError, EvalInput, Variant};
 use gordon_core::noise::DetectionNoise;
 use gordon_core::{Bundle, Dataset, TrainConfig};
@@ -64,6 +66,14 @@ pub struct EvalArgs {
     /// Half-extent relative scale noise σ per axis.
     #[arg(long, env = "GORDON_SCALE_SIGMA", default_value_t = 0.05)]
     scale_sigma: f32,
+    /// Hard negatives: a directory of `<kind>.jsonl` files (unsuccessful episodes, one kind
+    /// of negative per file), scored against the fresh successes per variant and kind.
+    #[arg(long, env = "GORDON_EVAL_NEGATIVES")]
+    negatives: Option<PathBuf>,
+    /// Fresh successes for --negatives (directory or .jsonl; its successes are used).
+    /// Default: the successes in --val.
+    #[arg(long, env = "GORDON_EVAL_FRESH", requires = "negatives")]
+    fresh: Option<PathBuf>,
     /// Write the report (every number; timings under `timings`) as JSON.
     #[arg(long, env = "GORDON_EVAL_OUT")]
     out: Option<PathBuf>,
@@ -101,6 +111,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let val = Dataset::read(&args.val).with_context(|| format!("--val {}", args.val.display()))?;
     tracing::info!("training set {}: {train}", args.demos.display());
     tracing::info!("validation set {}: {val}", args.val.display());
+    let negatives = load_negatives(args.negatives.as_deref(), args.fresh.as_deref(), &val, &args.val)?;
     let noise = DetectionNoise { center_sigma: args.center_sigma, scale_sigma: args.scale_sigma, seed: args.noise_seed };
     let variants: Vec<Variant> = args.variants.iter().map(|v| (*v).into()).collect();
     let progress = args.progress || std::io::stderr().is_terminal();
@@ -108,8 +119,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         (&b.model, json!({"source": "bundle", "dir": b.dir, "task": b.manifest.task, "version": b.manifest.version, "hash": b.hash}))
     });
     let started = std::time::Instant::now();
-    let outcome = evaluate(EvalInput { train: &train, val: &val, model, cfg: &cfg, noise, variants: &variants, progress }).map_err(|e| match &e {
+    let input = EvalInput { train: &train, val: &val, model, cfg: &cfg, noise, variants: &variants, negatives: negatives.as_ref(), progress };
+    let outcome = evaluate(input).map_err(|e| match &e {
         EvalError::Validation(_) => anyhow::anyhow!("--val {}: {e}", args.val.display()),
+        EvalError::Negatives(_) => anyhow::anyhow!("--negatives: {e}"),
         EvalError::Train(_) | EvalError::Variant { .. } => anyhow::anyhow!("--demos {}: {e}", args.demos.display()),
     })?;
     let total_seconds = started.elapsed().as_secs_f64();
@@ -124,13 +137,61 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             println!("{:<10} {:>10} {:>10} {:>12.1}", name, fmt(x.rho), fmt(x.rho_noise), t.train_seconds);
         }
     }
+    if let Some(n) = &r.negatives {
+        print_negatives(n, &variants);
+    }
     if let Some(out) = &args.out {
         let mut doc = serde_json::to_value(r).expect("report serialises");
         doc["inputs"] = json!({"demos": args.demos, "val": args.val, "model": args.model, "config": args.config});
+        if args.negatives.is_some() {
+            doc["inputs"]["negatives"] = json!(args.negatives);
+            doc["inputs"]["fresh"] = json!(args.fresh);
+        }
         doc["timings"] = json!({"variants": outcome.timings, "total_seconds": total_seconds});
         let text = serde_json::to_string_pretty(&doc).expect("report serialises");
         std::fs::write(out, text + "\n").with_context(|| format!("write {}", out.display()))?;
         println!("report written to {}", out.display());
     }
     Ok(())
+}
+
+/// `--negatives DIR` with the fresh successes: `--fresh`'s successes, else --val's.
+fn load_negatives(dir: Option<&Path>, fresh: Option<&Path>, val: &Dataset, val_path: &Path) -> anyhow::Result<Option<NegativeSet>> {
+    let Some(dir) = dir else { return Ok(None) };
+    let set = match fresh {
+        Some(p) => {
+            let data = Dataset::read(p).with_context(|| format!("--fresh {}", p.display()))?;
+            NegativeSet::read(dir, &data, p)
+        }
+        None => NegativeSet::read(dir, val, val_path),
+    };
+    let set = set.context(if fresh.is_some() { "--negatives / --fresh" } else { "--negatives (fresh successes: those in --val)" })?;
+    tracing::info!("fresh successes {}: {}", set.fresh_source.display(), set.fresh);
+    for k in &set.kinds {
+        tracing::info!("negatives {} ({}): {}", k.name, k.file.display(), k.data);
+    }
+    Ok(Some(set))
+}
+
+/// One row per variant × kind (end_win, ρ, goal_fp; clean / noisy), then the fresh
+/// successes' goal recall and Spearman per variant.
+fn print_negatives(n: &NegativesReport, variants: &[Variant]) {
+    let f = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.3}"));
+    let pair = |c: Option<f64>, n: Option<f64>| format!("{}/{}", f(c), f(n));
+    println!("negatives {}: {} kinds; fresh successes: {} from {} (each cell clean/noisy)", n.dir.display(), n.kinds.len(), n.fresh.episodes, n.fresh.source.display());
+    println!("{:<10} {:<16} {:>5} {:>13} {:>13} {:>13}", "variant", "kind", "eps", "end_win", "rho", "goal_fp");
+    for v in variants {
+        for (kind, CleanNoisy { clean: c, noisy: z }) in n.variants.get(v.name()).into_iter().flat_map(|x| &x.kinds) {
+            println!("{:<10} {:<16} {:>5} {:>13} {:>13} {:>13}", v.name(), kind, c.episodes, pair(c.end_win, z.end_win), pair(c.rho, z.rho), pair(c.goal_fp, z.goal_fp));
+        }
+    }
+    println!("{:<10} {:<16} {:>5} {:>13} {:>13} {:>13} {:>13}", "variant", "fresh", "eps", "goal_recall", "goal_fires", "spearman", "spearman_min");
+    for v in variants {
+        if let Some(x) = n.variants.get(v.name()) {
+            let CleanNoisy { clean: c, noisy: z } = &x.fresh;
+            let (rc, fc) = (pair(c.goal_recall, z.goal_recall), pair(c.goal_fires_episodes, z.goal_fires_episodes));
+            let (sm, smin) = (pair(Some(c.spearman_mean), Some(z.spearman_mean)), pair(Some(c.spearman_min), Some(z.spearman_min)));
+            println!("{:<10} {:<16} {:>5} {:>13} {:>13} {:>13} {:>13}", v.name(), "successes", c.episodes, rc, fc, sm, smin);
+        }
+    }
 }
