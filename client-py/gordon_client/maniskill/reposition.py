@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .scene import as_numpy
+from .scene import actor_class, as_numpy
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ class MotionPlannedReposition:
             c, h = np.asarray(o["center"]), np.asarray(o["half_extents"])
             if np.all(np.abs(tcp - c) <= h + 0.02):  # held (or touched) by the gripper
                 continue
-            if o["class"] == "table":  # only its top matters, and not under the robot's base
+            if actor_class(o["id"]) == "table":  # only its top matters, and not under the robot's base
                 top = _box_points(np.array([c[0], c[1], c[2] + h[2] - 0.005]), np.array([min(h[0], 0.6), min(h[1], 0.6), 0.005]), 0.05)
                 pts.append(top[np.linalg.norm(top[:, :2] - base[:2], axis=1) > 0.25])
                 continue
