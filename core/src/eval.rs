@@ -347,7 +347,8 @@ mod tests {
     use crate::dataset::{DatasetFrame, ObjectBox};
 
     fn episode(id: &str, success: bool, frames: usize) -> Episode {
-        let o = ObjectBox { id: "hand".into(), class: "robot".into(), robot: true, center: vec![0.0, 0.0], half_extents: vec![0.1, 0.1] };
+        // Through serde: optional fields keep their defaults.
+        let o: ObjectBox = serde_json::from_value(json!({"id": "hand", "class": "robot", "robot": true, "center": [0.0, 0.0], "half_extents": [0.1, 0.1]})).unwrap();
         Episode {
             id: id.into(),
             source: PathBuf::from("v.jsonl"),

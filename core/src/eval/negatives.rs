@@ -476,7 +476,8 @@ mod tests {
     }
 
     fn obj(id: &str, robot: bool, c: [f32; 2], h: f32) -> ObjectBox {
-        ObjectBox { id: id.into(), class: id.into(), robot, center: c.to_vec(), half_extents: vec![h, h] }
+        // Through serde: optional fields keep their defaults.
+        serde_json::from_value(serde_json::json!({"id": id, "class": id, "robot": robot, "center": c, "half_extents": [h, h]})).unwrap()
     }
 
     /// A stub-place1-like episode: the gripper fetches the red block and carries it into
