@@ -36,6 +36,8 @@ pub struct Manifest {
     pub version: String,
     pub scene: SceneSpec,
     pub activity: ActivityConfig,
+    /// Bundles written before `edge_features` existed read as the distance edge set's 2.
+    #[serde(deserialize_with = "encoder_config_with_defaults")]
     pub encoder: GraphEncoderConfig,
     pub classifier: GoalClassifierConfig,
     pub reward: RewardParams,
@@ -285,6 +287,7 @@ impl Bundle {
                 robot: false,
                 center: s.origin.iter().map(|o| o + 0.1 * i as f32 * s.scale).collect(),
                 half_extents: vec![0.05 * s.scale; s.box_dim],
+                orientation: vec![],
             })
             .collect();
         for (i, m) in std::iter::once(&self.model).chain(&self.subtasks).enumerate() {
@@ -303,4 +306,14 @@ pub fn goal_head(classifier: GoalClassifier, goal: &[f32], device: &Device) -> G
         classifier,
         goal_embedding: Param::from_tensor(Tensor::from_data(TensorData::new(goal.to_vec(), [goal.len()]), device)),
     }
+}
+
+/// burn's `Config` derive fills defaults in its builder, not when deserialising: fields
+/// added since a bundle was written are filled in here.
+fn encoder_config_with_defaults<'de, D: serde::Deserializer<'de>>(d: D) -> Result<GraphEncoderConfig, D::Error> {
+    let mut v = serde_json::Value::deserialize(d)?;
+    if let Some(map) = v.as_object_mut() {
+        map.entry("edge_features").or_insert(serde_json::json!(crate::scene::EDGE_FEATURES));
+    }
+    serde_json::from_value(v).map_err(serde::de::Error::custom)
 }

@@ -45,6 +45,9 @@ pub enum NodePosition {
     /// Only the vertical coordinate (the last axis of a 3D box); the horizontal ones are 0.
     /// A planar translation of the whole scene then changes no feature.
     Height,
+    /// No coordinate at all: where a box is shows only in its edges, relative to the other
+    /// boxes (the table among them), so no absolute height can stand in for a relation.
+    None,
 }
 
 /// The graph's feature choices, fixed per task (stored in the bundle's scene spec).
@@ -373,7 +376,11 @@ impl GraphBatch {
             self.pool_weight[base_node + i] = if active[k] { alpha } else { 1.0 };
             self.slots[base_node + i] = spec.slot(&o.id).map_or(-1, |s| s as i64);
             let row = &mut self.geometry[base_geo + i * g..base_geo + (i + 1) * g];
-            let horizontal = if spec.graph.position == NodePosition::Height { d - 1 } else { 0 };
+            let horizontal = match spec.graph.position {
+                NodePosition::Absolute => 0,
+                NodePosition::Height => d - 1,
+                NodePosition::None => d,
+            };
             for k in 0..d {
                 row[k] = if k < horizontal { 0.0 } else { (o.center[k] - spec.origin[k]) * inv };
                 row[d + k] = o.half_extents[k] * inv;
