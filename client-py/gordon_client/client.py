@@ -81,6 +81,8 @@ def frame_to_proto(frame: Mapping[str, Any]) -> pb.Frame:
             robot=bool(o.get("robot", False)),
             center=[float(v) for v in o["center"]],
             half_extents=[float(v) for v in o["half_extents"]],
+            # Optional [w, x, y, z] of an oriented 3D box; absent (empty) = axis-aligned.
+            orientation=[float(v) for v in o.get("orientation") or ()],
         )
         for o in frame.get("objects", ())
     ]

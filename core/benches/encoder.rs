@@ -27,6 +27,7 @@ fn batch(spec: &SceneSpec, len: usize, rng: &mut ChaCha8Rng) -> GraphBatch {
                 robot: i == OBJECTS - 1,
                 center: (0..3).map(|_| rng.random_range(-1.0..1.0)).collect(),
                 half_extents: (0..3).map(|_| rng.random_range(0.02..0.3)).collect(),
+                orientation: vec![],
             })
             .collect();
         let active: Vec<bool> = (0..OBJECTS).map(|_| rng.random_bool(0.3)).collect();

@@ -181,7 +181,7 @@ mod tests {
 
     fn block(x: f32) -> Vec<ObjectBox> {
         // diag = 2·‖(0.5, 0.5)‖ ≈ 1.414
-        vec![ObjectBox { id: "b".into(), class: "block".into(), robot: false, center: vec![x, 0.0], half_extents: vec![0.5, 0.5] }]
+        vec![ObjectBox { id: "b".into(), class: "block".into(), robot: false, center: vec![x, 0.0], half_extents: vec![0.5, 0.5], orientation: vec![] }]
     }
 
     fn run(cfg: ActivityConfig, xs: &[f32]) -> Vec<bool> {

@@ -10,8 +10,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::scene::validate_objects;
 
-/// One detected object: an axis-aligned box with a class and a robot flag.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// One detected object: a box with a class and a robot flag. Axis-aligned unless it has an
+/// orientation; then `center` is the box's centre and `half_extents` its own half sizes,
+/// along the axes of its frame.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct ObjectBox {
     pub id: String,
     pub class: String,
@@ -19,6 +21,11 @@ pub struct ObjectBox {
     pub robot: bool,
     pub center: Vec<f32>,
     pub half_extents: Vec<f32>,
+    /// The box frame's rotation, a unit quaternion `[w, x, y, z]` (SAPIEN's order), 3D
+    /// boxes only; empty = axis-aligned. Omitted from files when empty, so files and
+    /// bundles without orientations read and write as before.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub orientation: Vec<f32>,
 }
 
 /// One line of a dataset file.

@@ -81,7 +81,7 @@ mod tests {
     use crate::dataset::{DatasetFrame, Episode};
 
     fn dataset(episodes: usize, frames: usize) -> Dataset {
-        let obj = |id: &str, robot| ObjectBox { id: id.into(), class: id.into(), robot, center: vec![0.5, -0.25, 0.1], half_extents: vec![0.02, 0.03, 0.04] };
+        let obj = |id: &str, robot| ObjectBox { id: id.into(), class: id.into(), robot, center: vec![0.5, -0.25, 0.1], half_extents: vec![0.02, 0.03, 0.04], orientation: vec![] };
         let episodes = (0..episodes)
             .map(|e| Episode {
                 id: format!("ep-{e}"),

@@ -152,8 +152,33 @@ pub fn validate_objects(objects: &[ObjectBox], expected_dim: Option<usize>) -> R
                 ));
             }
         }
+        check_orientation(i, &o.orientation, n)?;
     }
     Ok(if objects.is_empty() { expected_dim } else { dim })
+}
+
+/// Largest `| ‖q‖ − 1 |` of an orientation quaternion.
+pub const UNIT_TOLERANCE: f32 = 1e-3;
+
+/// An object's orientation: empty, or a finite unit quaternion `[w, x, y, z]` on a 3D box.
+fn check_orientation(i: usize, q: &[f32], dim: usize) -> Result<(), FieldError> {
+    let field = || format!("objects[{i}].orientation");
+    match q.len() {
+        0 => return Ok(()),
+        4 => {}
+        n => return Err(FieldError::new(field(), format!("{n} values; an orientation is a unit quaternion [w, x, y, z] (or absent)"))),
+    }
+    if dim != 3 {
+        return Err(FieldError::new(field(), format!("orientation on a {dim}D box; only 3D boxes have one")));
+    }
+    if let Some(k) = q.iter().position(|v| !v.is_finite()) {
+        return Err(FieldError::new(format!("objects[{i}].orientation[{k}]"), format!("not finite ({})", q[k])));
+    }
+    let norm = q.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if (norm - 1.0).abs() > UNIT_TOLERANCE {
+        return Err(FieldError::new(field(), format!("not a unit quaternion (norm {norm}, must be within {UNIT_TOLERANCE} of 1)")));
+    }
+    Ok(())
 }
 
 /// Largest coordinate or half extent a served frame may carry (metres; scenes are a few m).
@@ -455,7 +480,50 @@ mod tests {
     use super::*;
 
     pub fn obj(id: &str, class: &str, robot: bool, c: &[f32], h: &[f32]) -> ObjectBox {
-        ObjectBox { id: id.into(), class: class.into(), robot, center: c.to_vec(), half_extents: h.to_vec() }
+        ObjectBox { id: id.into(), class: class.into(), robot, center: c.to_vec(), half_extents: h.to_vec(), orientation: vec![] }
+    }
+
+    #[test]
+    fn bad_orientations_are_refused_naming_the_field() {
+        let cube = |q: &[f32]| ObjectBox { orientation: q.to_vec(), ..obj("a", "cube", false, &[0.0, 0.0, 0.1], &[0.02; 3]) };
+        let other = obj("b", "cube", false, &[0.1, 0.0, 0.1], &[0.02; 3]);
+        let field = |q: &[f32]| validate_objects(&[other.clone(), cube(q)], None).map_err(|e| e.field);
+        let s = std::f32::consts::FRAC_1_SQRT_2;
+        assert_eq!(field(&[]), Ok(Some(3)), "absent = axis-aligned");
+        assert_eq!(field(&[1.0, 0.0, 0.0, 0.0]), Ok(Some(3)));
+        assert_eq!(field(&[s, 0.0, 0.0, s]), Ok(Some(3)), "90° yaw");
+        assert_eq!(field(&[1.0005, 0.0, 0.0, 0.0]), Ok(Some(3)), "within 1e-3 of unit");
+        for q in [&[1.0f32][..], &[1.0, 0.0, 0.0], &[1.0, 0.0, 0.0, 0.0, 0.0]] {
+            assert_eq!(field(q), Err("objects[1].orientation".into()), "{q:?}");
+        }
+        assert_eq!(field(&[1.0, 0.0, f32::NAN, 0.0]), Err("objects[1].orientation[2]".into()));
+        assert_eq!(field(&[f32::INFINITY, 0.0, 0.0, 0.0]), Err("objects[1].orientation[0]".into()));
+        assert_eq!(field(&[1.002, 0.0, 0.0, 0.0]), Err("objects[1].orientation".into()), "non-unit");
+        assert_eq!(field(&[0.0; 4]), Err("objects[1].orientation".into()), "zero");
+        let e = validate_objects(&[other.clone(), cube(&[2.0, 0.0, 0.0, 0.0])], None).unwrap_err();
+        assert!(e.reason.contains("unit quaternion"), "{e}");
+        // 2D boxes have no orientation.
+        let flat = ObjectBox { orientation: vec![1.0, 0.0, 0.0, 0.0], ..obj("f", "cube", false, &[0.0, 0.0], &[0.1, 0.1]) };
+        let e = validate_objects(&[flat], None).unwrap_err();
+        assert_eq!(e.field, "objects[0].orientation");
+        assert!(e.reason.contains("2D"), "{e}");
+        // The spec's check (what a served frame passes) refuses them too.
+        let frame = vec![other.clone(), cube(&[s, 0.0, 0.0, s])];
+        let spec = SceneSpec::fit(3, std::iter::once(frame.as_slice()));
+        assert!(spec.check(&frame).is_ok());
+        assert_eq!(spec.check(&[other, cube(&[0.5, 0.5, 0.5, 0.6])]).unwrap_err().field, "objects[1].orientation");
+    }
+
+    #[test]
+    fn orientation_is_optional_in_files() {
+        let o = obj("a", "cube", false, &[0.0, 0.0, 0.1], &[0.02; 3]);
+        let text = serde_json::to_string(&o).unwrap();
+        assert!(!text.contains("orientation"), "absent orientations are not written: {text}");
+        assert_eq!(serde_json::from_str::<ObjectBox>(&text).unwrap(), o);
+        let yawed = ObjectBox { orientation: vec![0.0, 0.0, 0.0, 1.0], ..o };
+        let text = serde_json::to_string(&yawed).unwrap();
+        assert!(text.ends_with(r#""orientation":[0.0,0.0,0.0,1.0]}"#), "{text}");
+        assert_eq!(serde_json::from_str::<ObjectBox>(&text).unwrap(), yawed);
     }
 
     #[test]

@@ -76,6 +76,7 @@ fn frame(rng: &mut ChaCha8Rng, spec: &SceneSpec, real: usize, robots: usize) -> 
             robot: r,
             center: (0..spec.box_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
             half_extents: (0..spec.box_dim).map(|_| rng.random_range(0.02..0.3)).collect(),
+            orientation: vec![],
         })
         .collect();
     let active = (0..real + robots).map(|_| rng.random_bool(0.4)).collect();

@@ -20,6 +20,7 @@ fn random_frame(rng: &mut ChaCha8Rng, n: usize, robots: usize) -> Vec<ObjectBox>
                 robot,
                 center: (0..3).map(|_| rng.random_range(-1.0..1.0)).collect(),
                 half_extents: (0..3).map(|_| rng.random_range(0.02..0.3)).collect(),
+                orientation: vec![],
             }
         })
         .collect()

@@ -14,7 +14,7 @@ use prost::Message;
 
 fn frame(episode: &str, step: u64) -> proto::Frame {
     let x = 0.2 + 0.001 * (step % 500) as f32;
-    let obj = |id: &str, robot: bool, c: [f32; 2], h: f32| proto::Object { id: id.into(), class: id.into(), robot, center: c.to_vec(), half_extents: vec![h, h] };
+    let obj = |id: &str, robot: bool, c: [f32; 2], h: f32| proto::Object { id: id.into(), class: id.into(), robot, center: c.to_vec(), half_extents: vec![h, h], orientation: vec![] };
     proto::Frame {
         episode_id: episode.into(),
         step,

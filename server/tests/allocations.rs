@@ -35,7 +35,7 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn request(episodes: usize, step: u64) -> proto::ScoreRequest {
-    let obj = |id: &str, robot: bool, c: [f32; 2], h: f32| proto::Object { id: id.into(), class: id.into(), robot, center: c.to_vec(), half_extents: vec![h, h] };
+    let obj = |id: &str, robot: bool, c: [f32; 2], h: f32| proto::Object { id: id.into(), class: id.into(), robot, center: c.to_vec(), half_extents: vec![h, h], orientation: vec![] };
     let frames = (0..episodes)
         .map(|e| {
             let x = 0.2 + 0.002 * step as f32 + 0.0001 * e as f32;

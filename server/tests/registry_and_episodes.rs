@@ -138,6 +138,7 @@ fn scene_frames(episode: &str, n: usize) -> Vec<proto::Frame> {
                 robot,
                 center: c.to_vec(),
                 half_extents: h.to_vec(),
+                orientation: vec![],
             };
             proto::Frame {
                 episode_id: episode.into(),

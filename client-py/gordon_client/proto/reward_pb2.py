@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16gordon/v1/reward.proto\x12\tgordon.v1\"X\n\x06Object\x12\n\n\x02id\x18\x01 \x01(\t\x12\r\n\x05\x63lass\x18\x02 \x01(\t\x12\r\n\x05robot\x18\x03 \x01(\x08\x12\x0e\n\x06\x63\x65nter\x18\x04 \x03(\x02\x12\x14\n\x0chalf_extents\x18\x05 \x03(\x02\"\x8b\x01\n\x05\x46rame\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\x04\x12\r\n\x05reset\x18\x03 \x01(\x08\x12\x14\n\x07subtask\x18\x04 \x01(\rH\x00\x88\x01\x01\x12\"\n\x07objects\x18\x05 \x03(\x0b\x32\x11.gordon.v1.Object\x12\x0b\n\x03\x65nd\x18\x06 \x01(\x08\x42\n\n\x08_subtask\"P\n\x0cScoreRequest\x12\x0c\n\x04task\x18\x01 \x01(\t\x12\x10\n\x08sequence\x18\x02 \x01(\x04\x12 \n\x06\x66rames\x18\x03 \x03(\x0b\x32\x10.gordon.v1.Frame\"+\n\nFrameError\x12\r\n\x05\x66ield\x18\x01 \x01(\t\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\xea\x01\n\x0b\x46rameResult\x12\x0e\n\x06reward\x18\x01 \x01(\x02\x12\x10\n\x08\x64istance\x18\x02 \x01(\x02\x12\x11\n\tgoal_prob\x18\x03 \x01(\x02\x12\x0c\n\x04goal\x18\x04 \x01(\x08\x12\x0f\n\x07subtask\x18\x05 \x01(\r\x12\x14\n\x0csubtask_done\x18\x06 \x01(\x08\x12\x11\n\ttask_done\x18\x07 \x01(\x08\x12\x0f\n\x07version\x18\x08 \x01(\t\x12\x12\n\nmodel_hash\x18\t \x01(\t\x12$\n\x05\x65rror\x18\n \x01(\x0b\x32\x15.gordon.v1.FrameError\x12\x13\n\x0bgoal_streak\x18\x0b \x01(\r\"J\n\rScoreResponse\x12\x10\n\x08sequence\x18\x01 \x01(\x04\x12\'\n\x07results\x18\x02 \x03(\x0b\x32\x16.gordon.v1.FrameResult\"#\n\x13\x44\x65scribeTaskRequest\x12\x0c\n\x04task\x18\x01 \x01(\t\">\n\x07Subtask\x12\r\n\x05index\x18\x01 \x01(\r\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x16\n\x0egoal_threshold\x18\x03 \x01(\x02\"\xf3\x01\n\x14\x44\x65scribeTaskResponse\x12\x0c\n\x04task\x18\x01 \x01(\t\x12\x0f\n\x07\x62ox_dim\x18\x02 \x01(\r\x12\x0f\n\x07\x63lasses\x18\x03 \x03(\t\x12\x0f\n\x07version\x18\x04 \x01(\t\x12\x12\n\nmodel_hash\x18\x05 \x01(\t\x12$\n\x08subtasks\x18\x06 \x03(\x0b\x32\x12.gordon.v1.Subtask\x12\x13\n\x0bmax_objects\x18\x07 \x01(\r\x12\x0c\n\x04\x62\x65ta\x18\x08 \x01(\x02\x12\x16\n\x0egoal_threshold\x18\t \x01(\x02\x12\x16\n\x0e\x64istance_scale\x18\n \x01(\x02\x12\r\n\x05tasks\x18\x0b \x03(\t\"7\n\x12\x45ndEpisodesRequest\x12\x0c\n\x04task\x18\x01 \x01(\t\x12\x13\n\x0b\x65pisode_ids\x18\x02 \x03(\t\"$\n\x13\x45ndEpisodesResponse\x12\r\n\x05\x65nded\x18\x01 \x01(\r\"\xa3\x01\n\rEpisodeResume\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x12\n\nmodel_hash\x18\x03 \x01(\t\x12 \n\x06\x66rames\x18\x04 \x03(\x0b\x32\x10.gordon.v1.Frame\x12\x0f\n\x07subtask\x18\x05 \x01(\r\x12\x13\n\x0bgoal_streak\x18\x06 \x01(\r\x12\x11\n\ttask_done\x18\x07 \x01(\x08\"Q\n\x15ResumeEpisodesRequest\x12\x0c\n\x04task\x18\x01 \x01(\t\x12*\n\x08\x65pisodes\x18\x02 \x03(\x0b\x32\x18.gordon.v1.EpisodeResume\"?\n\x16ResumeEpisodesResponse\x12%\n\x06\x65rrors\x18\x01 \x03(\x0b\x32\x15.gordon.v1.FrameError2\x87\x03\n\rRewardService\x12:\n\x05Score\x12\x17.gordon.v1.ScoreRequest\x1a\x18.gordon.v1.ScoreResponse\x12\x44\n\x0bScoreStream\x12\x17.gordon.v1.ScoreRequest\x1a\x18.gordon.v1.ScoreResponse(\x01\x30\x01\x12O\n\x0c\x44\x65scribeTask\x12\x1e.gordon.v1.DescribeTaskRequest\x1a\x1f.gordon.v1.DescribeTaskResponse\x12L\n\x0b\x45ndEpisodes\x12\x1d.gordon.v1.EndEpisodesRequest\x1a\x1e.gordon.v1.EndEpisodesResponse\x12U\n\x0eResumeEpisodes\x12 .gordon.v1.ResumeEpisodesRequest\x1a!.gordon.v1.ResumeEpisodesResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x16gordon/v1/reward.proto\x12\tgordon.v1\"m\n\x06Object\x12\n\n\x02id\x18\x01 \x01(\t\x12\r\n\x05\x63lass\x18\x02 \x01(\t\x12\r\n\x05robot\x18\x03 \x01(\x08\x12\x0e\n\x06\x63\x65nter\x18\x04 \x03(\x02\x12\x14\n\x0chalf_extents\x18\x05 \x03(\x02\x12\x13\n\x0borientation\x18\x06 \x03(\x02\"\x8b\x01\n\x05\x46rame\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0c\n\x04step\x18\x02 \x01(\x04\x12\r\n\x05reset\x18\x03 \x01(\x08\x12\x14\n\x07subtask\x18\x04 \x01(\rH\x00\x88\x01\x01\x12\"\n\x07objects\x18\x05 \x03(\x0b\x32\x11.gordon.v1.Object\x12\x0b\n\x03\x65nd\x18\x06 \x01(\x08\x42\n\n\x08_subtask\"P\n\x0cScoreRequest\x12\x0c\n\x04task\x18\x01 \x01(\t\x12\x10\n\x08sequence\x18\x02 \x01(\x04\x12 \n\x06\x66rames\x18\x03 \x03(\x0b\x32\x10.gordon.v1.Frame\"+\n\nFrameError\x12\r\n\x05\x66ield\x18\x01 \x01(\t\x12\x0e\n\x06reason\x18\x02 \x01(\t\"\xea\x01\n\x0b\x46rameResult\x12\x0e\n\x06reward\x18\x01 \x01(\x02\x12\x10\n\x08\x64istance\x18\x02 \x01(\x02\x12\x11\n\tgoal_prob\x18\x03 \x01(\x02\x12\x0c\n\x04goal\x18\x04 \x01(\x08\x12\x0f\n\x07subtask\x18\x05 \x01(\r\x12\x14\n\x0csubtask_done\x18\x06 \x01(\x08\x12\x11\n\ttask_done\x18\x07 \x01(\x08\x12\x0f\n\x07version\x18\x08 \x01(\t\x12\x12\n\nmodel_hash\x18\t \x01(\t\x12$\n\x05\x65rror\x18\n \x01(\x0b\x32\x15.gordon.v1.FrameError\x12\x13\n\x0bgoal_streak\x18\x0b \x01(\r\"J\n\rScoreResponse\x12\x10\n\x08sequence\x18\x01 \x01(\x04\x12\'\n\x07results\x18\x02 \x03(\x0b\x32\x16.gordon.v1.FrameResult\"#\n\x13\x44\x65scribeTaskRequest\x12\x0c\n\x04task\x18\x01 \x01(\t\">\n\x07Subtask\x12\r\n\x05index\x18\x01 \x01(\r\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x16\n\x0egoal_threshold\x18\x03 \x01(\x02\"\xf3\x01\n\x14\x44\x65scribeTaskResponse\x12\x0c\n\x04task\x18\x01 \x01(\t\x12\x0f\n\x07\x62ox_dim\x18\x02 \x01(\r\x12\x0f\n\x07\x63lasses\x18\x03 \x03(\t\x12\x0f\n\x07version\x18\x04 \x01(\t\x12\x12\n\nmodel_hash\x18\x05 \x01(\t\x12$\n\x08subtasks\x18\x06 \x03(\x0b\x32\x12.gordon.v1.Subtask\x12\x13\n\x0bmax_objects\x18\x07 \x01(\r\x12\x0c\n\x04\x62\x65ta\x18\x08 \x01(\x02\x12\x16\n\x0egoal_threshold\x18\t \x01(\x02\x12\x16\n\x0e\x64istance_scale\x18\n \x01(\x02\x12\r\n\x05tasks\x18\x0b \x03(\t\"7\n\x12\x45ndEpisodesRequest\x12\x0c\n\x04task\x18\x01 \x01(\t\x12\x13\n\x0b\x65pisode_ids\x18\x02 \x03(\t\"$\n\x13\x45ndEpisodesResponse\x12\r\n\x05\x65nded\x18\x01 \x01(\r\"\xa3\x01\n\rEpisodeResume\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x12\n\nmodel_hash\x18\x03 \x01(\t\x12 \n\x06\x66rames\x18\x04 \x03(\x0b\x32\x10.gordon.v1.Frame\x12\x0f\n\x07subtask\x18\x05 \x01(\r\x12\x13\n\x0bgoal_streak\x18\x06 \x01(\r\x12\x11\n\ttask_done\x18\x07 \x01(\x08\"Q\n\x15ResumeEpisodesRequest\x12\x0c\n\x04task\x18\x01 \x01(\t\x12*\n\x08\x65pisodes\x18\x02 \x03(\x0b\x32\x18.gordon.v1.EpisodeResume\"?\n\x16ResumeEpisodesResponse\x12%\n\x06\x65rrors\x18\x01 \x03(\x0b\x32\x15.gordon.v1.FrameError2\x87\x03\n\rRewardService\x12:\n\x05Score\x12\x17.gordon.v1.ScoreRequest\x1a\x18.gordon.v1.ScoreResponse\x12\x44\n\x0bScoreStream\x12\x17.gordon.v1.ScoreRequest\x1a\x18.gordon.v1.ScoreResponse(\x01\x30\x01\x12O\n\x0c\x44\x65scribeTask\x12\x1e.gordon.v1.DescribeTaskRequest\x1a\x1f.gordon.v1.DescribeTaskResponse\x12L\n\x0b\x45ndEpisodes\x12\x1d.gordon.v1.EndEpisodesRequest\x1a\x1e.gordon.v1.EndEpisodesResponse\x12U\n\x0eResumeEpisodes\x12 .gordon.v1.ResumeEpisodesRequest\x1a!.gordon.v1.ResumeEpisodesResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -32,33 +32,33 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'gordon.v1.reward_pb2', _glo
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_OBJECT']._serialized_start=37
-  _globals['_OBJECT']._serialized_end=125
-  _globals['_FRAME']._serialized_start=128
-  _globals['_FRAME']._serialized_end=267
-  _globals['_SCOREREQUEST']._serialized_start=269
-  _globals['_SCOREREQUEST']._serialized_end=349
-  _globals['_FRAMEERROR']._serialized_start=351
-  _globals['_FRAMEERROR']._serialized_end=394
-  _globals['_FRAMERESULT']._serialized_start=397
-  _globals['_FRAMERESULT']._serialized_end=631
-  _globals['_SCORERESPONSE']._serialized_start=633
-  _globals['_SCORERESPONSE']._serialized_end=707
-  _globals['_DESCRIBETASKREQUEST']._serialized_start=709
-  _globals['_DESCRIBETASKREQUEST']._serialized_end=744
-  _globals['_SUBTASK']._serialized_start=746
-  _globals['_SUBTASK']._serialized_end=808
-  _globals['_DESCRIBETASKRESPONSE']._serialized_start=811
-  _globals['_DESCRIBETASKRESPONSE']._serialized_end=1054
-  _globals['_ENDEPISODESREQUEST']._serialized_start=1056
-  _globals['_ENDEPISODESREQUEST']._serialized_end=1111
-  _globals['_ENDEPISODESRESPONSE']._serialized_start=1113
-  _globals['_ENDEPISODESRESPONSE']._serialized_end=1149
-  _globals['_EPISODERESUME']._serialized_start=1152
-  _globals['_EPISODERESUME']._serialized_end=1315
-  _globals['_RESUMEEPISODESREQUEST']._serialized_start=1317
-  _globals['_RESUMEEPISODESREQUEST']._serialized_end=1398
-  _globals['_RESUMEEPISODESRESPONSE']._serialized_start=1400
-  _globals['_RESUMEEPISODESRESPONSE']._serialized_end=1463
-  _globals['_REWARDSERVICE']._serialized_start=1466
-  _globals['_REWARDSERVICE']._serialized_end=1857
+  _globals['_OBJECT']._serialized_end=146
+  _globals['_FRAME']._serialized_start=149
+  _globals['_FRAME']._serialized_end=288
+  _globals['_SCOREREQUEST']._serialized_start=290
+  _globals['_SCOREREQUEST']._serialized_end=370
+  _globals['_FRAMEERROR']._serialized_start=372
+  _globals['_FRAMEERROR']._serialized_end=415
+  _globals['_FRAMERESULT']._serialized_start=418
+  _globals['_FRAMERESULT']._serialized_end=652
+  _globals['_SCORERESPONSE']._serialized_start=654
+  _globals['_SCORERESPONSE']._serialized_end=728
+  _globals['_DESCRIBETASKREQUEST']._serialized_start=730
+  _globals['_DESCRIBETASKREQUEST']._serialized_end=765
+  _globals['_SUBTASK']._serialized_start=767
+  _globals['_SUBTASK']._serialized_end=829
+  _globals['_DESCRIBETASKRESPONSE']._serialized_start=832
+  _globals['_DESCRIBETASKRESPONSE']._serialized_end=1075
+  _globals['_ENDEPISODESREQUEST']._serialized_start=1077
+  _globals['_ENDEPISODESREQUEST']._serialized_end=1132
+  _globals['_ENDEPISODESRESPONSE']._serialized_start=1134
+  _globals['_ENDEPISODESRESPONSE']._serialized_end=1170
+  _globals['_EPISODERESUME']._serialized_start=1173
+  _globals['_EPISODERESUME']._serialized_end=1336
+  _globals['_RESUMEEPISODESREQUEST']._serialized_start=1338
+  _globals['_RESUMEEPISODESREQUEST']._serialized_end=1419
+  _globals['_RESUMEEPISODESRESPONSE']._serialized_start=1421
+  _globals['_RESUMEEPISODESRESPONSE']._serialized_end=1484
+  _globals['_REWARDSERVICE']._serialized_start=1487
+  _globals['_REWARDSERVICE']._serialized_end=1878
 # @@protoc_insertion_point(module_scope)

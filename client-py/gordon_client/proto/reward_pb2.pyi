@@ -7,17 +7,19 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class Object(_message.Message):
-    __slots__ = ("id", "robot", "center", "half_extents")
+    __slots__ = ("id", "robot", "center", "half_extents", "orientation")
     ID_FIELD_NUMBER: _ClassVar[int]
     CLASS_FIELD_NUMBER: _ClassVar[int]
     ROBOT_FIELD_NUMBER: _ClassVar[int]
     CENTER_FIELD_NUMBER: _ClassVar[int]
     HALF_EXTENTS_FIELD_NUMBER: _ClassVar[int]
+    ORIENTATION_FIELD_NUMBER: _ClassVar[int]
     id: str
     robot: bool
     center: _containers.RepeatedScalarFieldContainer[float]
     half_extents: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, id: _Optional[str] = ..., robot: _Optional[bool] = ..., center: _Optional[_Iterable[float]] = ..., half_extents: _Optional[_Iterable[float]] = ..., **kwargs) -> None: ...
+    orientation: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, id: _Optional[str] = ..., robot: _Optional[bool] = ..., center: _Optional[_Iterable[float]] = ..., half_extents: _Optional[_Iterable[float]] = ..., orientation: _Optional[_Iterable[float]] = ..., **kwargs) -> None: ...
 
 class Frame(_message.Message):
     __slots__ = ("episode_id", "step", "reset", "subtask", "objects", "end")

@@ -116,7 +116,7 @@ mod tests {
     use crate::device;
 
     fn frame() -> Vec<ObjectBox> {
-        let o = |id: &str, class: &str, robot: bool, c: [f32; 2], h: [f32; 2]| ObjectBox { id: id.into(), class: class.into(), robot, center: c.to_vec(), half_extents: h.to_vec() };
+        let o = |id: &str, class: &str, robot: bool, c: [f32; 2], h: [f32; 2]| ObjectBox { id: id.into(), class: class.into(), robot, center: c.to_vec(), half_extents: h.to_vec(), orientation: vec![] };
         vec![
             o("gripper", "gripper", true, [0.6, 0.5], [0.04, 0.04]),
             o("red", "block", false, [0.1, 0.4], [0.03, 0.03]),

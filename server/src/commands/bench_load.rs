@@ -55,6 +55,7 @@ impl Walker {
                 robot: ["gripper", "robot", "panda"].iter().any(|r| c.contains(r)),
                 center: (0..d).map(|_| rng.random_range(0.1..0.9)).collect(),
                 half_extents: vec![0.03; d],
+                orientation: vec![],
             })
             .collect();
         Self { id, step: 0, objects }

@@ -4,7 +4,7 @@ use gordon_core::ObjectBox;
 use crate::proto;
 
 pub fn object(o: &proto::Object) -> ObjectBox {
-    ObjectBox { id: o.id.clone(), class: o.class.clone(), robot: o.robot, center: o.center.clone(), half_extents: o.half_extents.clone() }
+    ObjectBox { id: o.id.clone(), class: o.class.clone(), robot: o.robot, center: o.center.clone(), half_extents: o.half_extents.clone(), orientation: o.orientation.clone() }
 }
 
 /// Converts into a reusable buffer. Existing entries are overwritten with `clone_from`, which
@@ -18,6 +18,7 @@ pub fn objects_into(objects: &[proto::Object], out: &mut Vec<ObjectBox>) {
         dst.robot = o.robot;
         dst.center.clone_from(&o.center);
         dst.half_extents.clone_from(&o.half_extents);
+        dst.orientation.clone_from(&o.orientation);
     }
     let have = out.len();
     out.extend(objects[have..].iter().map(object));

@@ -309,7 +309,7 @@ impl Scorer {
 
 /// A bounded label for a refused frame: its field without indices (`objects[].center[]`).
 fn error_reason(field: &str) -> &'static str {
-    const KNOWN: &[&str] = &["episode_id", "step", "subtask", "objects", "id", "class", "center", "half_extents"];
+    const KNOWN: &[&str] = &["episode_id", "step", "subtask", "objects", "id", "class", "center", "half_extents", "orientation"];
     let last = field.rsplit('.').next().unwrap_or(field);
     let base = last.split('[').next().unwrap_or(last);
     KNOWN.iter().find(|k| **k == base).copied().unwrap_or("other")
