@@ -27,7 +27,9 @@ pub struct Displacement {
     /// Horizontal distance, drawn uniformly from `[min, max]` in a uniform direction.
     pub min: f32,
     pub max: f32,
-    /// Largest upward shift (drawn uniformly from `[0, lift]`; 3D boxes only).
+    /// 3D boxes: the new height is drawn uniformly between the object's lowest height in
+    /// the demo (where it rested) and `lift` above its goal height, so the displaced object
+    /// may sit on the table beside its target or hang in the air.
     pub lift: f32,
 }
 
@@ -54,7 +56,9 @@ pub fn manipulated(ep: &Episode, start: usize, end: usize, min_move: f32) -> Vec
 pub fn displaced(ep: &Episode, end: usize, from: usize, id: &str, how: Displacement, rng: &mut ChaCha8Rng) -> Vec<Vec<ObjectBox>> {
     let angle = rng.random::<f32>() * std::f32::consts::TAU;
     let dist = how.min + (how.max - how.min) * rng.random::<f32>();
-    let lift = how.lift * rng.random::<f32>();
+    let heights: Vec<f32> = ep.frames[..=end].iter().flat_map(|f| f.objects.iter().filter(|o| o.id == id).filter_map(|o| o.center.get(2).copied())).collect();
+    let (lowest, goal) = (heights.iter().copied().fold(f32::INFINITY, f32::min), heights.last().copied().unwrap_or(0.0));
+    let height = lowest + rng.random::<f32>() * (goal + how.lift - lowest);
     ep.frames[..=end]
         .iter()
         .enumerate()
@@ -65,7 +69,7 @@ pub fn displaced(ep: &Episode, end: usize, from: usize, id: &str, how: Displacem
                     o.center[0] += dist * angle.cos();
                     o.center[1] += dist * angle.sin();
                     if let Some(z) = o.center.get_mut(2) {
-                        *z += lift;
+                        *z = height;
                     }
                 }
             }
@@ -89,9 +93,9 @@ mod tests {
                 episode: "e".into(),
                 step: i as u64,
                 objects: vec![
-                    ObjectBox { id: "a".into(), class: "c".into(), robot: false, center: vec![*x, 0.0, 0.0], half_extents: vec![0.1; 3] },
-                    ObjectBox { id: "b".into(), class: "c".into(), robot: false, center: vec![1.0, 0.0, 0.0], half_extents: vec![0.1; 3] },
-                    ObjectBox { id: "r".into(), class: "r".into(), robot: true, center: vec![*x * 3.0, 0.0, 0.0], half_extents: vec![0.1; 3] },
+                    ObjectBox { id: "a".into(), class: "c".into(), robot: false, center: vec![*x, 0.0, 0.0], half_extents: vec![0.1; 3], orientation: vec![] },
+                    ObjectBox { id: "b".into(), class: "c".into(), robot: false, center: vec![1.0, 0.0, 0.0], half_extents: vec![0.1; 3], orientation: vec![] },
+                    ObjectBox { id: "r".into(), class: "r".into(), robot: true, center: vec![*x * 3.0, 0.0, 0.0], half_extents: vec![0.1; 3], orientation: vec![] },
                 ],
                 stages: Default::default(),
                 success: None,
@@ -117,7 +121,8 @@ mod tests {
         assert_eq!(out[1], ep.frames[1].objects, "frames before `from` are untouched");
         let (a, b) = (&out[3][0].center, &ep.frames[3].objects[0].center);
         let horizontal = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
-        assert!((0.05..=0.15).contains(&horizontal) && (0.0..=0.1).contains(&(a[2] - b[2])), "{a:?}");
+        // Heights between the lowest (0: the episode's z) and the goal's + lift.
+        assert!((0.05..=0.15).contains(&horizontal) && (0.0..=0.1).contains(&a[2]), "{a:?}");
         assert_eq!(out[2][0].center, out[3][0].center, "one offset for every displaced frame");
         assert_eq!(out[3][1], ep.frames[3].objects[1], "other objects stay");
     }

@@ -31,7 +31,7 @@ use crate::model::{
     GoalClassifier, GoalClassifierConfig, GraphEncoder, GraphEncoderConfig, GraphInput, ReconstructionDecoder,
     ReconstructionDecoderConfig,
 };
-use crate::reward::{RewardModel, RewardParams};
+use crate::reward::{FrameScore, RewardModel, RewardParams};
 use crate::scene::{GraphBatch, SceneSpec};
 
 #[derive(Debug, thiserror::Error)]
@@ -346,31 +346,18 @@ fn fit_stage(
 
     // --- τ_c on held-out segments (and failures as negatives) ---
     let seg_scores = |m: &RewardModel, segs: &[Segment]| -> Vec<Vec<crate::reward::FrameScore>> { segs.iter().map(|s| slice(m.score_episode(s.episode), s)).collect() };
-    let fail_scores = |m: &RewardModel| -> Vec<Vec<crate::reward::FrameScore>> { failures.iter().map(|e| m.score_episode(e)).collect() };
+    let fail_scores = |m: &RewardModel| -> Vec<Vec<FrameScore>> { failures.iter().map(|e| m.score_episode(e)).collect() };
     let (select, rule_set) = if val.is_empty() { (seg_scores(&scorer, train), "training segments") } else { (seg_scores(&scorer, val), "validation segments") };
-    let mut neg_max = f32::NEG_INFINITY;
-    let mut pos_max = f32::NEG_INFINITY;
-    for sc in &select {
-        let len = sc.len();
-        let pos_from = len - goal_frames(len, q);
-        let neg_until = ((negative_fraction * len as f32).floor() as usize).min(pos_from);
-        for (i, x) in sc.iter().enumerate() {
-            if i >= pos_from {
-                pos_max = pos_max.max(x.goal_prob);
-            } else if i < neg_until {
-                neg_max = neg_max.max(x.goal_prob);
-            }
-        }
-    }
-    for x in fail_scores(&scorer).iter().flatten() {
-        neg_max = neg_max.max(x.goal_prob);
-    }
+    let held_out = if val.is_empty() { train } else { val };
+    let (neg_max, pos_max) = threshold_bounds(&scorer, &select, failures, held_out, cfg, negative_fraction, rng);
     let floor = cfg.classifier.min_threshold;
     let goal_threshold = if neg_max.is_finite() { next_up(neg_max).max(floor) } else { floor };
     let threshold_rule = format!(
-        "smallest threshold >= {floor} with zero false positives on validation negatives: the first {:.0}% of {rule_set} and every frame of {} failure trajectories",
+        "smallest threshold >= {floor} with zero false positives on validation negatives: the first {:.0}% of {rule_set}, every frame of {} failure trajectories, {} displaced-goal copies of each held-out segment{}",
         negative_fraction * 100.0,
-        failures.len()
+        failures.len(),
+        cfg.augment.displaced_copies,
+        if cfg.augment.classifier_copies > 0 { ", and one detection-noise view of each failure and displaced copy" } else { "" }
     );
     if goal_threshold > pos_max {
         tracing::warn!(stage = label, goal_threshold, pos_max, "no validation goal frame reaches the zero-false-positive threshold: the goal bonus will rarely fire");
@@ -604,17 +591,86 @@ fn classifier_examples(probe: &RewardModel, train: &[Segment], train_z: &[Vec<Ve
             out.push((z.clone(), labels(z.len())));
         }
     }
+    for (frames, from) in displaced_goals(train, cfg, rng) {
+        let z = embed(&frames)[from..].to_vec();
+        out.push((z.clone(), vec![false; z.len()]));
+    }
+    out
+}
+
+/// The largest goal probability on τ_c's negatives and on the held-out goal frames:
+/// `select`'s segments (negatives before `negative_fraction` of each, positives in the final
+/// `q`), every failure frame, displaced copies of the held-out segments' goal frames, and
+/// with noise augmentation one noisy view of each failure and displaced copy.
+fn threshold_bounds(
+    scorer: &RewardModel,
+    select: &[Vec<FrameScore>],
+    failures: &[&Episode],
+    held_out: &[Segment],
+    cfg: &TrainConfig,
+    negative_fraction: f32,
+    rng: &mut ChaCha8Rng,
+) -> (f32, f32) {
+    let q = cfg.classifier.goal_fraction;
+    let (mut neg_max, mut pos_max) = (f32::NEG_INFINITY, f32::NEG_INFINITY);
+    for sc in select {
+        let len = sc.len();
+        let pos_from = len - goal_frames(len, q);
+        let neg_until = ((negative_fraction * len as f32).floor() as usize).min(pos_from);
+        for (i, x) in sc.iter().enumerate() {
+            if i >= pos_from {
+                pos_max = pos_max.max(x.goal_prob);
+            } else if i < neg_until {
+                neg_max = neg_max.max(x.goal_prob);
+            }
+        }
+    }
+    // Negative trajectories, and the first frame of each that counts.
+    let mut negatives: Vec<(Vec<Vec<ObjectBox>>, usize)> = failures.iter().map(|e| (e.frames.iter().map(|f| f.objects.clone()).collect(), 0)).collect();
+    negatives.extend(displaced_goals(held_out, cfg, rng));
+    let a = &cfg.augment;
+    let noisy: Vec<(Vec<Vec<ObjectBox>>, usize)> = if a.classifier_copies == 0 {
+        vec![]
+    } else {
+        negatives
+            .iter()
+            .map(|(frames, from)| {
+                let noise = DetectionNoise { center_sigma: a.center_sigma, scale_sigma: a.extent_sigma, seed: rng.random() };
+                let mut rng = noise.episode_rng("threshold");
+                let views = frames.iter().map(|f| {
+                    let mut o = f.clone();
+                    noise.perturb(&mut o, &mut rng);
+                    o
+                });
+                (views.collect(), *from)
+            })
+            .collect()
+    };
+    for (frames, from) in negatives.iter().chain(&noisy) {
+        let views: Vec<&[ObjectBox]> = frames.iter().map(Vec::as_slice).collect();
+        for x in &scorer.score_trajectory(&views)[*from..] {
+            neg_max = neg_max.max(x.goal_prob);
+        }
+    }
+    (neg_max, pos_max)
+}
+
+/// `augment.displaced_copies` displaced-goal trajectories per segment (frames up to the
+/// segment's end, and the first displaced frame): its goal frames with one manipulated
+/// object moved elsewhere.
+fn displaced_goals(segs: &[Segment], cfg: &TrainConfig, rng: &mut ChaCha8Rng) -> Vec<(Vec<Vec<ObjectBox>>, usize)> {
+    let a = &cfg.augment;
     let how = Displacement { min: a.displace_min, max: a.displace_max, lift: a.displace_lift };
+    let mut out = Vec::new();
     for _ in 0..a.displaced_copies {
-        for seg in train {
+        for seg in segs {
             let moved = manipulated(seg.episode, seg.start, seg.end, a.manipulated_move);
             if moved.is_empty() {
                 continue;
             }
             let id = &moved[rng.random_range(0..moved.len())];
-            let from = seg.end + 1 - goal_frames(seg.len(), q);
-            let z = embed(&displaced(seg.episode, seg.end, from, id, how, rng))[from..].to_vec();
-            out.push((z.clone(), vec![false; z.len()]));
+            let from = seg.end + 1 - goal_frames(seg.len(), cfg.classifier.goal_fraction);
+            out.push((displaced(seg.episode, seg.end, from, id, how, rng), from));
         }
     }
     out
