@@ -18,6 +18,7 @@ from gordon_client import RewardClient
 from conftest import CONFIGS, ROOT, serve, train
 
 TASK = "stack-yawed"
+ORIENTED = "stack-yawed-oriented"
 HALF = 0.02
 
 
@@ -67,6 +68,10 @@ def stack_model(tmp_path_factory) -> pathlib.Path:
     path.write_text(json.dumps(config))
     models = base / "models"
     train(demos, models / TASK, TASK, path)
+    # The same task with oriented edges (the offset of each box in the other's frame).
+    path = base / "oriented.json"
+    path.write_text(json.dumps(dict(config, graph={"edges": "oriented", "position": "height", "scale": 0.1})))
+    train(demos, models / ORIENTED, ORIENTED, path)
     return models
 
 
@@ -130,3 +135,18 @@ def test_orientation_on_a_2d_box_is_refused():
     assert results[1].error is not None and results[1].error.startswith("objects[2].orientation: "), results[1].error
     assert "2D" in results[1].error
     assert results[0].error is None and results[2].error is None and results[0].reward == results[2].reward
+
+
+def test_oriented_edge_model_serves_and_sees_the_yaw(client):
+    d = client.describe(ORIENTED)
+    assert d.box_dim == 3
+    # Cube A beside cube B: yawing B moves A to another side of B's own frame.
+    beside = [scene((0.05, 0.0, HALF), t) for t in (0.0, 0.7)]
+    a, b = client.score(ORIENTED, [frame("yaw0", beside[0]), frame("yaw1", beside[1])])
+    assert a.error is None and b.error is None and math.isfinite(a.reward) and math.isfinite(b.reward)
+    assert a.distance != b.distance
+    # Bad orientations are refused the same way.
+    bad = scene((0.05, 0.0, HALF), 0.0)
+    bad[1]["orientation"] = [0.5, 0.5, 0.5, 0.4]
+    r = client.score(ORIENTED, [frame("bad", bad)])[0]
+    assert r.error is not None and r.error.startswith("objects[1].orientation: "), r.error

@@ -14,6 +14,7 @@ pub mod device;
 pub mod discovery;
 pub mod eval;
 pub mod fast;
+pub mod geometry;
 pub mod loss;
 pub mod metrics;
 pub mod model;

@@ -4,7 +4,9 @@
 //! (embedded by the encoder) and the box `[c, h]` normalised by the task's workspace; edge
 //! features are the centre distance and the surface gap of the two boxes, and with
 //! [`EdgeSet::Relational`] also where one box is relative to the other (signed centre offset
-//! and signed gap per axis: above / beside / touching). [`NodePosition::Height`] zeroes the
+//! and signed gap per axis: above / beside / touching), with [`EdgeSet::Oriented`] also the
+//! centre offset in the first box's own frame (for boxes with an orientation; the geometry
+//! is [`crate::geometry`]'s, shared by training and serving). [`NodePosition::Height`] zeroes the
 //! horizontal centre coordinates of the nodes, so that a graph depends on where objects
 //! are relative to each other and to the table's height, not where the scene sits on the
 //! table. Robot nodes are masked (features zeroed, no edges, pooling weight 0).
@@ -15,12 +17,14 @@ use std::fmt;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::ObjectBox;
+use crate::geometry::{self, OrientedBox};
 
 /// Edge features per ordered pair of [`EdgeSet::Distance`]: centre distance, surface gap.
 pub const EDGE_FEATURES: usize = 2;
 
-/// Widest edge feature vector (relational, 3D): distance, gap, offset ×3, signed gap ×3.
-pub const MAX_EDGE_FEATURES: usize = 8;
+/// Widest edge feature vector (oriented, 3D): distance, gap, offset ×3, signed gap ×3,
+/// offset in the first box's frame ×3.
+pub const MAX_EDGE_FEATURES: usize = 11;
 
 /// Which edge features a graph carries.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -33,6 +37,10 @@ pub enum EdgeSet {
     /// gap `sign(c_j − c_i)·max(|c_j − c_i| − h_i − h_j, 0)`: distance alone cannot say
     /// which of two boxes is on top.
     Relational,
+    /// The relational features, then the centre offset of `j` in `i`'s own frame,
+    /// `R_iᵀ (c_j − c_i)` (the world offset for axis-aligned boxes): which side of a yawed
+    /// box the other one is on.
+    Oriented,
 }
 
 /// What a node says of its own position.
@@ -68,6 +76,7 @@ impl GraphFeatures {
         match self.edges {
             EdgeSet::Distance => EDGE_FEATURES,
             EdgeSet::Relational => EDGE_FEATURES + 2 * box_dim,
+            EdgeSet::Oriented => EDGE_FEATURES + 3 * box_dim,
         }
     }
 
@@ -244,9 +253,17 @@ impl SceneSpec {
                 if !o.robot && !slots.contains(&o.id) {
                     slots.push(o.id.clone());
                 }
+                // An oriented box spans its world bounding box.
+                let mut world = [0.0f32; 3];
+                let h: &[f32] = if o.orientation.is_empty() {
+                    &o.half_extents
+                } else {
+                    geometry::world_half_extents(o, &mut world[..box_dim]);
+                    &world[..box_dim]
+                };
                 for d in 0..box_dim {
-                    lo[d] = lo[d].min(o.center[d] - o.half_extents[d]);
-                    hi[d] = hi[d].max(o.center[d] + o.half_extents[d]);
+                    lo[d] = lo[d].min(o.center[d] - h[d]);
+                    hi[d] = hi[d].max(o.center[d] + h[d]);
                 }
             }
         }
@@ -433,17 +450,44 @@ impl GraphBatch {
     }
 }
 
-/// Features of the edge `a → b`, scaled by `inv` (1 / workspace scale), into `out`.
+/// Features of the edge `a → b`, scaled by `inv` (1 / workspace scale), into `out`. The
+/// geometry is [`crate::geometry`]'s; oriented boxes enter the world-axis features with
+/// their world bounding boxes.
 pub fn edge_features(a: &ObjectBox, b: &ObjectBox, set: EdgeSet, inv: f32, out: &mut [f32]) {
     let (dist, gap) = box_distances(a, b);
     out[0] = dist * inv;
     out[1] = gap * inv;
-    if set == EdgeSet::Relational {
-        let d = a.center.len();
+    if set == EdgeSet::Distance {
+        return;
+    }
+    let d = a.center.len();
+    let oriented = !(a.orientation.is_empty() && b.orientation.is_empty());
+    if !oriented {
         for k in 0..d {
             let dc = b.center[k] - a.center[k];
             out[2 + k] = dc * inv;
             out[2 + d + k] = (dc.abs() - a.half_extents[k] - b.half_extents[k]).max(0.0).copysign(dc) * inv;
+        }
+    } else {
+        let (mut ha, mut hb) = ([0.0f32; 3], [0.0f32; 3]);
+        geometry::world_half_extents(a, &mut ha[..d]);
+        geometry::world_half_extents(b, &mut hb[..d]);
+        for k in 0..d {
+            let dc = b.center[k] - a.center[k];
+            out[2 + k] = dc * inv;
+            out[2 + d + k] = (dc.abs() - ha[k] - hb[k]).max(0.0).copysign(dc) * inv;
+        }
+    }
+    if set == EdgeSet::Oriented {
+        if !oriented {
+            for k in 0..d {
+                out[2 + 2 * d + k] = (b.center[k] - a.center[k]) * inv;
+            }
+        } else {
+            let offset = OrientedBox::new(a).offset_in_frame(&OrientedBox::new(b));
+            for k in 0..d {
+                out[2 + 2 * d + k] = offset[k] * inv;
+            }
         }
     }
 }
@@ -463,16 +507,10 @@ impl GraphBatch {
     }
 }
 
-/// Centre distance and surface gap (0 when the boxes touch or overlap) of two boxes.
+/// Centre distance and surface gap (0 when the boxes touch or overlap) of two boxes: see
+/// [`geometry::box_distances`] (for oriented boxes the gap is measured in `a`'s frame).
 pub fn box_distances(a: &ObjectBox, b: &ObjectBox) -> (f32, f32) {
-    let (mut d2, mut g2) = (0.0f32, 0.0f32);
-    for k in 0..a.center.len() {
-        let dc = a.center[k] - b.center[k];
-        d2 += dc * dc;
-        let gap = (dc.abs() - a.half_extents[k] - b.half_extents[k]).max(0.0);
-        g2 += gap * gap;
-    }
-    (d2.sqrt(), g2.sqrt())
+    geometry::box_distances(a, b)
 }
 
 #[cfg(test)]
@@ -591,6 +629,43 @@ mod tests {
         b.push(&spec, &frame, &[false; 4], 2.0);
         assert_eq!(b.edges.len(), 4 * 4 * 8);
         assert!(b.edges[3 * 4 * 8..].iter().all(|v| *v == 0.0), "robot row is masked");
+    }
+
+    #[test]
+    fn oriented_edges_add_the_offset_in_the_first_box_frame() {
+        let s = std::f32::consts::FRAC_1_SQRT_2;
+        let mut frame = frame3(0.0, 0.0);
+        let graph = GraphFeatures { edges: EdgeSet::Oriented, ..GraphFeatures::default() };
+        let spec = SceneSpec::fit(3, std::iter::once(frame.as_slice())).with_graph(graph);
+        assert_eq!(spec.edge_width(), 11);
+        assert_eq!(graph.edge_width(2), 8);
+        // Axis-aligned: the relational features, then the world offset again.
+        let (mut rel, mut ori) = ([0.0f32; 8], [0.0f32; 11]);
+        edge_features(&frame[0], &frame[1], EdgeSet::Relational, 1.0, &mut rel);
+        edge_features(&frame[0], &frame[1], EdgeSet::Oriented, 1.0, &mut ori);
+        assert_eq!(ori[..8], rel);
+        assert_eq!(ori[8..], rel[2..5]);
+        // b 5 cm along world x of a yawed 90° about z: along a's own −y.
+        frame[0].orientation = vec![s, 0.0, 0.0, s];
+        let mut beside = frame[1].clone();
+        beside.center = vec![0.15, 0.0, 0.06];
+        edge_features(&frame[0], &beside, EdgeSet::Oriented, 1.0, &mut ori);
+        assert!((ori[2] - 0.05).abs() < 1e-6 && ori[3].abs() < 1e-6, "world offset {ori:?}");
+        assert!(ori[8].abs() < 1e-6 && (ori[9] + 0.05).abs() < 1e-6 && ori[10].abs() < 1e-6, "offset in a's frame {ori:?}");
+        // 1 cm apart along x (a cube yawed 90° is the same cube): as axis-aligned.
+        assert!((ori[1] - 0.01).abs() < 1e-6 && (ori[5] - 0.01).abs() < 1e-6 && ori[6..8].iter().all(|v| v.abs() < 1e-6), "{ori:?}");
+        // A 45° yaw widens a's world box: the relational signed gaps use it.
+        frame[0].orientation = vec![(std::f32::consts::FRAC_PI_8).cos(), 0.0, 0.0, (std::f32::consts::FRAC_PI_8).sin()];
+        beside.center = vec![0.1 + 0.02 * 2f32.sqrt() + 0.02 + 0.01, 0.0, 0.06];
+        edge_features(&frame[0], &beside, EdgeSet::Oriented, 1.0, &mut ori);
+        assert!((ori[5] - 0.01).abs() < 1e-6, "signed gap along x {ori:?}");
+        // Batches carry them; the spec's workspace holds the yawed box's world box.
+        let spec = SceneSpec::fit(3, std::iter::once(frame.as_slice())).with_graph(graph);
+        let mut b = GraphBatch::new(&spec);
+        b.push(&spec, &frame, &[false; 4], 2.0);
+        assert_eq!(b.edges.len(), 4 * 4 * 11);
+        let o = GraphFeatures::default();
+        assert_eq!(serde_json::to_string(&GraphFeatures { edges: EdgeSet::Oriented, ..o }).unwrap(), r#"{"edges":"oriented","position":"absolute"}"#);
     }
 
     #[test]

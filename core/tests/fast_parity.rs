@@ -76,11 +76,23 @@ fn frame(rng: &mut ChaCha8Rng, spec: &SceneSpec, real: usize, robots: usize) -> 
             robot: r,
             center: (0..spec.box_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
             half_extents: (0..spec.box_dim).map(|_| rng.random_range(0.02..0.3)).collect(),
-            orientation: vec![],
+            // Oriented edge sets: random unit quaternions on 3D boxes, some left axis-aligned
+            // (drawn last, so the other sets keep their random stream).
+            orientation: if spec.graph.edges == EdgeSet::Oriented && spec.box_dim == 3 && rng.random_bool(0.8) { random_quaternion(rng) } else { vec![] },
         })
         .collect();
     let active = (0..real + robots).map(|_| rng.random_bool(0.4)).collect();
     (objects, active)
+}
+
+fn random_quaternion(rng: &mut ChaCha8Rng) -> Vec<f32> {
+    loop {
+        let q: Vec<f32> = (0..4).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let n = q.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if n > 0.1 {
+            return q.iter().map(|v| v / n).collect();
+        }
+    }
 }
 
 /// Graphs of every size `0..=max_objects` (with and without robots), then random ones.
@@ -243,6 +255,21 @@ fn relational_edges_match_burn() {
         let graph = GraphFeatures { edges: EdgeSet::Relational, position: NodePosition::Absolute, scale: None };
         let m = model_with(spec(dim, nodes).with_graph(graph), 64, 2, 4, 16, seed);
         assert_eq!(m.spec.edge_width(), 2 + 2 * dim);
+        check(&m, seed + 100, 30);
+    }
+}
+
+#[test]
+fn oriented_edges_match_burn() {
+    // 11 edge features (3D: relational and the offset in the first box's frame ×3; boxes
+    // with random orientations) and 8 (2D, axis-aligned).
+    for (dim, nodes, seed) in [(3, 12, 31), (2, 7, 32)] {
+        let graph = GraphFeatures { edges: EdgeSet::Oriented, position: NodePosition::Absolute, scale: None };
+        let m = model_with(spec(dim, nodes).with_graph(graph), 64, 2, 4, 16, seed);
+        assert_eq!(m.spec.edge_width(), 2 + 3 * dim);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
+        let (objects, _) = frame(&mut rng, &m.spec, 4, 0);
+        assert_eq!(objects.iter().any(|o| !o.orientation.is_empty()), dim == 3);
         check(&m, seed + 100, 30);
     }
 }
