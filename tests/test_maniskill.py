@@ -110,6 +110,48 @@ def test_boxes_match_simulator_poses():
     env.close()
 
 
+def test_oriented_boxes_are_the_bodies_own_with_their_pose_quaternion():
+    from gordon_client.client import frame_to_proto
+    from gordon_client.maniskill.envs import make_env
+    from gordon_client.maniskill.scene import SceneExtractor
+
+    env = make_env(ENV)
+    rng = np.random.default_rng(1)
+    yaws = []
+    for seed in range(3):
+        env.reset(seed=seed)
+        for _ in range(5):
+            env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        u = env.unwrapped
+        aabb = SceneExtractor(env).extract()[0]
+        assert aabb == SceneExtractor(env, orientation=False).extract()[0], "the AABB path is the default"
+        assert not any("orientation" in o for o in aabb)
+        oriented = SceneExtractor(env, orientation=True).extract()[0]
+        assert [o["id"] for o in oriented] == [o["id"] for o in aabb]
+        by_id = {o["id"]: o for o in oriented}
+        half = float(u.cube_half_size[0])
+        for name in ("cubeA", "cubeB"):
+            actor = getattr(u, name)
+            o = by_id[name]
+            q = actor.pose.q.numpy().reshape(-1)
+            w, x, y, z = q
+            yaws.append(abs(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))))
+            # The cube's own box, however it is turned, and the simulator's quaternion.
+            np.testing.assert_allclose(o["half_extents"], [half] * 3, atol=1e-5)
+            np.testing.assert_allclose(o["orientation"], q, atol=2e-6)
+            np.testing.assert_allclose(o["center"], actor.pose.p.numpy().reshape(-1), atol=2e-4)
+            assert abs(np.linalg.norm(o["orientation"]) - 1) < 1e-4
+        # Robot links: AABBs, unchanged, without orientation.
+        for a in aabb:
+            if a["robot"]:
+                assert by_id[a["id"]] == a
+        # Every frame is wire-ready (3D, unit quaternions: the server's checks).
+        msg = frame_to_proto({"episode": "e", "objects": oriented})
+        assert sum(len(o.orientation) == 4 for o in msg.objects) == sum(not o["robot"] for o in oriented)
+    assert max(yaws) > 0.1, f"no yawed cube in these resets: {yaws}"
+    env.close()
+
+
 def test_sac_rewards_come_from_the_server_and_reward_rises_on_held_out_demos(stackcube):
     base = stackcube["base"]
     with serve(stackcube["models"]) as s:

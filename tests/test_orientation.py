@@ -45,7 +45,7 @@ def episode(name: str, rng: random.Random, success: bool, steps: int = 30) -> li
     for t in range(steps):
         a = t / (steps - 1)
         lift = 0.08 * math.sin(math.pi * a)
-        c = tuple(s + a * (e - s) for s, e in zip(start, end))
+        c = tuple(s + a * (e - s) for s, e in zip(start, end, strict=True))
         c = (c[0], c[1], c[2] + lift)
         frames.append({"episode": name, "step": t, "objects": scene(c, base_yaw, cube_yaw + a * 0.5)})
     return frames

@@ -9,6 +9,12 @@ Two ways to get a box, with the same result for unrotated bodies:
   (``(num_envs, 7)`` tensors) that ManiSkill keeps on the device. It is the AABB of the
   rotated local box, so it can be looser than ``tight``.
 
+With ``orientation=True`` each task body (not the robot's links) instead gets its own box,
+posed: the local box moved by the body's pose (centre ``p + R·c_local``, half extents
+``h_local``, the box's own half sizes) and ``"orientation"``, the pose's unit quaternion
+``[w, x, y, z]`` (SAPIEN's order), as a pose estimator would report it. Robot links stay
+world AABBs without an orientation.
+
 Visual-only bodies (goal markers) have no collision shapes: their box comes from their
 render shapes. The ground is left out (it is infinite); the table is kept.
 
@@ -199,11 +205,14 @@ class SceneExtractor:
     """Lists the bodies of a ManiSkill3 env once, then extracts every sub-env's objects per
     step: ``extract()`` → one :data:`SceneObjects` list per sub-env (``num_envs`` of them)."""
 
-    def __init__(self, env: Any, method: str | None = None, classes: str = "appearance") -> None:
-        """``classes``: ``appearance`` (name and colour, the default) or ``name``."""
+    def __init__(self, env: Any, method: str | None = None, classes: str = "appearance", orientation: bool = False) -> None:
+        """``classes``: ``appearance`` (name and colour, the default) or ``name``.
+        ``orientation``: task bodies as oriented boxes (their own box and pose quaternion)
+        instead of world AABBs; robot links stay AABBs."""
         if classes not in ("appearance", "name"):
             raise ValueError(f"classes must be 'appearance' or 'name', not {classes!r}")
         self.classes = classes
+        self.orientation = bool(orientation)
         self.env = env.unwrapped
         gpu = bool(getattr(self.env, "gpu_sim_enabled", False))
         self.method = method or ("posed" if gpu else "tight")
@@ -274,13 +283,20 @@ class SceneExtractor:
         return out
 
     def boxes(self) -> list[dict[str, tuple[np.ndarray, np.ndarray]]]:
-        """Per sub-env: body id → (centre, half extents), world frame."""
-        per_env: list[dict[str, tuple[np.ndarray, np.ndarray]]] = [{} for _ in range(self.num_envs)]
+        """Per sub-env: body id → (centre, half extents), world frame (with ``orientation``,
+        a task body's own half extents: see :meth:`posed_boxes`)."""
+        return [{bid: (c, h) for bid, (c, h, _) in boxes.items()} for boxes in self.posed_boxes()]
+
+    def posed_boxes(self) -> list[dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]]:
+        """Per sub-env: body id → (centre, half extents, orientation): a world AABB and None,
+        or with ``orientation`` for a task body its own box and its pose's wxyz quaternion."""
+        per_env: list[dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]] = [{} for _ in range(self.num_envs)]
         for body in self.bodies:
-            if self.method == "tight":
+            own = self.orientation and not body.robot
+            if self.method == "tight" and not own:
                 for k, fn in enumerate(body.tight):
                     lo, hi = np.asarray(fn(), dtype=np.float64)
-                    per_env[body.scene_idx[k]][body.id] = ((lo + hi) / 2, (hi - lo) / 2)
+                    per_env[body.scene_idx[k]][body.id] = ((lo + hi) / 2, (hi - lo) / 2, None)
                 continue
             if body.local is None:
                 body.local = self._local_boxes(body)
@@ -288,25 +304,29 @@ class SceneExtractor:
             rot = _quat_to_matrix(raw[:, 3:])
             for k, (c, h) in enumerate(body.local):
                 r = rot[k]
-                per_env[body.scene_idx[k]][body.id] = (raw[k, :3] + r @ c, np.abs(r) @ h)
+                if own:
+                    per_env[body.scene_idx[k]][body.id] = (raw[k, :3] + r @ c, h, raw[k, 3:])
+                else:
+                    per_env[body.scene_idx[k]][body.id] = (raw[k, :3] + r @ c, np.abs(r) @ h, None)
         return per_env
 
     def extract(self) -> list[SceneObjects]:
         """Per sub-env: the objects in the dataset format, in a fixed order."""
         kinds = {b.id: b for b in self.bodies}
         scenes = []
-        for boxes in self.boxes():
+        for boxes in self.posed_boxes():
             objs = []
-            for bid, (c, h) in boxes.items():
+            for bid, (c, h, q) in boxes.items():
                 b = kinds[bid]
-                objs.append(
-                    {
-                        "id": bid,
-                        "class": b.cls,
-                        "robot": b.robot,
-                        "center": [round(float(v), 6) for v in c],
-                        "half_extents": [round(max(float(v), 1e-6), 6) for v in h],
-                    }
-                )
+                obj = {
+                    "id": bid,
+                    "class": b.cls,
+                    "robot": b.robot,
+                    "center": [round(float(v), 6) for v in c],
+                    "half_extents": [round(max(float(v), 1e-6), 6) for v in h],
+                }
+                if q is not None:
+                    obj["orientation"] = [round(float(v), 6) for v in q]
+                objs.append(obj)
             scenes.append(objs)
         return scenes
