@@ -49,7 +49,7 @@ def current_extractor(extractor: SceneExtractor) -> SceneExtractor:
     bodies = extractor.bodies
     if bodies and bodies[0].struct.scene is u.scene and bodies[-1].struct.scene is u.scene:
         return extractor
-    return SceneExtractor(u, extractor.method, extractor.classes)
+    return SceneExtractor(u, extractor.method, extractor.classes, orientation=extractor.orientation)
 
 
 class ManiSkillEnv(gym.Wrapper):
