@@ -123,6 +123,10 @@ pub struct TrainConfig {
     pub discovery: DiscoveryConfig,
     /// Encoder steps of each subtask model (default: `steps`).
     pub subtask_steps: Option<usize>,
+    /// Training batches leave robot nodes out (they are masked, so the embeddings are the
+    /// same); `false` pads every graph to the task's node budget, as serving does, and is
+    /// there to measure the difference (BENCHMARKS).
+    pub compact_batches: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -157,6 +161,7 @@ impl Default for TrainConfig {
             subtasks: SubtaskMode::Off,
             discovery: DiscoveryConfig::default(),
             subtask_steps: None,
+            compact_batches: true,
         }
     }
 }

@@ -62,14 +62,14 @@ struct Prepared {
 
 /// A batch of training graphs: compact (robot nodes left out; a frame has at most one
 /// node per slot, since ids are unique in a frame).
-fn training_batch(spec: &SceneSpec) -> GraphBatch {
-    GraphBatch::compact(spec, spec.slots.len())
+fn training_batch(spec: &SceneSpec, cfg: &TrainConfig) -> GraphBatch {
+    if cfg.compact_batches { GraphBatch::compact(spec, spec.slots.len()) } else { GraphBatch::new(spec) }
 }
 
 /// Graphs of every frame of a trajectory, with activity over the whole of it.
 fn trajectory_graphs(frames: &[&[ObjectBox]], spec: &SceneSpec, cfg: &TrainConfig) -> GraphBatch {
     let activity = EpisodeActivity::for_trajectory(cfg.activity, frames.iter().copied());
-    let mut graphs = training_batch(spec);
+    let mut graphs = training_batch(spec, cfg);
     for (objects, active) in frames.iter().zip(&activity) {
         graphs.push(spec, objects, active, cfg.activity.alpha);
     }
@@ -271,7 +271,7 @@ fn fit_stage(
     let mut losses = Vec::new();
     let mut acc = [0.0f32; 8];
     let mut acc_n = 0usize;
-    let mut batch = training_batch(spec);
+    let mut batch = training_batch(spec, cfg);
     let (s, g) = (spec.slots.len().max(1), spec.geometry_width());
     for step in 1..=steps {
         batch.clear();
@@ -446,8 +446,6 @@ fn segments<'a>(ep: &'a Episode, boundaries: &[usize], m: usize) -> Vec<Segment<
     cuts.windows(2).map(|w| Segment { episode: ep, start: w[0], end: w[1].max(w[0] + 1) }).collect()
 }
 
-/// Trains a task model on `dataset` and writes `out/<version>/` (with one model per
-/// discovered subtask when `cfg.subtasks` is `auto`).
 /// The trainer's view of a dataset: the seeded shuffle of successful demos split into
 /// training and held-out validation demos, the failures, and the scene spec fitted on
 /// every frame (each frame checked against it).
@@ -489,6 +487,8 @@ pub fn train_model(dataset: &Dataset, cfg: &TrainConfig, label: &str, progress: 
     Ok((model, full.report))
 }
 
+/// Trains a task model on `dataset` and writes `out/<version>/` (with one model per
+/// discovered subtask when `cfg.subtasks` is `auto`).
 pub fn train(dataset: &Dataset, task: &str, out: &Path, cfg: &TrainConfig, progress: bool) -> Result<TrainOutcome, TrainError> {
     let started = Instant::now();
     let (Split { train, val, failures, spec }, mut rng) = split(dataset, cfg)?;

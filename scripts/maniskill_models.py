@@ -1,0 +1,108 @@
+"""Bundled ManiSkill3 reward models: data with fixed seeds, training, and a `gordon eval`
+report beside each bundle (`bash scripts/train-maniskill-models.sh [TASK...]` runs this).
+
+    .venv/bin/python scripts/maniskill_models.py [--tasks StackCube-v1 ...] [--work work/maniskill]
+
+Per task, each stage resumable (skipped when its output exists):
+1. training demos: 25 motion-planned successes + 10 interrupted attempts, seeds 0…;
+2. fresh episodes the model never sees in training: 10 successes + 10 interrupted, seeds
+   200000…;
+3. negatives a learning policy would produce (``gordon_client.maniskill.negatives``, every
+   kind that applies to the task), 8 per kind, seeds 500000…;
+4. ``gordon train`` with ``models/maniskill.train.json`` → ``models/<task>/<version>/``;
+5. ``gordon eval --model … --negatives …`` (ours, robot included, GraphIRL-style; clean and
+   with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``.
+
+A task whose bundle exists is not retrained; delete ``models/<task>`` to rebuild it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" / "gordon"))
+PY = sys.executable
+CONFIG = ROOT / "models" / "maniskill.train.json"
+TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
+KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal"
+TRAIN_SEED, FRESH_SEED, NEGATIVE_SEED = 0, 200_000, 500_000
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def run(*args: object, capture: pathlib.Path | None = None) -> str:
+    log(" ".join(map(str, args)))
+    res = subprocess.run([str(a) for a in args], capture_output=True, text=True)
+    if capture is not None:
+        capture.write_text(res.stdout)
+    if res.returncode != 0:
+        raise SystemExit(f"failed ({res.returncode}): {' '.join(map(str, args))}\n{res.stderr[-3000:]}")
+    return res.stdout
+
+
+def collect(env_id: str, out: pathlib.Path, episodes: int, failures: int, seed: int) -> pathlib.Path:
+    if not (out / "collection.json").exists():
+        run(PY, "-m", "gordon_client.maniskill.collect", "--env", env_id, "--episodes", episodes, "--failures", failures, "--seed", seed, "--out", out, "--no-progress")
+    return out
+
+
+def negatives(env_id: str, out: pathlib.Path, episodes: int) -> pathlib.Path:
+    if not (out / "negatives.json").exists():
+        run(PY, "-m", "gordon_client.maniskill.negatives", "--env", env_id, "--kinds", KINDS, "--episodes", episodes, "--seed", NEGATIVE_SEED, "--out", out)
+    return out
+
+
+def bundle(task: str) -> pathlib.Path | None:
+    versions = sorted((p for p in (ROOT / "models" / task).glob("*") if (p / "manifest.json").exists()), key=lambda p: int(p.name))
+    return versions[-1] if versions else None
+
+
+def train(task: str, demos: pathlib.Path) -> pathlib.Path:
+    if bundle(task) is None:
+        run(GORDON, "train", "--demos", demos, "--task", task, "--out", ROOT / "models" / task, "--config", CONFIG)
+    found = bundle(task)
+    assert found is not None
+    return found
+
+
+def evaluate(model: pathlib.Path, demos: pathlib.Path, fresh: pathlib.Path, negs: pathlib.Path) -> dict:
+    report = model / "eval.json"
+    if not report.exists():
+        args = ["eval", "--model", model, "--demos", demos, "--val", fresh, "--negatives", negs, "--config", CONFIG, "--out", report]
+        run(GORDON, *args, capture=model / "eval.txt")
+    return json.loads(report.read_text())
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=TASKS, choices=TASKS)
+    p.add_argument("--work", type=pathlib.Path, default=ROOT / "work" / "maniskill")
+    p.add_argument("--negatives", type=int, default=8, help="episodes per negative kind")
+    a = p.parse_args()
+    os.environ.setdefault("PYTHONPATH", str(ROOT / "client-py"))
+    sys.path.insert(0, str(ROOT / "client-py"))
+    from gordon_client.maniskill.envs import task_name
+
+    for env_id in a.tasks:
+        task, work = task_name(env_id), a.work.resolve() / task_name(env_id)
+        t0 = time.perf_counter()
+        demos = collect(env_id, work / "train", 25, 10, TRAIN_SEED)
+        fresh = collect(env_id, work / "fresh", 10, 10, FRESH_SEED)
+        negs = negatives(env_id, work / "negatives", a.negatives)
+        model = train(task, demos)
+        evaluate(model, demos, fresh, negs)
+        log(f"{env_id}: {model.relative_to(ROOT)} in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
