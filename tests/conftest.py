@@ -20,6 +20,16 @@ GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" /
 CONFIGS = ROOT / "tests" / "configs"
 
 
+def read_episodes(path: pathlib.Path) -> dict[str, list[dict]]:
+    """The episodes of a dataset JSON-lines file, by id, in order of first appearance."""
+    eps: dict[str, list[dict]] = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            fr = json.loads(line)
+            eps.setdefault(fr["episode"], []).append(fr)
+    return eps
+
+
 def gordon(*args: str, check: bool = True, timeout: float = 600) -> subprocess.CompletedProcess:
     if not GORDON.is_file():
         pytest.fail(f"{GORDON} missing: build it with `cargo build --release` (scripts/test.sh does)")

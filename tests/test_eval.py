@@ -13,7 +13,7 @@ import pytest
 
 from gordon_client.envs.scripted import FAILURE_MODES
 
-from conftest import ROOT, collect, gordon
+from conftest import ROOT, collect, gordon, read_episodes
 
 VARIANTS = ("ours", "robot", "graphirl")
 SMALL = {
@@ -26,14 +26,9 @@ SMALL = {
 BUNDLE = ROOT / "models" / "stub-place1" / "1"
 
 
-def read_episodes(path: pathlib.Path) -> list[list[dict]]:
+def episode_list(path: pathlib.Path) -> list[list[dict]]:
     """The episodes of a JSON-lines file, in order of first appearance."""
-    eps: dict[str, list[dict]] = {}
-    for line in path.read_text().splitlines():
-        if line.strip():
-            fr = json.loads(line)
-            eps.setdefault(fr["episode"], []).append(fr)
-    return list(eps.values())
+    return list(read_episodes(path).values())
 
 
 def write_episodes(path: pathlib.Path, episodes: list[list[dict]]) -> None:
@@ -61,9 +56,9 @@ def make_negatives(val: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
     out.mkdir()
     modes = FAILURE_MODES[1]
     kinds: dict[str, list[list[dict]]] = {m: [] for m in modes}
-    for j, frames in enumerate(read_episodes(val / "failures.jsonl")):
+    for j, frames in enumerate(episode_list(val / "failures.jsonl")):
         kinds[modes[j % len(modes)]].append(frames)
-    kinds["arm_only"] = [arm_only(frames) for frames in read_episodes(val / "demos.jsonl")]
+    kinds["arm_only"] = [arm_only(frames) for frames in episode_list(val / "demos.jsonl")]
     for kind, eps in kinds.items():
         write_episodes(out / f"{kind}.jsonl", eps)
     return out
@@ -225,11 +220,11 @@ def test_bad_negatives_are_refused_naming_the_file(data, tmp_path, case):
     neg = tmp_path / "neg"
     if case != "missing":
         neg.mkdir()
-        write_episodes(neg / "arm_only.jsonl", [arm_only(read_episodes(data["val"] / "demos.jsonl")[0])])
+        write_episodes(neg / "arm_only.jsonl", [arm_only(episode_list(data["val"] / "demos.jsonl")[0])])
     if case == "empty":
         (neg / "misplaced.jsonl").write_text("")
     if case == "success":
-        write_episodes(neg / "wrong_order.jsonl", read_episodes(data["val"] / "demos.jsonl")[1:2])
+        write_episodes(neg / "wrong_order.jsonl", episode_list(data["val"] / "demos.jsonl")[1:2])
     res = gordon("eval", "--demos", str(data["train"]), "--val", str(data["val"]), "--steps", "5", "--negatives", str(neg), check=False)
     assert res.returncode != 0
     expected = {

@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import pathlib
 import subprocess
 import sys
 
@@ -21,7 +20,7 @@ pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/
 
 from gordon_client import RewardClient
 
-from conftest import CONFIGS, serve, train
+from conftest import CONFIGS, read_episodes, serve, train
 from stats import spearman_with_time
 
 ENV = "StackCube-v1"
@@ -30,14 +29,6 @@ TASK = "stackcube"
 
 def run_module(module: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", module, *args], check=True, capture_output=True, text=True, timeout=timeout)
-
-
-def read_episodes(path: pathlib.Path) -> dict[str, list[dict]]:
-    eps: dict[str, list[dict]] = {}
-    for line in path.read_text().splitlines():
-        fr = json.loads(line)
-        eps.setdefault(fr["episode"], []).append(fr)
-    return eps
 
 
 @pytest.fixture(scope="module")

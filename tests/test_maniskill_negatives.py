@@ -5,25 +5,18 @@ format with its object ids. Needs scripts/setup-maniskill.sh (CI runs it)."""
 from __future__ import annotations
 
 import json
-import pathlib
 
 import numpy as np
 import pytest
 
 pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/setup-maniskill.sh")
 
+from conftest import read_episodes
+
 ENV = "StackCube-v1"
 KINDS = ["wrong_order", "lift_hold", "arm_only", "misplaced"]
 SEED = 500_000
 H = 0.02  # StackCube's cube half size
-
-
-def read_episodes(path: pathlib.Path) -> dict[str, list[dict]]:
-    eps: dict[str, list[dict]] = {}
-    for line in path.read_text().splitlines():
-        fr = json.loads(line)
-        eps.setdefault(fr["episode"], []).append(fr)
-    return eps
 
 
 def center(frame: dict, oid: str) -> np.ndarray:
