@@ -23,7 +23,11 @@ fn batch(spec: &SceneSpec, len: usize, rng: &mut ChaCha8Rng) -> GraphBatch {
         let objects: Vec<ObjectBox> = (0..OBJECTS)
             .map(|i| ObjectBox {
                 id: format!("o{i}"),
-                class: if i == OBJECTS - 1 { "gripper".into() } else { ["block", "region"][i % 2].into() },
+                class: if i == OBJECTS - 1 {
+                    "gripper".into()
+                } else {
+                    ["block", "region"][i % 2].into()
+                },
                 robot: i == OBJECTS - 1,
                 center: (0..3).map(|_| rng.random_range(-1.0..1.0)).collect(),
                 half_extents: (0..3).map(|_| rng.random_range(0.02..0.3)).collect(),
@@ -37,7 +41,11 @@ fn batch(spec: &SceneSpec, len: usize, rng: &mut ChaCha8Rng) -> GraphBatch {
 }
 
 fn bench(c: &mut Criterion) {
-    let classes = vec!["block".to_string(), "gripper".to_string(), "region".to_string()];
+    let classes = vec![
+        "block".to_string(),
+        "gripper".to_string(),
+        "region".to_string(),
+    ];
     let slots = (0..OBJECTS - 1).map(|i| format!("o{i}")).collect();
     let spec = SceneSpec::new(3, classes, slots, OBJECTS, vec![0.0; 3], 1.0);
     let dev = device::inference();
@@ -63,13 +71,17 @@ fn bench(c: &mut Criterion) {
         });
         let mut scratch = Scratch::new();
         let (mut z, mut p) = (vec![0.0f32; len * d], vec![0.0f32; len]);
-        group.bench_with_input(BenchmarkId::new(format!("fast-{:?}", fast_enc.isa()), len), &b, |bench, b| {
-            bench.iter(|| {
-                fast_enc.embed(b, &mut scratch, &mut z);
-                fast_cls.probs(&z, len, &mut scratch, &mut p);
-                black_box(p[len - 1])
-            })
-        });
+        group.bench_with_input(
+            BenchmarkId::new(format!("fast-{:?}", fast_enc.isa()), len),
+            &b,
+            |bench, b| {
+                bench.iter(|| {
+                    fast_enc.embed(b, &mut scratch, &mut z);
+                    fast_cls.probs(&z, len, &mut scratch, &mut p);
+                    black_box(p[len - 1])
+                })
+            },
+        );
     }
     group.finish();
 }

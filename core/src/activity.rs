@@ -37,7 +37,13 @@ fn one() -> usize {
 
 impl Default for ActivityConfig {
     fn default() -> Self {
-        Self { window: 40, threshold: 0.005, smoothing: 3, alpha: 2.0, average: 1 }
+        Self {
+            window: 40,
+            threshold: 0.005,
+            smoothing: 3,
+            alpha: 2.0,
+            average: 1,
+        }
     }
 }
 
@@ -58,7 +64,14 @@ struct Track {
 impl Track {
     fn new(window: usize, average: usize) -> Self {
         let (window, average) = (window.max(1), average.max(1));
-        Self { ring: vec![[0.0; 3]; window + average].into_boxed_slice(), window, average, seen: 0, run: 0, active: false }
+        Self {
+            ring: vec![[0.0; 3]; window + average].into_boxed_slice(),
+            window,
+            average,
+            seen: 0,
+            run: 0,
+            active: false,
+        }
     }
 
     /// Mean of the `a` centres ending at frame `t` (fewer at the start of the episode).
@@ -76,13 +89,16 @@ impl Track {
 
     /// Returns (active, moved since the previous frame).
     fn observe(&mut self, cfg: &ActivityConfig, center: [f32; 3], diag: f32) -> (bool, bool) {
-        let dist = |a: [f32; 3], b: [f32; 3]| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+        let dist = |a: [f32; 3], b: [f32; 3]| {
+            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+        };
         let t = self.seen;
         self.ring[t % self.ring.len()] = center;
         self.seen += 1;
         let (k, a) = (self.window, self.average);
         let now = self.mean_ending_at(t);
-        let stepped = t > 0 && dist(now, self.mean_ending_at(t - 1)) / diag.max(1e-9) > cfg.threshold;
+        let stepped =
+            t > 0 && dist(now, self.mean_ending_at(t - 1)) / diag.max(1e-9) > cfg.threshold;
         // c̄_{t−k}; before k frames of history, the mean of the first a frames.
         let reference = self.mean_ending_at(t.saturating_sub(k).max(a - 1).min(t));
         let moved = t > 0 && dist(now, reference) / diag.max(1e-9) > cfg.threshold;
@@ -106,12 +122,20 @@ pub struct EpisodeActivity {
 
 impl EpisodeActivity {
     pub fn new(cfg: ActivityConfig) -> Self {
-        Self { cfg, tracks: HashMap::new(), moving: false }
+        Self {
+            cfg,
+            tracks: HashMap::new(),
+            moving: false,
+        }
     }
 
     /// With room for `objects` tracks, so a served episode's map is allocated once.
     pub fn with_capacity(cfg: ActivityConfig, objects: usize) -> Self {
-        Self { cfg, tracks: HashMap::with_capacity(objects), moving: false }
+        Self {
+            cfg,
+            tracks: HashMap::with_capacity(objects),
+            moving: false,
+        }
     }
 
     pub fn config(&self) -> &ActivityConfig {
@@ -153,7 +177,10 @@ impl EpisodeActivity {
             let (window, average) = (self.cfg.window, self.cfg.average);
             let track = match self.tracks.get_mut(&o.id) {
                 Some(t) => t,
-                None => self.tracks.entry(o.id.clone()).or_insert_with(|| Track::new(window, average)),
+                None => self
+                    .tracks
+                    .entry(o.id.clone())
+                    .or_insert_with(|| Track::new(window, average)),
             };
             let (active, stepped) = track.observe(&self.cfg, c, diag);
             self.moving |= stepped;
@@ -163,7 +190,10 @@ impl EpisodeActivity {
 
     /// Activity flags for a whole trajectory (training and evaluation use the same code
     /// path as the server).
-    pub fn for_trajectory<'a>(cfg: ActivityConfig, frames: impl Iterator<Item = &'a [ObjectBox]>) -> Vec<Vec<bool>> {
+    pub fn for_trajectory<'a>(
+        cfg: ActivityConfig,
+        frames: impl Iterator<Item = &'a [ObjectBox]>,
+    ) -> Vec<Vec<bool>> {
         let mut ep = Self::new(cfg);
         frames
             .map(|objects| {
@@ -181,30 +211,55 @@ mod tests {
 
     fn block(x: f32) -> Vec<ObjectBox> {
         // diag = 2·‖(0.5, 0.5)‖ ≈ 1.414
-        vec![ObjectBox { id: "b".into(), class: "block".into(), robot: false, center: vec![x, 0.0], half_extents: vec![0.5, 0.5], orientation: vec![] }]
+        vec![ObjectBox {
+            id: "b".into(),
+            class: "block".into(),
+            robot: false,
+            center: vec![x, 0.0],
+            half_extents: vec![0.5, 0.5],
+            orientation: vec![],
+        }]
     }
 
     fn run(cfg: ActivityConfig, xs: &[f32]) -> Vec<bool> {
         let frames: Vec<_> = xs.iter().map(|x| block(*x)).collect();
-        EpisodeActivity::for_trajectory(cfg, frames.iter().map(|f| f.as_slice())).into_iter().map(|v| v[0]).collect()
+        EpisodeActivity::for_trajectory(cfg, frames.iter().map(|f| f.as_slice()))
+            .into_iter()
+            .map(|v| v[0])
+            .collect()
     }
 
     fn cfg(window: usize, threshold: f32, smoothing: usize) -> ActivityConfig {
-        ActivityConfig { window, threshold, smoothing, alpha: 2.0, average: 1 }
+        ActivityConfig {
+            window,
+            threshold,
+            smoothing,
+            alpha: 2.0,
+            average: 1,
+        }
     }
 
     #[test]
     fn averaging_ignores_jitter_and_keeps_real_motion() {
         // ±0.4 jitter around 0 (0.28 of the 1.414 diagonal per frame, 0.57 peak to peak):
         // the paper's criterion fires, means of 4 frames do not.
-        let jitter: Vec<f32> = (0..30).map(|t| if t % 2 == 0 { 0.4 } else { -0.4 }).collect();
-        let raw = ActivityConfig { threshold: 0.3, ..cfg(5, 0.3, 3) };
+        let jitter: Vec<f32> = (0..30)
+            .map(|t| if t % 2 == 0 { 0.4 } else { -0.4 })
+            .collect();
+        let raw = ActivityConfig {
+            threshold: 0.3,
+            ..cfg(5, 0.3, 3)
+        };
         assert!(run(raw, &jitter).iter().any(|a| *a));
         let averaged = ActivityConfig { average: 4, ..raw };
         assert!(run(averaged, &jitter).iter().all(|a| !a));
         // The same jitter on top of a steady 0.2 per frame: over k = 5 frames the means
         // move 1.0, 0.71 of the diagonal.
-        let moving: Vec<f32> = jitter.iter().enumerate().map(|(t, j)| 0.2 * t as f32 + j).collect();
+        let moving: Vec<f32> = jitter
+            .iter()
+            .enumerate()
+            .map(|(t, j)| 0.2 * t as f32 + j)
+            .collect();
         assert!(run(averaged, &moving)[12..].iter().all(|a| *a));
     }
 

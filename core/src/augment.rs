@@ -43,7 +43,12 @@ pub fn manipulated(ep: &Episode, start: usize, end: usize, min_move: f32) -> Vec
         .filter(|o| !o.robot)
         .filter(|o| {
             first.iter().find(|f| f.id == o.id).is_some_and(|f| {
-                let d2: f32 = f.center.iter().zip(&o.center).map(|(a, b)| (a - b) * (a - b)).sum();
+                let d2: f32 = f
+                    .center
+                    .iter()
+                    .zip(&o.center)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum();
                 d2.sqrt() > min_move
             })
         })
@@ -53,11 +58,29 @@ pub fn manipulated(ep: &Episode, start: usize, end: usize, min_move: f32) -> Vec
 
 /// Frames `0..=end` of `ep` with object `id` shifted by one random offset from frame
 /// `from` on: a goal arrangement with that object put somewhere else.
-pub fn displaced(ep: &Episode, end: usize, from: usize, id: &str, how: Displacement, rng: &mut ChaCha8Rng) -> Vec<Vec<ObjectBox>> {
+pub fn displaced(
+    ep: &Episode,
+    end: usize,
+    from: usize,
+    id: &str,
+    how: Displacement,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Vec<ObjectBox>> {
     let angle = rng.random::<f32>() * std::f32::consts::TAU;
     let dist = how.min + (how.max - how.min) * rng.random::<f32>();
-    let heights: Vec<f32> = ep.frames[..=end].iter().flat_map(|f| f.objects.iter().filter(|o| o.id == id).filter_map(|o| o.center.get(2).copied())).collect();
-    let (lowest, goal) = (heights.iter().copied().fold(f32::INFINITY, f32::min), heights.last().copied().unwrap_or(0.0));
+    let heights: Vec<f32> = ep.frames[..=end]
+        .iter()
+        .flat_map(|f| {
+            f.objects
+                .iter()
+                .filter(|o| o.id == id)
+                .filter_map(|o| o.center.get(2).copied())
+        })
+        .collect();
+    let (lowest, goal) = (
+        heights.iter().copied().fold(f32::INFINITY, f32::min),
+        heights.last().copied().unwrap_or(0.0),
+    );
     let height = lowest + rng.random::<f32>() * (goal + how.lift - lowest);
     ep.frames[..=end]
         .iter()
@@ -93,15 +116,41 @@ mod tests {
                 episode: "e".into(),
                 step: i as u64,
                 objects: vec![
-                    ObjectBox { id: "a".into(), class: "c".into(), robot: false, center: vec![*x, 0.0, 0.0], half_extents: vec![0.1; 3], orientation: vec![] },
-                    ObjectBox { id: "b".into(), class: "c".into(), robot: false, center: vec![1.0, 0.0, 0.0], half_extents: vec![0.1; 3], orientation: vec![] },
-                    ObjectBox { id: "r".into(), class: "r".into(), robot: true, center: vec![*x * 3.0, 0.0, 0.0], half_extents: vec![0.1; 3], orientation: vec![] },
+                    ObjectBox {
+                        id: "a".into(),
+                        class: "c".into(),
+                        robot: false,
+                        center: vec![*x, 0.0, 0.0],
+                        half_extents: vec![0.1; 3],
+                        orientation: vec![],
+                    },
+                    ObjectBox {
+                        id: "b".into(),
+                        class: "c".into(),
+                        robot: false,
+                        center: vec![1.0, 0.0, 0.0],
+                        half_extents: vec![0.1; 3],
+                        orientation: vec![],
+                    },
+                    ObjectBox {
+                        id: "r".into(),
+                        class: "r".into(),
+                        robot: true,
+                        center: vec![*x * 3.0, 0.0, 0.0],
+                        half_extents: vec![0.1; 3],
+                        orientation: vec![],
+                    },
                 ],
                 stages: Default::default(),
                 success: None,
             })
             .collect();
-        Episode { id: "e".into(), source: Default::default(), frames, success: true }
+        Episode {
+            id: "e".into(),
+            source: Default::default(),
+            frames,
+            success: true,
+        }
     }
 
     #[test]
@@ -114,16 +163,29 @@ mod tests {
     #[test]
     fn displacement_moves_one_object_within_its_range_from_a_frame_on() {
         let ep = episode(&[0.0, 0.2, 0.5, 0.5]);
-        let how = Displacement { min: 0.05, max: 0.15, lift: 0.1 };
+        let how = Displacement {
+            min: 0.05,
+            max: 0.15,
+            lift: 0.1,
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let out = displaced(&ep, 3, 2, "a", how, &mut rng);
         assert_eq!(out.len(), 4);
-        assert_eq!(out[1], ep.frames[1].objects, "frames before `from` are untouched");
+        assert_eq!(
+            out[1], ep.frames[1].objects,
+            "frames before `from` are untouched"
+        );
         let (a, b) = (&out[3][0].center, &ep.frames[3].objects[0].center);
         let horizontal = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
         // Heights between the lowest (0: the episode's z) and the goal's + lift.
-        assert!((0.05..=0.15).contains(&horizontal) && (0.0..=0.1).contains(&a[2]), "{a:?}");
-        assert_eq!(out[2][0].center, out[3][0].center, "one offset for every displaced frame");
+        assert!(
+            (0.05..=0.15).contains(&horizontal) && (0.0..=0.1).contains(&a[2]),
+            "{a:?}"
+        );
+        assert_eq!(
+            out[2][0].center, out[3][0].center,
+            "one offset for every displaced frame"
+        );
         assert_eq!(out[3][1], ep.frames[3].objects[1], "other objects stay");
     }
 }

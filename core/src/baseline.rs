@@ -50,13 +50,19 @@ pub struct GraphIrlReward {
 impl GraphIrlReward {
     /// Embeddings of a sequence of frames.
     pub fn embed_frames(&self, frames: &[&[ObjectBox]]) -> Vec<Vec<f32>> {
-        embed(&self.encoder, &graphirl_batch(&self.scene, frames.iter().copied()))
+        embed(
+            &self.encoder,
+            &graphirl_batch(&self.scene, frames.iter().copied()),
+        )
     }
 
     /// Dense reward `−s‖z − z_g‖` of every frame of an episode.
     pub fn dense(&self, ep: &Episode) -> Vec<f64> {
         let frames: Vec<&[ObjectBox]> = ep.frames.iter().map(|f| f.objects.as_slice()).collect();
-        self.embed_frames(&frames).iter().map(|z| -(self.distance_scale * l2(z, &self.goal_embedding)) as f64).collect()
+        self.embed_frames(&frames)
+            .iter()
+            .map(|z| -(self.distance_scale * l2(z, &self.goal_embedding)) as f64)
+            .collect()
     }
 }
 
@@ -66,16 +72,29 @@ fn embed(encoder: &GraphIrlEncoder, batch: &GraphBatch) -> Vec<Vec<f32>> {
     }
     let z = encoder.forward(GraphInput::from_batch(batch, &device::inference()));
     let d = z.dims()[1];
-    z.into_data().try_to_vec::<f32>().expect("f32 embeddings").chunks(d).map(|c| c.to_vec()).collect()
+    z.into_data()
+        .try_to_vec::<f32>()
+        .expect("f32 embeddings")
+        .chunks(d)
+        .map(|c| c.to_vec())
+        .collect()
 }
 
 /// Trains the baseline on the successful demos of `dataset` that our trainer trains on.
-pub fn train_graphirl(dataset: &Dataset, cfg: &TrainConfig, progress: bool) -> Result<(GraphIrlReward, GraphIrlReport), TrainError> {
+pub fn train_graphirl(
+    dataset: &Dataset,
+    cfg: &TrainConfig,
+    progress: bool,
+) -> Result<(GraphIrlReward, GraphIrlReport), TrainError> {
     let started = Instant::now();
     let cleared = without_robot_flags(dataset);
     let (split, mut rng) = split(&cleared, cfg)?;
     let spec = split.spec;
-    let graphs: Vec<GraphBatch> = split.train.iter().map(|e| graphirl_batch(&spec, e.frames.iter().map(|f| f.objects.as_slice()))).collect();
+    let graphs: Vec<GraphBatch> = split
+        .train
+        .iter()
+        .map(|e| graphirl_batch(&spec, e.frames.iter().map(|f| f.objects.as_slice())))
+        .collect();
     let lens: Vec<usize> = split.train.iter().map(|e| e.len()).collect();
     let dev = device::training();
     dev.seed(rng.random());
@@ -83,7 +102,9 @@ pub fn train_graphirl(dataset: &Dataset, cfg: &TrainConfig, progress: bool) -> R
         .with_hidden(cfg.encoder.hidden)
         .with_embedding(cfg.encoder.embedding);
     let mut model = model_cfg.init(&dev);
-    let mut optim = AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay))).init();
+    let mut optim = AdamConfig::new()
+        .with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay)))
+        .init();
     let (b, f) = (cfg.batch_demos.min(graphs.len()), cfg.frames_per_demo);
     let bar = progress_bar("graphirl", cfg.steps, progress);
     let mut batch = GraphBatch::new(&spec);
@@ -97,7 +118,9 @@ pub fn train_graphirl(dataset: &Dataset, cfg: &TrainConfig, progress: bool) -> R
                 times.push(k as f32 / lens[demo] as f32);
             }
         }
-        let z = model.forward(GraphInput::from_batch(&batch, &dev)).reshape([b, f, cfg.encoder.embedding]);
+        let z = model
+            .forward(GraphInput::from_batch(&batch, &dev))
+            .reshape([b, f, cfg.encoder.embedding]);
         let t = Tensor::<2>::from_data(TensorData::new(times, [b, f]), &dev);
         let loss = tcc_loss(z, t, cfg.temperature, cfg.tcc);
         acc += loss.clone().into_scalar::<f32>();
@@ -117,7 +140,10 @@ pub fn train_graphirl(dataset: &Dataset, cfg: &TrainConfig, progress: bool) -> R
     let encoder = reload_into(&model.valid(), model_cfg.init(&device::inference()));
     let train_z: Vec<Vec<Vec<f32>>> = graphs.iter().map(|g| embed(&encoder, g)).collect();
     let (goal, distance_scale) = goal_and_scale(&train_z);
-    let train_sp: Vec<f64> = train_z.iter().map(|z| spearman_with_time(&z.iter().map(|v| -l2(v, &goal) as f64).collect::<Vec<_>>())).collect();
+    let train_sp: Vec<f64> = train_z
+        .iter()
+        .map(|z| spearman_with_time(&z.iter().map(|v| -l2(v, &goal) as f64).collect::<Vec<_>>()))
+        .collect();
     let report = GraphIrlReport {
         train_demos: graphs.len(),
         steps: cfg.steps,
@@ -125,6 +151,20 @@ pub fn train_graphirl(dataset: &Dataset, cfg: &TrainConfig, progress: bool) -> R
         train_spearman_mean: train_sp.iter().sum::<f64>() / train_sp.len() as f64,
         distance_scale,
     };
-    tracing::info!(stage = "graphirl", train_spearman = report.train_spearman_mean, seconds = started.elapsed().as_secs_f64(), "trained");
-    Ok((GraphIrlReward { scene: spec, config: model_cfg, goal_embedding: goal, distance_scale, encoder }, report))
+    tracing::info!(
+        stage = "graphirl",
+        train_spearman = report.train_spearman_mean,
+        seconds = started.elapsed().as_secs_f64(),
+        "trained"
+    );
+    Ok((
+        GraphIrlReward {
+            scene: spec,
+            config: model_cfg,
+            goal_embedding: goal,
+            distance_scale,
+            encoder,
+        },
+        report,
+    ))
 }

@@ -90,7 +90,10 @@ pub struct Progression {
 
 impl Default for Progression {
     fn default() -> Self {
-        Self { hold_frames: 3, require_rest: true }
+        Self {
+            hold_frames: 3,
+            require_rest: true,
+        }
     }
 }
 
@@ -103,11 +106,18 @@ pub struct StageWeights<'a> {
 #[derive(Debug, thiserror::Error)]
 pub enum BundleError {
     #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{}: invalid manifest: {reason}", path.display())]
     Manifest { path: PathBuf, reason: String },
     #[error("{}: SHA-256 mismatch (manifest {expected}, file {actual})", path.display())]
-    Hash { path: PathBuf, expected: String, actual: String },
+    Hash {
+        path: PathBuf,
+        expected: String,
+        actual: String,
+    },
     #[error("{}: weights do not fit the manifest: {reason}", path.display())]
     Shape { path: PathBuf, reason: String },
     #[error("{}: smoke forward pass failed: {reason}", path.display())]
@@ -138,14 +148,30 @@ fn to_safetensors<M: ModuleSnapshot>(module: &M) -> Vec<u8> {
     store.get_bytes().expect("in-memory safetensors")
 }
 
-fn load_into<M: ModuleSnapshot>(module: &mut M, bytes: Vec<u8>, path: &Path) -> Result<(), BundleError> {
+fn load_into<M: ModuleSnapshot>(
+    module: &mut M,
+    bytes: Vec<u8>,
+    path: &Path,
+) -> Result<(), BundleError> {
     let mut store = SafetensorsStore::from_bytes(Some(bytes));
-    let res = module.load_from(&mut store).map_err(|e| BundleError::Shape { path: path.into(), reason: e.to_string() })?;
+    let res = module
+        .load_from(&mut store)
+        .map_err(|e| BundleError::Shape {
+            path: path.into(),
+            reason: e.to_string(),
+        })?;
     if !res.errors.is_empty() || !res.missing.is_empty() || !res.unused.is_empty() {
         let mut reasons: Vec<String> = res.errors.iter().map(|e| e.to_string()).collect();
-        reasons.extend(res.missing.iter().map(|(k, _)| format!("missing tensor {k}")));
+        reasons.extend(
+            res.missing
+                .iter()
+                .map(|(k, _)| format!("missing tensor {k}")),
+        );
         reasons.extend(res.unused.iter().map(|k| format!("unexpected tensor {k}")));
-        return Err(BundleError::Shape { path: path.into(), reason: reasons.join("; ") });
+        return Err(BundleError::Shape {
+            path: path.into(),
+            reason: reasons.join("; "),
+        });
     }
     Ok(())
 }
@@ -159,7 +185,10 @@ pub fn reload_into<M: ModuleSnapshot>(trained: &M, mut fresh: M) -> M {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> BundleError + '_ {
-    move |source| BundleError::Io { path: path.into(), source }
+    move |source| BundleError::Io {
+        path: path.into(),
+        source,
+    }
 }
 
 /// Next free numeric version under `dir` (1, 2, …).
@@ -176,21 +205,43 @@ pub fn next_version(dir: &Path) -> String {
 impl Bundle {
     /// Writes `out/<version>/` atomically (staged in a hidden sibling, then renamed).
     /// Fills in `manifest.version` and `manifest.files`.
-    pub fn write(out: &Path, mut manifest: Manifest, full: StageWeights, subtasks: &[StageWeights]) -> Result<PathBuf, BundleError> {
-        assert_eq!(manifest.subtasks.len(), subtasks.len(), "one set of weights per subtask");
+    pub fn write(
+        out: &Path,
+        mut manifest: Manifest,
+        full: StageWeights,
+        subtasks: &[StageWeights],
+    ) -> Result<PathBuf, BundleError> {
+        assert_eq!(
+            manifest.subtasks.len(),
+            subtasks.len(),
+            "one set of weights per subtask"
+        );
         std::fs::create_dir_all(out).map_err(io(out))?;
         manifest.version = next_version(out);
         let dir = out.join(&manifest.version);
-        let staging = out.join(format!(".staging-{}-{}", manifest.version, std::process::id()));
+        let staging = out.join(format!(
+            ".staging-{}-{}",
+            manifest.version,
+            std::process::id()
+        ));
         std::fs::create_dir_all(&staging).map_err(io(&staging))?;
         manifest.files.clear();
         let mut stages = vec![(String::new(), &full)];
-        stages.extend(manifest.subtasks.iter().map(|s| format!("{}/", s.dir)).zip(subtasks));
+        stages.extend(
+            manifest
+                .subtasks
+                .iter()
+                .map(|s| format!("{}/", s.dir))
+                .zip(subtasks),
+        );
         for (prefix, w) in stages {
             if !prefix.is_empty() {
                 std::fs::create_dir_all(staging.join(&prefix)).map_err(io(&staging))?;
             }
-            for (name, bytes) in [(ENCODER_FILE, to_safetensors(w.encoder)), (GOAL_FILE, to_safetensors(w.head))] {
+            for (name, bytes) in [
+                (ENCODER_FILE, to_safetensors(w.encoder)),
+                (GOAL_FILE, to_safetensors(w.head)),
+            ] {
                 let rel = format!("{prefix}{name}");
                 manifest.files.insert(rel.clone(), sha256_hex(&bytes));
                 let p = staging.join(&rel);
@@ -209,68 +260,134 @@ impl Bundle {
         let mpath = dir.join(MANIFEST);
         let mbytes = std::fs::read(&mpath).map_err(io(&mpath))?;
         let mut manifest: Manifest =
-            serde_json::from_slice(&mbytes).map_err(|e| BundleError::Manifest { path: mpath.clone(), reason: e.to_string() })?;
-        let bad = |reason: String| BundleError::Manifest { path: mpath.clone(), reason };
+            serde_json::from_slice(&mbytes).map_err(|e| BundleError::Manifest {
+                path: mpath.clone(),
+                reason: e.to_string(),
+            })?;
+        let bad = |reason: String| BundleError::Manifest {
+            path: mpath.clone(),
+            reason,
+        };
         if manifest.format_version != FORMAT_VERSION {
-            return Err(bad(format!("format_version {} (this build reads {FORMAT_VERSION})", manifest.format_version)));
+            return Err(bad(format!(
+                "format_version {} (this build reads {FORMAT_VERSION})",
+                manifest.format_version
+            )));
         }
         manifest.scene.reindex();
         let s = &manifest.scene;
-        if !(2..=3).contains(&s.box_dim) || s.origin.len() != s.box_dim || s.scale.is_nan() || s.scale <= 0.0 || s.max_objects == 0 {
-            return Err(bad("scene: box_dim must be 2 or 3 with a matching origin, scale > 0, max_objects > 0".into()));
+        if !(2..=3).contains(&s.box_dim)
+            || s.origin.len() != s.box_dim
+            || s.scale.is_nan()
+            || s.scale <= 0.0
+            || s.max_objects == 0
+        {
+            return Err(bad(
+                "scene: box_dim must be 2 or 3 with a matching origin, scale > 0, max_objects > 0"
+                    .into(),
+            ));
         }
-        if manifest.encoder.box_dim != s.box_dim || manifest.encoder.num_classes != s.classes.len().max(1) {
-            return Err(bad("encoder config does not match the scene (box_dim / num_classes)".into()));
+        if manifest.encoder.box_dim != s.box_dim
+            || manifest.encoder.num_classes != s.classes.len().max(1)
+        {
+            return Err(bad(
+                "encoder config does not match the scene (box_dim / num_classes)".into(),
+            ));
         }
         if manifest.classifier.embedding != manifest.encoder.embedding {
-            return Err(bad("classifier.embedding differs from encoder.embedding".into()));
+            return Err(bad(
+                "classifier.embedding differs from encoder.embedding".into()
+            ));
         }
         for (i, st) in manifest.subtasks.iter().enumerate() {
-            let simple = !st.dir.is_empty() && st.dir.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+            let simple = !st.dir.is_empty()
+                && st
+                    .dir
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
             if st.index != i || !simple {
-                return Err(bad(format!("subtasks[{i}]: index must be {i} and dir a plain name (got {:?})", st.dir)));
+                return Err(bad(format!(
+                    "subtasks[{i}]: index must be {i} and dir a plain name (got {:?})",
+                    st.dir
+                )));
             }
         }
-        let load_stage = |prefix: &str, params: &RewardParams| -> Result<RewardModel, BundleError> {
-            let mut weights = BTreeMap::new();
-            for name in [ENCODER_FILE, GOAL_FILE] {
-                let rel = format!("{prefix}{name}");
-                let expected = manifest.files.get(&rel).ok_or_else(|| bad(format!("files: no entry for {rel}")))?;
-                let p = dir.join(&rel);
-                let bytes = std::fs::read(&p).map_err(io(&p))?;
-                let actual = sha256_hex(&bytes);
-                if &actual != expected {
-                    return Err(BundleError::Hash { path: p, expected: expected.clone(), actual });
+        let load_stage =
+            |prefix: &str, params: &RewardParams| -> Result<RewardModel, BundleError> {
+                let mut weights = BTreeMap::new();
+                for name in [ENCODER_FILE, GOAL_FILE] {
+                    let rel = format!("{prefix}{name}");
+                    let expected = manifest
+                        .files
+                        .get(&rel)
+                        .ok_or_else(|| bad(format!("files: no entry for {rel}")))?;
+                    let p = dir.join(&rel);
+                    let bytes = std::fs::read(&p).map_err(io(&p))?;
+                    let actual = sha256_hex(&bytes);
+                    if &actual != expected {
+                        return Err(BundleError::Hash {
+                            path: p,
+                            expected: expected.clone(),
+                            actual,
+                        });
+                    }
+                    weights.insert(name, (p, bytes));
                 }
-                weights.insert(name, (p, bytes));
-            }
-            let mut encoder = manifest.encoder.init(device);
-            let (p, bytes) = weights.remove(ENCODER_FILE).unwrap();
-            load_into(&mut encoder, bytes, &p)?;
-            let mut head = GoalHead {
-                classifier: manifest.classifier.init(device),
-                goal_embedding: Param::from_tensor(Tensor::zeros([manifest.encoder.embedding], device)),
+                let mut encoder = manifest.encoder.init(device);
+                let (p, bytes) = weights.remove(ENCODER_FILE).unwrap();
+                load_into(&mut encoder, bytes, &p)?;
+                let mut head = GoalHead {
+                    classifier: manifest.classifier.init(device),
+                    goal_embedding: Param::from_tensor(Tensor::zeros(
+                        [manifest.encoder.embedding],
+                        device,
+                    )),
+                };
+                let (p, bytes) = weights.remove(GOAL_FILE).unwrap();
+                load_into(&mut head, bytes, &p)?;
+                let goal = head
+                    .goal_embedding
+                    .val()
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .map_err(|e| BundleError::Shape {
+                        path: p.clone(),
+                        reason: format!("goal_embedding: {e:?}"),
+                    })?;
+                Ok(RewardModel::new(
+                    manifest.scene.clone(),
+                    manifest.activity,
+                    params.clone(),
+                    goal,
+                    encoder,
+                    head.classifier,
+                    device.clone(),
+                ))
             };
-            let (p, bytes) = weights.remove(GOAL_FILE).unwrap();
-            load_into(&mut head, bytes, &p)?;
-            let goal = head
-                .goal_embedding
-                .val()
-                .into_data()
-                .try_to_vec::<f32>()
-                .map_err(|e| BundleError::Shape { path: p.clone(), reason: format!("goal_embedding: {e:?}") })?;
-            Ok(RewardModel::new(manifest.scene.clone(), manifest.activity, params.clone(), goal, encoder, head.classifier, device.clone()))
-        };
         let model = load_stage("", &manifest.reward)?;
-        let subtasks = manifest.subtasks.iter().map(|s| load_stage(&format!("{}/", s.dir), &s.reward)).collect::<Result<Vec<_>, _>>()?;
-        let bundle = Self { dir: dir.into(), hash: sha256_hex(&mbytes), manifest, model, subtasks };
+        let subtasks = manifest
+            .subtasks
+            .iter()
+            .map(|s| load_stage(&format!("{}/", s.dir), &s.reward))
+            .collect::<Result<Vec<_>, _>>()?;
+        let bundle = Self {
+            dir: dir.into(),
+            hash: sha256_hex(&mbytes),
+            manifest,
+            model,
+            subtasks,
+        };
         bundle.smoke_test()?;
         Ok(bundle)
     }
 
     /// The stage models in progression order: the subtasks, or the full-task model alone.
     pub fn stages(&self) -> Vec<&RewardModel> {
-        if self.subtasks.is_empty() { vec![&self.model] } else { self.subtasks.iter().collect() }
+        if self.subtasks.is_empty() {
+            vec![&self.model]
+        } else {
+            self.subtasks.iter().collect()
+        }
     }
 
     /// One forward pass of every stage model on a synthetic frame; every output must be finite.
@@ -285,15 +402,27 @@ impl Bundle {
                 id: id.clone(),
                 class: s.classes.first().cloned().unwrap_or_default(),
                 robot: false,
-                center: s.origin.iter().map(|o| o + 0.1 * i as f32 * s.scale).collect(),
+                center: s
+                    .origin
+                    .iter()
+                    .map(|o| o + 0.1 * i as f32 * s.scale)
+                    .collect(),
                 half_extents: vec![0.05 * s.scale; s.box_dim],
                 orientation: vec![],
             })
             .collect();
-        for (i, m) in std::iter::once(&self.model).chain(&self.subtasks).enumerate() {
+        for (i, m) in std::iter::once(&self.model)
+            .chain(&self.subtasks)
+            .enumerate()
+        {
             match m.score_trajectory(&[objects.as_slice()]).first() {
                 Some(sc) if sc.reward.is_finite() && sc.goal_prob.is_finite() => {}
-                other => return Err(BundleError::Smoke { path: self.dir.clone(), reason: format!("stage model {i}: non-finite output {other:?}") }),
+                other => {
+                    return Err(BundleError::Smoke {
+                        path: self.dir.clone(),
+                        reason: format!("stage model {i}: non-finite output {other:?}"),
+                    })
+                }
             }
         }
         Ok(())
@@ -304,16 +433,22 @@ impl Bundle {
 pub fn goal_head(classifier: GoalClassifier, goal: &[f32], device: &Device) -> GoalHead {
     GoalHead {
         classifier,
-        goal_embedding: Param::from_tensor(Tensor::from_data(TensorData::new(goal.to_vec(), [goal.len()]), device)),
+        goal_embedding: Param::from_tensor(Tensor::from_data(
+            TensorData::new(goal.to_vec(), [goal.len()]),
+            device,
+        )),
     }
 }
 
 /// burn's `Config` derive fills defaults in its builder, not when deserialising: fields
 /// added since a bundle was written are filled in here.
-fn encoder_config_with_defaults<'de, D: serde::Deserializer<'de>>(d: D) -> Result<GraphEncoderConfig, D::Error> {
+fn encoder_config_with_defaults<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<GraphEncoderConfig, D::Error> {
     let mut v = serde_json::Value::deserialize(d)?;
     if let Some(map) = v.as_object_mut() {
-        map.entry("edge_features").or_insert(serde_json::json!(crate::scene::EDGE_FEATURES));
+        map.entry("edge_features")
+            .or_insert(serde_json::json!(crate::scene::EDGE_FEATURES));
     }
     serde_json::from_value(v).map_err(serde::de::Error::custom)
 }

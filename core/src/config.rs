@@ -20,7 +20,13 @@ pub struct EncoderSettings {
 
 impl Default for EncoderSettings {
     fn default() -> Self {
-        Self { layers: 3, hidden: 128, heads: 4, class_embedding: 32, embedding: 32 }
+        Self {
+            layers: 3,
+            hidden: 128,
+            heads: 4,
+            class_embedding: 32,
+            embedding: 32,
+        }
     }
 }
 
@@ -86,7 +92,14 @@ impl Default for AugmentSettings {
 
 impl Default for ClassifierSettings {
     fn default() -> Self {
-        Self { hidden: 64, steps: 1000, learning_rate: 1e-3, goal_fraction: 0.03, negative_fraction: 0.5, min_threshold: 0.5 }
+        Self {
+            hidden: 64,
+            steps: 1000,
+            learning_rate: 1e-3,
+            goal_fraction: 0.03,
+            negative_fraction: 0.5,
+            min_threshold: 0.5,
+        }
     }
 }
 
@@ -174,7 +187,10 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<(), String> {
         let e = &self.encoder;
         if e.heads == 0 || !e.hidden.is_multiple_of(e.heads) {
-            return Err(format!("encoder.hidden ({}) must be a positive multiple of encoder.heads ({})", e.hidden, e.heads));
+            return Err(format!(
+                "encoder.hidden ({}) must be a positive multiple of encoder.heads ({})",
+                e.hidden, e.heads
+            ));
         }
         if self.batch_demos < 2 {
             return Err("batch_demos must be at least 2 (TCC aligns pairs of demos)".into());
@@ -189,11 +205,16 @@ impl TrainConfig {
             return Err("temperature must be > 0".into());
         }
         let a = &self.augment;
-        if !(0.0..=1.0).contains(&a.noise_probability) || a.center_sigma < 0.0 || a.extent_sigma < 0.0 {
+        if !(0.0..=1.0).contains(&a.noise_probability)
+            || a.center_sigma < 0.0
+            || a.extent_sigma < 0.0
+        {
             return Err("augment: noise_probability must be in [0, 1] and the sigmas >= 0".into());
         }
         if !(0.0 <= a.displace_min && a.displace_min <= a.displace_max && a.displace_lift >= 0.0) {
-            return Err("augment: need 0 <= displace_min <= displace_max and displace_lift >= 0".into());
+            return Err(
+                "augment: need 0 <= displace_min <= displace_max and displace_lift >= 0".into(),
+            );
         }
         if self.activity.average == 0 {
             return Err("activity.average must be >= 1".into());

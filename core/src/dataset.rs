@@ -72,9 +72,16 @@ pub struct Dataset {
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
     #[error("{}:{line}: {reason}", path.display())]
-    Line { path: PathBuf, line: usize, reason: String },
+    Line {
+        path: PathBuf,
+        line: usize,
+        reason: String,
+    },
     #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{}: {reason}", path.display())]
     Empty { path: PathBuf, reason: String },
 }
@@ -83,7 +90,10 @@ impl Dataset {
     /// Reads every `*.jsonl` file of a directory (sorted by name), or one file.
     pub fn read(path: &Path) -> Result<Self, DatasetError> {
         let files = if path.is_dir() {
-            let rd = std::fs::read_dir(path).map_err(|source| DatasetError::Io { path: path.into(), source })?;
+            let rd = std::fs::read_dir(path).map_err(|source| DatasetError::Io {
+                path: path.into(),
+                source,
+            })?;
             let mut files: Vec<PathBuf> = rd
                 .filter_map(|e| e.ok().map(|e| e.path()))
                 .filter(|p| p.extension().is_some_and(|x| x == "jsonl"))
@@ -94,11 +104,17 @@ impl Dataset {
             vec![path.to_path_buf()]
         };
         if files.is_empty() {
-            return Err(DatasetError::Empty { path: path.into(), reason: "no *.jsonl files".into() });
+            return Err(DatasetError::Empty {
+                path: path.into(),
+                reason: "no *.jsonl files".into(),
+            });
         }
         let mut reader = Reader::default();
         for file in &files {
-            let text = std::fs::read_to_string(file).map_err(|source| DatasetError::Io { path: file.clone(), source })?;
+            let text = std::fs::read_to_string(file).map_err(|source| DatasetError::Io {
+                path: file.clone(),
+                source,
+            })?;
             reader.read_str(file, &text)?;
         }
         reader.finish(path)
@@ -127,15 +143,21 @@ impl Reader {
             .map(|n| n.to_string_lossy().to_lowercase().contains("fail"))
             .unwrap_or(false);
         for (i, line) in text.lines().enumerate() {
-            let err = |reason: String| DatasetError::Line { path: path.into(), line: i + 1, reason };
+            let err = |reason: String| DatasetError::Line {
+                path: path.into(),
+                line: i + 1,
+                reason,
+            };
             if line.trim().is_empty() {
                 continue;
             }
-            let frame: DatasetFrame = serde_json::from_str(line).map_err(|e| err(format!("invalid frame: {e}")))?;
+            let frame: DatasetFrame =
+                serde_json::from_str(line).map_err(|e| err(format!("invalid frame: {e}")))?;
             if frame.episode.is_empty() {
                 return Err(err("episode: empty episode id".into()));
             }
-            let dim = validate_objects(&frame.objects, self.box_dim).map_err(|e| err(e.to_string()))?;
+            let dim =
+                validate_objects(&frame.objects, self.box_dim).map_err(|e| err(e.to_string()))?;
             if let Some(dim) = dim {
                 self.box_dim.get_or_insert(dim);
             }
@@ -159,7 +181,8 @@ impl Reader {
                     idx
                 }
                 None => {
-                    self.index.insert(frame.episode.clone(), self.episodes.len());
+                    self.index
+                        .insert(frame.episode.clone(), self.episodes.len());
                     self.episodes.push(Episode {
                         id: frame.episode.clone(),
                         source: path.into(),
@@ -184,7 +207,10 @@ impl Reader {
             path: path.into(),
             reason: "no frame with a non-robot or robot object".into(),
         })?;
-        Ok(Dataset { episodes: self.episodes, box_dim })
+        Ok(Dataset {
+            episodes: self.episodes,
+            box_dim,
+        })
     }
 }
 
@@ -192,7 +218,13 @@ impl fmt::Display for Dataset {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let s = self.successes().count();
         let frames: usize = self.episodes.iter().map(|e| e.len()).sum();
-        write!(f, "{} episodes ({s} successful, {} failed), {frames} frames, {}D boxes", self.episodes.len(), self.episodes.len() - s, self.box_dim)
+        write!(
+            f,
+            "{} episodes ({s} successful, {} failed), {frames} frames, {}D boxes",
+            self.episodes.len(),
+            self.episodes.len() - s,
+            self.box_dim
+        )
     }
 }
 
@@ -229,27 +261,48 @@ mod tests {
         // JSON has no NaN/Inf: an overflowing literal fails at parse time, with its column.
         let inf = OK.replace("0.2]", "1e999]");
         let e = read(&inf).unwrap_err().to_string();
-        assert!(e.starts_with("demos.jsonl:1: invalid frame: number out of range"), "{e}");
+        assert!(
+            e.starts_with("demos.jsonl:1: invalid frame: number out of range"),
+            "{e}"
+        );
         let mut nan: DatasetFrame = serde_json::from_str(OK).unwrap();
         nan.objects[0].center[1] = f32::NAN;
-        assert_eq!(validate_objects(&nan.objects, None).unwrap_err().field, "objects[0].center[1]");
+        assert_eq!(
+            validate_objects(&nan.objects, None).unwrap_err().field,
+            "objects[0].center[1]"
+        );
 
         let dim3 = OK.replace("[0.1,0.2]", "[0.1,0.2,0.3]");
         let e = read(&dim3).unwrap_err().to_string();
         assert!(e.contains("objects[0].half_extents"), "{e}");
 
-        let other = OK.replace("[0.1,0.2]", "[0.1,0.2,0.3]").replace("[0.01,0.01]", "[0.01,0.01,0.01]").replace("\"step\":0", "\"step\":1");
+        let other = OK
+            .replace("[0.1,0.2]", "[0.1,0.2,0.3]")
+            .replace("[0.01,0.01]", "[0.01,0.01,0.01]")
+            .replace("\"step\":0", "\"step\":1");
         let e = read(&format!("{OK}\n{other}")).unwrap_err().to_string();
-        assert!(e.starts_with("demos.jsonl:2:") && e.contains("3D box in a 2D dataset"), "{e}");
+        assert!(
+            e.starts_with("demos.jsonl:2:") && e.contains("3D box in a 2D dataset"),
+            "{e}"
+        );
 
         let e = read(&format!("{OK}\n{OK}")).unwrap_err().to_string();
         assert!(e.starts_with("demos.jsonl:2: step"), "{e}");
 
         let neg = OK.replace("[0.01,0.01]", "[-0.01,0.01]");
-        assert!(read(&neg).unwrap_err().to_string().contains("objects[0].half_extents[0]"));
+        assert!(read(&neg)
+            .unwrap_err()
+            .to_string()
+            .contains("objects[0].half_extents[0]"));
 
-        let dup = OK.replace("]}]}", "]},{\"id\":\"a\",\"class\":\"block\",\"center\":[0,0],\"half_extents\":[0,0]}]}");
-        assert!(read(&dup).unwrap_err().to_string().contains("objects[1].id: duplicate"));
+        let dup = OK.replace(
+            "]}]}",
+            "]},{\"id\":\"a\",\"class\":\"block\",\"center\":[0,0],\"half_extents\":[0,0]}]}",
+        );
+        assert!(read(&dup)
+            .unwrap_err()
+            .to_string()
+            .contains("objects[1].id: duplicate"));
         assert!(read("").is_err());
     }
 

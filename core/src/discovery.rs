@@ -29,7 +29,14 @@ pub struct DiscoveryConfig {
 
 impl Default for DiscoveryConfig {
     fn default() -> Self {
-        Self { resolution: 200, smoothing: 0.015, prominence: 0.3, min_segment: 0.1, end_level: 0.05, plateau: 0.03 }
+        Self {
+            resolution: 200,
+            smoothing: 0.015,
+            prominence: 0.3,
+            min_segment: 0.1,
+            end_level: 0.05,
+            plateau: 0.03,
+        }
     }
 }
 
@@ -44,7 +51,10 @@ pub struct UvdConfig {
 
 impl Default for UvdConfig {
     fn default() -> Self {
-        Self { bandwidth: 0.02, min_interval: 0.1 }
+        Self {
+            bandwidth: 0.02,
+            min_interval: 0.1,
+        }
     }
 }
 
@@ -115,11 +125,19 @@ pub fn gaussian_smooth(y: &[f64], sigma: f64) -> Vec<f64> {
         return y.to_vec();
     }
     let half = (3.0 * sigma).ceil() as isize;
-    let w: Vec<f64> = (-half..=half).map(|k| (-(k as f64).powi(2) / (2.0 * sigma * sigma)).exp()).collect();
+    let w: Vec<f64> = (-half..=half)
+        .map(|k| (-(k as f64).powi(2) / (2.0 * sigma * sigma)).exp())
+        .collect();
     let total: f64 = w.iter().sum();
     let n = y.len() as isize;
     (0..n)
-        .map(|i| (-half..=half).zip(&w).map(|(k, wk)| wk * y[(i + k).clamp(0, n - 1) as usize]).sum::<f64>() / total)
+        .map(|i| {
+            (-half..=half)
+                .zip(&w)
+                .map(|(k, wk)| wk * y[(i + k).clamp(0, n - 1) as usize])
+                .sum::<f64>()
+                / total
+        })
         .collect()
 }
 
@@ -129,7 +147,11 @@ pub fn gradient(y: &[f64], dt: f64) -> Vec<f64> {
     (0..n)
         .map(|i| {
             let (a, b) = (i.saturating_sub(1), (i + 1).min(n - 1));
-            if a == b { 0.0 } else { (y[b] - y[a]) / ((b - a) as f64 * dt) }
+            if a == b {
+                0.0
+            } else {
+                (y[b] - y[a]) / ((b - a) as f64 * dt)
+            }
         })
         .collect()
 }
@@ -175,16 +197,25 @@ pub fn peaks_with_prominence(y: &[f64]) -> Vec<(usize, f64)> {
 fn candidates(profile: &[f64], cfg: &DiscoveryConfig) -> Vec<Transition> {
     let r = cfg.resolution.max(8);
     let p = gaussian_smooth(&resample(profile, r), cfg.smoothing as f64 * (r - 1) as f64);
-    let range = p.iter().cloned().fold(f64::NEG_INFINITY, f64::max) - p.iter().cloned().fold(f64::INFINITY, f64::min);
-    let g: Vec<f64> = gradient(&p, 1.0 / (r - 1) as f64).into_iter().map(|v| v / range.max(1e-9)).collect();
+    let range = p.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+        - p.iter().cloned().fold(f64::INFINITY, f64::min);
+    let g: Vec<f64> = gradient(&p, 1.0 / (r - 1) as f64)
+        .into_iter()
+        .map(|v| v / range.max(1e-9))
+        .collect();
     let mut out: Vec<Transition> = peaks_with_prominence(&g)
         .into_iter()
         .filter(|&(i, _)| g[i] > 0.0)
         .map(|(i, prom)| {
             let level = cfg.end_level as f64 * g[i];
             let w = ((cfg.plateau * (r - 1) as f32).round() as usize).max(1);
-            let end = (i..r).find(|&k| g[k..(k + w).min(r)].iter().all(|v| v.abs() <= level)).unwrap_or(r - 1);
-            Transition { time: end as f32 / (r - 1) as f32, strength: prom as f32 }
+            let end = (i..r)
+                .find(|&k| g[k..(k + w).min(r)].iter().all(|v| v.abs() <= level))
+                .unwrap_or(r - 1);
+            Transition {
+                time: end as f32 / (r - 1) as f32,
+                strength: prom as f32,
+            }
         })
         .collect();
     out.sort_by(|a, b| b.strength.total_cmp(&a.strength));
@@ -199,7 +230,9 @@ fn spaced(cands: &[Transition], min_segment: f32, limit: usize) -> Vec<Transitio
         if kept.len() >= limit {
             break;
         }
-        let clear = c.time >= min_segment && c.time <= 1.0 - min_segment && kept.iter().all(|k| (k.time - c.time).abs() >= min_segment);
+        let clear = c.time >= min_segment
+            && c.time <= 1.0 - min_segment
+            && kept.iter().all(|k| (k.time - c.time).abs() >= min_segment);
         if clear {
             kept.push(*c);
         }
@@ -214,11 +247,18 @@ fn median_count(counts: &[usize]) -> usize {
         return 0;
     }
     let n = c.len();
-    if n % 2 == 1 { c[n / 2] } else { ((c[n / 2 - 1] + c[n / 2]) as f64 / 2.0).round() as usize }
+    if n % 2 == 1 {
+        c[n / 2]
+    } else {
+        ((c[n / 2 - 1] + c[n / 2]) as f64 / 2.0).round() as usize
+    }
 }
 
 fn to_frames(times: &[f32], frames: usize) -> Vec<usize> {
-    times.iter().map(|t| (t * (frames.max(2) - 1) as f32).round() as usize).collect()
+    times
+        .iter()
+        .map(|t| (t * (frames.max(2) - 1) as f32).round() as usize)
+        .collect()
 }
 
 /// GORDON discovery on dense reward profiles `(episode, r̃ per frame)`.
@@ -228,18 +268,28 @@ pub fn discover(profiles: &[(String, Vec<f64>)], cfg: &DiscoveryConfig) -> Disco
 
 /// As [`discover`], with `M` given instead of taken by consensus (to segment held-out demos
 /// with the training demos' M).
-pub fn discover_with(profiles: &[(String, Vec<f64>)], cfg: &DiscoveryConfig, count: Option<usize>) -> Discovery {
+pub fn discover_with(
+    profiles: &[(String, Vec<f64>)],
+    cfg: &DiscoveryConfig,
+    count: Option<usize>,
+) -> Discovery {
     let cands: Vec<Vec<Transition>> = profiles.iter().map(|(_, p)| candidates(p, cfg)).collect();
     let detected: Vec<Vec<Transition>> = cands
         .iter()
         .map(|c| {
-            let significant: Vec<Transition> = c.iter().copied().filter(|t| t.strength >= cfg.prominence).collect();
+            let significant: Vec<Transition> = c
+                .iter()
+                .copied()
+                .filter(|t| t.strength >= cfg.prominence)
+                .collect();
             let mut d = spaced(&significant, cfg.min_segment, usize::MAX);
             d.sort_by(|a, b| a.time.total_cmp(&b.time));
             d
         })
         .collect();
-    let m = count.unwrap_or_else(|| median_count(&detected.iter().map(Vec::len).collect::<Vec<_>>()) + 1).max(1);
+    let m = count
+        .unwrap_or_else(|| median_count(&detected.iter().map(Vec::len).collect::<Vec<_>>()) + 1)
+        .max(1);
     let demos = profiles
         .iter()
         .zip(cands.iter().zip(detected))
@@ -248,10 +298,22 @@ pub fn discover_with(profiles: &[(String, Vec<f64>)], cfg: &DiscoveryConfig, cou
             let mut own = spaced(c, cfg.min_segment, m - 1);
             own.sort_by(|a, b| a.time.total_cmp(&b.time));
             let boundaries: Vec<f32> = own.iter().map(|t| t.time).collect();
-            DemoSegmentation { episode: ep.clone(), frames: p.len(), detected: det, boundary_frames: to_frames(&boundaries, p.len()), boundaries, annotated: None }
+            DemoSegmentation {
+                episode: ep.clone(),
+                frames: p.len(),
+                detected: det,
+                boundary_frames: to_frames(&boundaries, p.len()),
+                boundaries,
+                annotated: None,
+            }
         })
         .collect();
-    Discovery { method: "gordon".into(), subtasks: m, demos, quality: None }
+    Discovery {
+        method: "gordon".into(),
+        subtasks: m,
+        demos,
+        quality: None,
+    }
 }
 
 /// UVD-style baseline on per-frame embeddings `(episode, z_t)`: distance to the current
@@ -268,9 +330,20 @@ pub fn discover_uvd(embeddings: &[(String, Vec<Vec<f32>>)], cfg: &UvdConfig) -> 
             let mut goal = n - 1;
             let mut subgoals = Vec::new();
             while goal > min_gap {
-                let d: Vec<f64> = z[..=goal].iter().map(|v| v.iter().zip(&z[goal]).map(|(a, b)| ((a - b) * (a - b)) as f64).sum::<f64>().sqrt()).collect();
+                let d: Vec<f64> = z[..=goal]
+                    .iter()
+                    .map(|v| {
+                        v.iter()
+                            .zip(&z[goal])
+                            .map(|(a, b)| ((a - b) * (a - b)) as f64)
+                            .sum::<f64>()
+                            .sqrt()
+                    })
+                    .collect();
                 let d = gaussian_smooth(&d, sigma);
-                let found = (1..=goal - min_gap).rev().find(|&t| d[t - 1] < d[t] && d[t] >= d[t + 1]);
+                let found = (1..=goal - min_gap)
+                    .rev()
+                    .find(|&t| d[t - 1] < d[t] && d[t] >= d[t + 1]);
                 match found {
                     Some(t) if t >= min_gap => {
                         subgoals.push(t as f32 / (n - 1) as f32);
@@ -292,14 +365,25 @@ pub fn discover_uvd(embeddings: &[(String, Vec<Vec<f32>>)], cfg: &UvdConfig) -> 
             DemoSegmentation {
                 episode,
                 frames,
-                detected: times.iter().map(|&time| Transition { time, strength: 0.0 }).collect(),
+                detected: times
+                    .iter()
+                    .map(|&time| Transition {
+                        time,
+                        strength: 0.0,
+                    })
+                    .collect(),
                 boundary_frames: to_frames(&boundaries, frames),
                 boundaries,
                 annotated: None,
             }
         })
         .collect();
-    Discovery { method: "uvd".into(), subtasks: m, demos, quality: None }
+    Discovery {
+        method: "uvd".into(),
+        subtasks: m,
+        demos,
+        quality: None,
+    }
 }
 
 /// Normalised stage endings of a demo from its per-frame stage predicates: the first frame
@@ -312,7 +396,12 @@ pub fn annotated_endings(stages: &[&std::collections::BTreeMap<String, bool>]) -
     }
     let mut ends: Vec<f32> = names
         .iter()
-        .filter_map(|name| stages.iter().position(|s| s.get(*name).copied().unwrap_or(false)).map(|t| t as f32 / (n - 1) as f32))
+        .filter_map(|name| {
+            stages
+                .iter()
+                .position(|s| s.get(*name).copied().unwrap_or(false))
+                .map(|t| t as f32 / (n - 1) as f32)
+        })
         .collect();
     if ends.len() != names.len() {
         return None; // a stage never held: not a complete demonstration
@@ -325,22 +414,35 @@ pub fn annotated_endings(stages: &[&std::collections::BTreeMap<String, bool>]) -
 impl Discovery {
     /// Scores the segmentation against annotated stage endings (set on each demo).
     pub fn score(&mut self) {
-        let annotated: Vec<&DemoSegmentation> = self.demos.iter().filter(|d| d.annotated.is_some()).collect();
+        let annotated: Vec<&DemoSegmentation> = self
+            .demos
+            .iter()
+            .filter(|d| d.annotated.is_some())
+            .collect();
         if annotated.is_empty() {
             self.quality = None;
             return;
         }
-        let correct = annotated.iter().filter(|d| d.detected.len() == d.annotated.as_ref().unwrap().len()).count();
+        let correct = annotated
+            .iter()
+            .filter(|d| d.detected.len() == d.annotated.as_ref().unwrap().len())
+            .count();
         let mut errs = Vec::new();
         for d in &annotated {
             let a = d.annotated.as_ref().unwrap();
             if a.len() == self.subtasks - 1 && d.boundaries.len() == a.len() {
-                errs.extend(d.boundaries.iter().zip(a).map(|(x, y)| (x - y).abs() as f64));
+                errs.extend(
+                    d.boundaries
+                        .iter()
+                        .zip(a)
+                        .map(|(x, y)| (x - y).abs() as f64),
+                );
             }
         }
         self.quality = Some(Quality {
             count_accuracy: correct as f64 / annotated.len() as f64,
-            mean_abs_boundary_error: (!errs.is_empty()).then(|| errs.iter().sum::<f64>() / errs.len() as f64),
+            mean_abs_boundary_error: (!errs.is_empty())
+                .then(|| errs.iter().sum::<f64>() / errs.len() as f64),
             annotated_demos: annotated.len(),
         });
     }
@@ -355,7 +457,10 @@ mod tests {
         (0..n)
             .map(|i| {
                 let t = i as f64 / (n - 1) as f64;
-                -1.0 + rises.iter().map(|&(a, b)| ((t - a) / (b - a)).clamp(0.0, 1.0) / rises.len() as f64).sum::<f64>()
+                -1.0 + rises
+                    .iter()
+                    .map(|&(a, b)| ((t - a) / (b - a)).clamp(0.0, 1.0) / rises.len() as f64)
+                    .sum::<f64>()
             })
             .collect()
     }
@@ -363,13 +468,23 @@ mod tests {
     #[test]
     fn finds_the_ends_of_the_rises_but_not_the_final_one() {
         let rises = [(0.2, 0.33), (0.5, 0.66), (0.85, 1.0)];
-        let profiles: Vec<(String, Vec<f64>)> = (0..5).map(|k| (format!("d{k}"), staircase(150 + 10 * k, &rises))).collect();
+        let profiles: Vec<(String, Vec<f64>)> = (0..5)
+            .map(|k| (format!("d{k}"), staircase(150 + 10 * k, &rises)))
+            .collect();
         let d = discover(&profiles, &DiscoveryConfig::default());
         assert_eq!(d.subtasks, 3);
         for demo in &d.demos {
             assert_eq!(demo.boundaries.len(), 2);
-            assert!((demo.boundaries[0] - 0.33).abs() < 0.03, "{:?}", demo.boundaries);
-            assert!((demo.boundaries[1] - 0.66).abs() < 0.03, "{:?}", demo.boundaries);
+            assert!(
+                (demo.boundaries[0] - 0.33).abs() < 0.03,
+                "{:?}",
+                demo.boundaries
+            );
+            assert!(
+                (demo.boundaries[1] - 0.66).abs() < 0.03,
+                "{:?}",
+                demo.boundaries
+            );
         }
     }
 
@@ -399,18 +514,36 @@ mod tests {
         let z: Vec<Vec<f32>> = (0..n)
             .map(|i| {
                 let t = i as f32 / (n - 1) as f32;
-                if t < 0.5 { vec![2.0 * t, 0.0] } else { vec![2.0 * (1.0 - t), 2.0 * (t - 0.5)] }
+                if t < 0.5 {
+                    vec![2.0 * t, 0.0]
+                } else {
+                    vec![2.0 * (1.0 - t), 2.0 * (t - 0.5)]
+                }
             })
             .collect();
         let d = discover_uvd(&[("a".into(), z)], &UvdConfig::default());
         assert_eq!(d.subtasks, 2, "{:?}", d.demos[0].detected);
-        assert!((d.demos[0].boundaries[0] - 0.5).abs() < 0.06, "{:?}", d.demos[0].boundaries);
+        assert!(
+            (d.demos[0].boundaries[0] - 0.5).abs() < 0.06,
+            "{:?}",
+            d.demos[0].boundaries
+        );
     }
 
     #[test]
     fn annotated_endings_and_score() {
-        let mk = |a: bool, b: bool| [("a".to_string(), a), ("b".to_string(), b)].into_iter().collect::<std::collections::BTreeMap<_, _>>();
-        let frames = [mk(false, false), mk(true, false), mk(true, false), mk(true, false), mk(true, true)];
+        let mk = |a: bool, b: bool| {
+            [("a".to_string(), a), ("b".to_string(), b)]
+                .into_iter()
+                .collect::<std::collections::BTreeMap<_, _>>()
+        };
+        let frames = [
+            mk(false, false),
+            mk(true, false),
+            mk(true, false),
+            mk(true, false),
+            mk(true, true),
+        ];
         let refs: Vec<_> = frames.iter().collect();
         assert_eq!(annotated_endings(&refs), Some(vec![0.25]));
     }
@@ -424,13 +557,33 @@ pub enum Method {
 }
 
 /// Dense reward profiles `r̃ = −s‖z − z_g‖` of episodes under a model.
-pub fn profiles(model: &crate::RewardModel, episodes: &[&crate::Episode]) -> Vec<(String, Vec<f64>)> {
+pub fn profiles(
+    model: &crate::RewardModel,
+    episodes: &[&crate::Episode],
+) -> Vec<(String, Vec<f64>)> {
     let scale = model.params.distance_scale as f64;
-    episodes.iter().map(|e| (e.id.clone(), model.score_episode(e).iter().map(|s| -scale * s.distance as f64).collect())).collect()
+    episodes
+        .iter()
+        .map(|e| {
+            (
+                e.id.clone(),
+                model
+                    .score_episode(e)
+                    .iter()
+                    .map(|s| -scale * s.distance as f64)
+                    .collect(),
+            )
+        })
+        .collect()
 }
 
 /// Segments episodes into a given number of subtasks (each keeps its own strongest boundaries).
-pub fn run_with_count(model: &crate::RewardModel, episodes: &[&crate::Episode], cfg: &DiscoveryConfig, count: usize) -> Discovery {
+pub fn run_with_count(
+    model: &crate::RewardModel,
+    episodes: &[&crate::Episode],
+    cfg: &DiscoveryConfig,
+    count: usize,
+) -> Discovery {
     let mut d = discover_with(&profiles(model, episodes), cfg, Some(count));
     annotate(&mut d, episodes);
     d
@@ -450,7 +603,10 @@ pub fn run(model: &crate::RewardModel, episodes: &[&crate::Episode], method: &Me
     let mut d = match method {
         Method::Gordon(cfg) => discover(&profiles(model, episodes), cfg),
         Method::Uvd(cfg) => {
-            let z: Vec<(String, Vec<Vec<f32>>)> = episodes.iter().map(|e| (e.id.clone(), model.embed_trajectory(e))).collect();
+            let z: Vec<(String, Vec<Vec<f32>>)> = episodes
+                .iter()
+                .map(|e| (e.id.clone(), model.embed_trajectory(e)))
+                .collect();
             discover_uvd(&z, cfg)
         }
     };

@@ -24,7 +24,10 @@ use crate::train::{train_model, TrainError, TrainReport};
 
 pub mod negatives;
 
-use negatives::{evaluate_variant, model_scores, EpisodeScores, NegativeSet, NegativesReport, Prepared, VariantNegatives};
+use negatives::{
+    evaluate_variant, model_scores, EpisodeScores, NegativeSet, NegativesReport, Prepared,
+    VariantNegatives,
+};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -57,7 +60,10 @@ pub enum EvalError {
     #[error("training set: {0}")]
     Train(String),
     #[error("{variant}: {source}")]
-    Variant { variant: &'static str, source: TrainError },
+    Variant {
+        variant: &'static str,
+        source: TrainError,
+    },
     /// A frame of the fresh successes or of a negatives file (the message names the file).
     #[error("{0}")]
     Negatives(String),
@@ -66,7 +72,11 @@ pub enum EvalError {
 /// A copy of `data` in which no object is a robot.
 pub fn without_robot_flags(data: &Dataset) -> Dataset {
     let mut d = data.clone();
-    d.episodes.iter_mut().flat_map(|e| &mut e.frames).flat_map(|f| &mut f.objects).for_each(|o| o.robot = false);
+    d.episodes
+        .iter_mut()
+        .flat_map(|e| &mut e.frames)
+        .flat_map(|f| &mut f.objects)
+        .for_each(|o| o.robot = false);
     d
 }
 
@@ -81,26 +91,49 @@ pub struct Discrimination {
 }
 
 /// ρ of a dense reward over `val` (every episode, in order).
-pub fn discrimination_of(val: &Dataset, mut dense: impl FnMut(&Episode) -> Vec<f64>) -> Discrimination {
+pub fn discrimination_of(
+    val: &Dataset,
+    mut dense: impl FnMut(&Episode) -> Vec<f64>,
+) -> Discrimination {
     let (mut pos, mut neg, mut returns) = (vec![], vec![], vec![]);
     for ep in &val.episodes {
         let r = dense(ep);
         returns.push(r.iter().sum::<f64>());
-        if ep.success { pos.push(r) } else { neg.push(r) }
+        if ep.success {
+            pos.push(r)
+        } else {
+            neg.push(r)
+        }
     }
-    let mean = |eps: &[Vec<f64>]| if eps.is_empty() { f64::NAN } else { eps.iter().map(|r| r.iter().sum::<f64>()).sum::<f64>() / eps.len() as f64 };
-    Discrimination { rho: discrimination(&pos, &neg), mean_return_success: mean(&pos), mean_return_failure: mean(&neg), returns }
+    let mean = |eps: &[Vec<f64>]| {
+        if eps.is_empty() {
+            f64::NAN
+        } else {
+            eps.iter().map(|r| r.iter().sum::<f64>()).sum::<f64>() / eps.len() as f64
+        }
+    };
+    Discrimination {
+        rho: discrimination(&pos, &neg),
+        mean_return_success: mean(&pos),
+        mean_return_failure: mean(&neg),
+        returns,
+    }
 }
 
 /// Dense reward `−s·‖z − z_g‖` of every frame, as `gordon profile` computes it.
 pub fn dense_reward(model: &RewardModel, ep: &Episode) -> Vec<f64> {
     let s = model.params.distance_scale;
-    model.score_episode(ep).iter().map(|x| -(s * x.distance) as f64).collect()
+    model
+        .score_episode(ep)
+        .iter()
+        .map(|x| -(s * x.distance) as f64)
+        .collect()
 }
 
 fn check_frames(spec: &SceneSpec, data: &Dataset, what: &str) -> Result<(), String> {
     for f in data.episodes.iter().flat_map(|e| &e.frames) {
-        spec.check(&f.objects).map_err(|e| format!("{what} episode '{}' step {}: {e}", f.episode, f.step))?;
+        spec.check(&f.objects)
+            .map_err(|e| format!("{what} episode '{}' step {}: {e}", f.episode, f.step))?;
     }
     Ok(())
 }
@@ -201,7 +234,14 @@ impl<'a> Inputs<'a> {
         let (val_cleared, noisy_cleared) = (without_robot_flags(val), without_robot_flags(&noisy));
         let negatives = negatives.map(|n| Prepared::new(n, noise));
         let negatives_cleared = negatives.as_ref().map(Prepared::cleared);
-        Self { val, noisy, val_cleared, noisy_cleared, negatives, negatives_cleared }
+        Self {
+            val,
+            noisy,
+            val_cleared,
+            noisy_cleared,
+            negatives,
+            negatives_cleared,
+        }
     }
 }
 
@@ -217,18 +257,34 @@ struct Scored {
 }
 
 fn check_negatives(set: Option<&Prepared>, spec: &SceneSpec, name: &str) -> Result<(), EvalError> {
-    set.map_or(Ok(()), |s| s.check(spec)).map_err(|e| EvalError::Negatives(format!("{name}: {e}")))
+    set.map_or(Ok(()), |s| s.check(spec))
+        .map_err(|e| EvalError::Negatives(format!("{name}: {e}")))
 }
 
 /// Ours or the robot-included ablation: a [`RewardModel`], given or trained.
-fn score_reward_model(v: Variant, input: &EvalInput, cfg: &TrainConfig, sets: &Inputs, started: Instant) -> Result<Scored, EvalError> {
+fn score_reward_model(
+    v: Variant,
+    input: &EvalInput,
+    cfg: &TrainConfig,
+    sets: &Inputs,
+    started: Instant,
+) -> Result<Scored, EvalError> {
     let name = v.name();
     let trained;
     let (model, info) = match (&input.model, v) {
         (Some((m, info)), Variant::Ours) => (*m, info.clone()),
         _ => {
-            let data = if v == Variant::Robot { without_robot_flags(input.train) } else { input.train.clone() };
-            let (m, report) = train_model(&data, cfg, name, input.progress).map_err(|source| EvalError::Variant { variant: name, source })?;
+            let data = if v == Variant::Robot {
+                without_robot_flags(input.train)
+            } else {
+                input.train.clone()
+            };
+            let (m, report) = train_model(&data, cfg, name, input.progress).map_err(|source| {
+                EvalError::Variant {
+                    variant: name,
+                    source,
+                }
+            })?;
             trained = m;
             (&trained, trained_info(&report))
         }
@@ -236,34 +292,78 @@ fn score_reward_model(v: Variant, input: &EvalInput, cfg: &TrainConfig, sets: &I
     let train_seconds = started.elapsed().as_secs_f64();
     let score_started = Instant::now();
     let robot = v == Variant::Robot;
-    let (clean_val, noisy_val) = if robot { (&sets.val_cleared, &sets.noisy_cleared) } else { (sets.val, &sets.noisy) };
-    check_frames(&model.scene, clean_val, "validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
-    check_frames(&model.scene, noisy_val, "noisy validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
-    let negatives = if robot { sets.negatives_cleared.as_ref() } else { sets.negatives.as_ref() };
+    let (clean_val, noisy_val) = if robot {
+        (&sets.val_cleared, &sets.noisy_cleared)
+    } else {
+        (sets.val, &sets.noisy)
+    };
+    check_frames(&model.scene, clean_val, "validation")
+        .map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
+    check_frames(&model.scene, noisy_val, "noisy validation")
+        .map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
+    let negatives = if robot {
+        sets.negatives_cleared.as_ref()
+    } else {
+        sets.negatives.as_ref()
+    };
     check_negatives(negatives, &model.scene, name)?;
     let clean = discrimination_of(clean_val, |ep| dense_reward(model, ep));
     let noise = discrimination_of(noisy_val, |ep| dense_reward(model, ep));
-    let negatives = negatives.map(|n| evaluate_variant(n, model.params.goal_fraction, |ep| model_scores(model, ep)));
-    Ok(Scored { train_seconds, score_started, clean, noise, scale: model.params.distance_scale, info, negatives })
+    let negatives = negatives
+        .map(|n| evaluate_variant(n, model.params.goal_fraction, |ep| model_scores(model, ep)));
+    Ok(Scored {
+        train_seconds,
+        score_started,
+        clean,
+        noise,
+        scale: model.params.distance_scale,
+        info,
+        negatives,
+    })
 }
 
 /// The GraphIRL-style baseline: trained, no goal classifier.
-fn score_graphirl(input: &EvalInput, cfg: &TrainConfig, sets: &Inputs, started: Instant) -> Result<Scored, EvalError> {
+fn score_graphirl(
+    input: &EvalInput,
+    cfg: &TrainConfig,
+    sets: &Inputs,
+    started: Instant,
+) -> Result<Scored, EvalError> {
     let name = Variant::Graphirl.name();
-    let (model, report) = train_graphirl(input.train, cfg, input.progress).map_err(|source| EvalError::Variant { variant: name, source })?;
+    let (model, report) =
+        train_graphirl(input.train, cfg, input.progress).map_err(|source| EvalError::Variant {
+            variant: name,
+            source,
+        })?;
     let train_seconds = started.elapsed().as_secs_f64();
     let score_started = Instant::now();
-    check_frames(&model.scene, sets.val, "validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
-    check_frames(&model.scene, &sets.noisy, "noisy validation").map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
+    check_frames(&model.scene, sets.val, "validation")
+        .map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
+    check_frames(&model.scene, &sets.noisy, "noisy validation")
+        .map_err(|e| EvalError::Validation(format!("{name}: {e}")))?;
     check_negatives(sets.negatives.as_ref(), &model.scene, name)?;
     let clean = discrimination_of(sets.val, |ep| model.dense(ep));
     let noise = discrimination_of(&sets.noisy, |ep| model.dense(ep));
     let goal_fraction = cfg.classifier.goal_fraction;
-    let negatives = sets.negatives.as_ref().map(|n| evaluate_variant(n, goal_fraction, |ep| EpisodeScores { id: ep.id.clone(), dense: model.dense(ep), goal: None }));
+    let negatives = sets.negatives.as_ref().map(|n| {
+        evaluate_variant(n, goal_fraction, |ep| EpisodeScores {
+            id: ep.id.clone(),
+            dense: model.dense(ep),
+            goal: None,
+        })
+    });
     let mut info = serde_json::to_value(&report).expect("report serialises");
     info["source"] = json!("trained");
     info["encoder"] = json!({"hidden": model.config.hidden, "embedding": model.config.embedding, "classes": "one-hot"});
-    Ok(Scored { train_seconds, score_started, clean, noise, scale: model.distance_scale, info, negatives })
+    Ok(Scored {
+        train_seconds,
+        score_started,
+        clean,
+        noise,
+        scale: model.distance_scale,
+        info,
+        negatives,
+    })
 }
 
 fn check_inputs(input: &EvalInput) -> Result<(), EvalError> {
@@ -276,20 +376,33 @@ fn check_inputs(input: &EvalInput) -> Result<(), EvalError> {
         )));
     }
     if n_pos == 0 {
-        return Err(EvalError::Validation(format!("no successful episodes among {} (ρ compares successes with failures)", val.episodes.len())));
+        return Err(EvalError::Validation(format!(
+            "no successful episodes among {} (ρ compares successes with failures)",
+            val.episodes.len()
+        )));
     }
     if input.train.box_dim != val.box_dim {
-        return Err(EvalError::Validation(format!("{}D boxes, the training set has {}D boxes", val.box_dim, input.train.box_dim)));
+        return Err(EvalError::Validation(format!(
+            "{}D boxes, the training set has {}D boxes",
+            val.box_dim, input.train.box_dim
+        )));
     }
     if let Some(n) = input.negatives {
-        let sets = std::iter::once((&n.fresh_source, &n.fresh)).chain(n.kinds.iter().map(|k| (&k.file, &k.data)));
+        let sets = std::iter::once((&n.fresh_source, &n.fresh))
+            .chain(n.kinds.iter().map(|k| (&k.file, &k.data)));
         for (path, d) in sets {
             if d.box_dim != input.train.box_dim {
-                return Err(EvalError::Negatives(format!("{}: {}D boxes, the training set has {}D boxes", path.display(), d.box_dim, input.train.box_dim)));
+                return Err(EvalError::Negatives(format!(
+                    "{}: {}D boxes, the training set has {}D boxes",
+                    path.display(),
+                    d.box_dim,
+                    input.train.box_dim
+                )));
             }
         }
     }
-    let needs_training = input.variants.iter().any(|v| *v != Variant::Ours) || input.model.is_none();
+    let needs_training =
+        input.variants.iter().any(|v| *v != Variant::Ours) || input.model.is_none();
     if needs_training && input.train.successes().next().is_none() {
         return Err(EvalError::Train("no successful demos".into()));
     }
@@ -317,13 +430,30 @@ pub fn evaluate(input: EvalInput) -> Result<EvalOutcome, EvalError> {
             Variant::Ours | Variant::Robot => score_reward_model(v, &input, &cfg, &sets, started)?,
             Variant::Graphirl => score_graphirl(&input, &cfg, &sets, started)?,
         };
-        let (train_seconds, score_seconds) = (s.train_seconds, s.score_started.elapsed().as_secs_f64());
+        let (train_seconds, score_seconds) =
+            (s.train_seconds, s.score_started.elapsed().as_secs_f64());
         tracing::info!(variant = name, rho = ?s.clean.rho, rho_noise = ?s.noise.rho, train_seconds, score_seconds, "evaluated");
-        timings.insert(name.to_string(), Timing { train_seconds, score_seconds });
+        timings.insert(
+            name.to_string(),
+            Timing {
+                train_seconds,
+                score_seconds,
+            },
+        );
         if let (Some(report), Some(n)) = (negatives.as_mut(), s.negatives) {
             report.variants.insert(name.to_string(), n);
         }
-        variants.insert(name.to_string(), VariantReport { rho: s.clean.rho, rho_noise: s.noise.rho, clean: s.clean, noise: s.noise, distance_scale: s.scale, model: s.info });
+        variants.insert(
+            name.to_string(),
+            VariantReport {
+                rho: s.clean.rho,
+                rho_noise: s.noise.rho,
+                clean: s.clean,
+                noise: s.noise,
+                distance_scale: s.scale,
+                model: s.info,
+            },
+        );
     }
     let report = EvalReport {
         val_successes: val.successes().count(),
@@ -332,7 +462,15 @@ pub fn evaluate(input: EvalInput) -> Result<EvalOutcome, EvalError> {
         train_failures: input.train.failures().count(),
         noise: input.noise,
         config: cfg,
-        episodes: val.episodes.iter().map(|e| EpisodeInfo { id: e.id.clone(), success: e.success, frames: e.len() }).collect(),
+        episodes: val
+            .episodes
+            .iter()
+            .map(|e| EpisodeInfo {
+                id: e.id.clone(),
+                success: e.success,
+                frames: e.len(),
+            })
+            .collect(),
         variants,
         negatives,
     };
@@ -353,24 +491,52 @@ mod tests {
             id: id.into(),
             source: PathBuf::from("v.jsonl"),
             success,
-            frames: (0..frames).map(|t| DatasetFrame { episode: id.into(), step: t as u64, objects: vec![o.clone()], stages: Default::default(), success: Some(success) }).collect(),
+            frames: (0..frames)
+                .map(|t| DatasetFrame {
+                    episode: id.into(),
+                    step: t as u64,
+                    objects: vec![o.clone()],
+                    stages: Default::default(),
+                    success: Some(success),
+                })
+                .collect(),
         }
     }
 
     #[test]
     fn discrimination_of_sums_dense_rewards_per_episode() {
-        let val = Dataset { episodes: vec![episode("s", true, 2), episode("f", false, 4)], box_dim: 2 };
+        let val = Dataset {
+            episodes: vec![episode("s", true, 2), episode("f", false, 4)],
+            box_dim: 2,
+        };
         let d = discrimination_of(&val, |ep| vec![-0.5; ep.len()]);
         assert_eq!(d.returns, vec![-1.0, -2.0]);
         assert_eq!(d.rho, Some(0.5));
-        assert!(without_robot_flags(&val).episodes.iter().flat_map(|e| &e.frames).flat_map(|f| &f.objects).all(|o| !o.robot));
+        assert!(without_robot_flags(&val)
+            .episodes
+            .iter()
+            .flat_map(|e| &e.frames)
+            .flat_map(|f| &f.objects)
+            .all(|o| !o.robot));
     }
 
     #[test]
     fn validation_without_failures_is_refused_by_name() {
-        let val = Dataset { episodes: vec![episode("s", true, 4)], box_dim: 2 };
+        let val = Dataset {
+            episodes: vec![episode("s", true, 4)],
+            box_dim: 2,
+        };
         let cfg = TrainConfig::default();
-        let input = EvalInput { train: &val, val: &val, model: None, cfg: &cfg, noise: DetectionNoise::default(), variants: &Variant::ALL, negatives: None, progress: false };
+        let input = EvalInput {
+            train: &val,
+            val: &val,
+            model: None,
+            cfg: &cfg,
+            noise: DetectionNoise::default(),
+            variants: &Variant::ALL,
+            negatives: None,
+            progress: false,
+        };
         let e = evaluate(input).err().expect("no failures").to_string();
         assert!(e.starts_with("validation set: no failed episodes"), "{e}");
     }

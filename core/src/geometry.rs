@@ -34,7 +34,12 @@ impl OrientedBox {
             [w, x, y, z] => UnitQuaternion::new_normalize(Quaternion::new(w, x, y, z)),
             _ => UnitQuaternion::identity(),
         };
-        Self { center: v(&o.center), half_extents: v(&o.half_extents), rotation, dim: o.center.len() }
+        Self {
+            center: v(&o.center),
+            half_extents: v(&o.half_extents),
+            rotation,
+            dim: o.center.len(),
+        }
     }
 
     /// The rotation as a matrix `R` (box frame → world).
@@ -58,7 +63,8 @@ impl OrientedBox {
 
     /// The centre of `other` in this box's frame, `R_aᵀ (c_b − c_a)`.
     pub fn offset_in_frame(&self, other: &OrientedBox) -> Vector3<f32> {
-        self.rotation.inverse_transform_vector(&(other.center - self.center))
+        self.rotation
+            .inverse_transform_vector(&(other.center - self.center))
     }
 
     /// Per axis of this box's frame, the gap between this box and the axis-aligned (in
@@ -74,7 +80,11 @@ impl OrientedBox {
 }
 
 fn sign(corner: usize, axis: usize) -> f32 {
-    if corner >> axis & 1 == 1 { 1.0 } else { -1.0 }
+    if corner >> axis & 1 == 1 {
+        1.0
+    } else {
+        -1.0
+    }
 }
 
 /// Centre distance and surface gap (0 when the boxes touch or overlap) of `a → b`. For an
@@ -141,7 +151,14 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     fn boxed(c: &[f32], h: &[f32], q: &[f32]) -> ObjectBox {
-        ObjectBox { id: "b".into(), class: "c".into(), robot: false, center: c.to_vec(), half_extents: h.to_vec(), orientation: q.to_vec() }
+        ObjectBox {
+            id: "b".into(),
+            class: "c".into(),
+            robot: false,
+            center: c.to_vec(),
+            half_extents: h.to_vec(),
+            orientation: q.to_vec(),
+        }
     }
 
     fn random_box(rng: &mut ChaCha8Rng, dim: usize) -> ObjectBox {
@@ -189,9 +206,21 @@ mod tests {
                 // And an explicit identity quaternion changes nothing.
                 if dim == 3 {
                     let q = [1.0, 0.0, 0.0, 0.0];
-                    let (qa, qb) = (ObjectBox { orientation: q.to_vec(), ..a.clone() }, ObjectBox { orientation: q.to_vec(), ..b.clone() });
+                    let (qa, qb) = (
+                        ObjectBox {
+                            orientation: q.to_vec(),
+                            ..a.clone()
+                        },
+                        ObjectBox {
+                            orientation: q.to_vec(),
+                            ..b.clone()
+                        },
+                    );
                     assert_eq!(box_distances(&qa, &qb), (d, g));
-                    assert_eq!(OrientedBox::new(&qa).offset_in_frame(&OrientedBox::new(&qb)), ob.center - oa.center);
+                    assert_eq!(
+                        OrientedBox::new(&qa).offset_in_frame(&OrientedBox::new(&qb)),
+                        ob.center - oa.center
+                    );
                 }
             }
         }
@@ -201,31 +230,66 @@ mod tests {
     fn yawed_box_corners_aabb_and_frame_offset() {
         let s = std::f32::consts::FRAC_1_SQRT_2;
         // 45° about z: a 2 × 1 × 0.5 (half) box.
-        let a = OrientedBox::new(&boxed(&[1.0, 2.0, 3.0], &[2.0, 1.0, 0.5], &[(std::f32::consts::FRAC_PI_8).cos(), 0.0, 0.0, (std::f32::consts::FRAC_PI_8).sin()]));
+        let a = OrientedBox::new(&boxed(
+            &[1.0, 2.0, 3.0],
+            &[2.0, 1.0, 0.5],
+            &[
+                (std::f32::consts::FRAC_PI_8).cos(),
+                0.0,
+                0.0,
+                (std::f32::consts::FRAC_PI_8).sin(),
+            ],
+        ));
         let h = a.aabb_half_extents();
-        assert!((h[0] - 3.0 * s).abs() < 1e-5 && (h[1] - 3.0 * s).abs() < 1e-5 && (h[2] - 0.5).abs() < 1e-6, "{h}");
+        assert!(
+            (h[0] - 3.0 * s).abs() < 1e-5
+                && (h[1] - 3.0 * s).abs() < 1e-5
+                && (h[2] - 0.5).abs() < 1e-6,
+            "{h}"
+        );
         // The AABB of the corners is the one |R|·h says.
         let corners = a.corners();
         for k in 0..3 {
             let lo = corners.iter().map(|c| c[k]).fold(f32::INFINITY, f32::min);
-            let hi = corners.iter().map(|c| c[k]).fold(f32::NEG_INFINITY, f32::max);
-            assert!((0.5 * (lo + hi) - a.center[k]).abs() < 1e-5 && (0.5 * (hi - lo) - h[k]).abs() < 1e-5);
+            let hi = corners
+                .iter()
+                .map(|c| c[k])
+                .fold(f32::NEG_INFINITY, f32::max);
+            assert!(
+                (0.5 * (lo + hi) - a.center[k]).abs() < 1e-5
+                    && (0.5 * (hi - lo) - h[k]).abs() < 1e-5
+            );
         }
         // A point along the world diagonal (1, 1) is along a's own x axis.
         let b = OrientedBox::new(&boxed(&[1.0 + s, 2.0 + s, 3.0], &[0.0; 3], &[]));
         let o = a.offset_in_frame(&b);
-        assert!((o[0] - 1.0).abs() < 1e-5 && o[1].abs() < 1e-5 && o[2].abs() < 1e-6, "{o}");
+        assert!(
+            (o[0] - 1.0).abs() < 1e-5 && o[1].abs() < 1e-5 && o[2].abs() < 1e-6,
+            "{o}"
+        );
         // 90° yaw: the box's own x extent lies along world y.
         let q = OrientedBox::new(&boxed(&[0.0; 3], &[0.3, 0.1, 0.2], &[s, 0.0, 0.0, s]));
         let h = q.aabb_half_extents();
-        assert!((h[0] - 0.1).abs() < 1e-6 && (h[1] - 0.3).abs() < 1e-6 && (h[2] - 0.2).abs() < 1e-6, "{h}");
+        assert!(
+            (h[0] - 0.1).abs() < 1e-6 && (h[1] - 0.3).abs() < 1e-6 && (h[2] - 0.2).abs() < 1e-6,
+            "{h}"
+        );
     }
 
     #[test]
     fn oriented_gap_is_measured_in_the_first_box_frame() {
         let s = std::f32::consts::FRAC_1_SQRT_2;
         // a: a unit cube (half 0.5) yawed 45°; b: a point on its own x axis, 1 away from the centre.
-        let a = boxed(&[0.0; 3], &[0.5; 3], &[(std::f32::consts::FRAC_PI_8).cos(), 0.0, 0.0, (std::f32::consts::FRAC_PI_8).sin()]);
+        let a = boxed(
+            &[0.0; 3],
+            &[0.5; 3],
+            &[
+                (std::f32::consts::FRAC_PI_8).cos(),
+                0.0,
+                0.0,
+                (std::f32::consts::FRAC_PI_8).sin(),
+            ],
+        );
         let b = boxed(&[s, s, 0.0], &[0.0; 3], &[]);
         let (d, g) = box_distances(&a, &b);
         assert!((d - 1.0).abs() < 1e-5 && (g - 0.5).abs() < 1e-5, "{d} {g}");
@@ -236,8 +300,16 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         for _ in 0..100 {
             let yaw = |t: f32| vec![(t / 2.0).cos(), 0.0, 0.0, (t / 2.0).sin()];
-            let lower = boxed(&[0.1, 0.2, 0.02], &[0.02; 3], &yaw(rng.random_range(-3.0..3.0)));
-            let upper = boxed(&[0.1, 0.2, 0.06], &[0.02; 3], &yaw(rng.random_range(-3.0..3.0)));
+            let lower = boxed(
+                &[0.1, 0.2, 0.02],
+                &[0.02; 3],
+                &yaw(rng.random_range(-3.0..3.0)),
+            );
+            let upper = boxed(
+                &[0.1, 0.2, 0.06],
+                &[0.02; 3],
+                &yaw(rng.random_range(-3.0..3.0)),
+            );
             assert!(box_distances(&lower, &upper).1 < 1e-6);
             assert!(box_distances(&upper, &lower).1 < 1e-6);
         }
@@ -260,11 +332,29 @@ mod tests {
             boxed(&c, &h, &[])
         };
         let close = |g: f32, want: f32| assert!((g - want).abs() < 1e-6, "{g} vs {want}");
-        close(giou(&cbox(&[0., 0.], &[2., 2.]), &cbox(&[1., 1.], &[3., 3.])), 1.0 / 7.0 - 2.0 / 9.0);
-        close(giou(&cbox(&[0., 0.], &[1., 1.]), &cbox(&[2., 0.], &[3., 1.])), -1.0 / 3.0);
-        close(giou(&cbox(&[0., 0.], &[4., 4.]), &cbox(&[1., 1.], &[2., 2.])), 1.0 / 16.0);
-        close(giou(&cbox(&[0., 0.], &[1., 2.]), &cbox(&[0., 0.], &[1., 2.])), 1.0);
-        close(giou(&cbox(&[0., 0., 0.], &[2., 2., 2.]), &cbox(&[1., 1., 1.], &[3., 3., 3.])), 1.0 / 15.0 - 12.0 / 27.0);
+        close(
+            giou(&cbox(&[0., 0.], &[2., 2.]), &cbox(&[1., 1.], &[3., 3.])),
+            1.0 / 7.0 - 2.0 / 9.0,
+        );
+        close(
+            giou(&cbox(&[0., 0.], &[1., 1.]), &cbox(&[2., 0.], &[3., 1.])),
+            -1.0 / 3.0,
+        );
+        close(
+            giou(&cbox(&[0., 0.], &[4., 4.]), &cbox(&[1., 1.], &[2., 2.])),
+            1.0 / 16.0,
+        );
+        close(
+            giou(&cbox(&[0., 0.], &[1., 2.]), &cbox(&[0., 0.], &[1., 2.])),
+            1.0,
+        );
+        close(
+            giou(
+                &cbox(&[0., 0., 0.], &[2., 2., 2.]),
+                &cbox(&[1., 1., 1.], &[3., 3., 3.]),
+            ),
+            1.0 / 15.0 - 12.0 / 27.0,
+        );
         // Degenerate boxes: the clamps keep it finite.
         assert!(giou(&cbox(&[0., 0.], &[0., 0.]), &cbox(&[0., 0.], &[0., 0.])).is_finite());
         // The reconstruction loss's tensor GIoU agrees on random boxes.
@@ -272,14 +362,31 @@ mod tests {
         let dev = crate::device::inference();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         for dim in [2, 3] {
-            let pairs: Vec<(ObjectBox, ObjectBox)> = (0..200).map(|_| (random_box(&mut rng, dim), random_box(&mut rng, dim))).collect();
-            let flat = |o: &ObjectBox| o.center.iter().chain(&o.half_extents).copied().collect::<Vec<f32>>();
+            let pairs: Vec<(ObjectBox, ObjectBox)> = (0..200)
+                .map(|_| (random_box(&mut rng, dim), random_box(&mut rng, dim)))
+                .collect();
+            let flat = |o: &ObjectBox| {
+                o.center
+                    .iter()
+                    .chain(&o.half_extents)
+                    .copied()
+                    .collect::<Vec<f32>>()
+            };
             let ta: Vec<f32> = pairs.iter().flat_map(|(a, _)| flat(a)).collect();
             let tb: Vec<f32> = pairs.iter().flat_map(|(_, b)| flat(b)).collect();
-            let t = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [pairs.len(), 2 * dim]), &dev);
-            let want = crate::loss::giou(t(ta), t(tb), dim).into_data().try_to_vec::<f32>().unwrap();
+            let t = |v: Vec<f32>| {
+                Tensor::<2>::from_data(TensorData::new(v, [pairs.len(), 2 * dim]), &dev)
+            };
+            let want = crate::loss::giou(t(ta), t(tb), dim)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
             for ((a, b), w) in pairs.iter().zip(want) {
-                assert!((giou(a, b) - w).abs() < 1e-5, "{a:?} {b:?}: {} vs {w}", giou(a, b));
+                assert!(
+                    (giou(a, b) - w).abs() < 1e-5,
+                    "{a:?} {b:?}: {} vs {w}",
+                    giou(a, b)
+                );
             }
         }
         // An oriented box counts with its world AABB.

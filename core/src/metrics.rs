@@ -51,7 +51,9 @@ pub fn discrimination(successes: &[Vec<f64>], failures: &[Vec<f64>]) -> Option<f
     if successes.is_empty() || failures.is_empty() {
         return None;
     }
-    let mean_return = |eps: &[Vec<f64>]| eps.iter().map(|r| r.iter().sum::<f64>()).sum::<f64>() / eps.len() as f64;
+    let mean_return = |eps: &[Vec<f64>]| {
+        eps.iter().map(|r| r.iter().sum::<f64>()).sum::<f64>() / eps.len() as f64
+    };
     Some(mean_return(successes) / mean_return(failures))
 }
 
@@ -75,7 +77,13 @@ pub fn precision_recall(predicted: &[bool], actual: &[bool]) -> PrecisionRecall 
         }
     }
     let div = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
-    PrecisionRecall { precision: div(tp, tp + fp), recall: div(tp, tp + fnn), true_positives: tp, false_positives: fp, false_negatives: fnn }
+    PrecisionRecall {
+        precision: div(tp, tp + fp),
+        recall: div(tp, tp + fnn),
+        true_positives: tp,
+        false_positives: fp,
+        false_negatives: fnn,
+    }
 }
 
 #[cfg(test)]

@@ -23,7 +23,11 @@ pub struct DetectionNoise {
 
 impl Default for DetectionNoise {
     fn default() -> Self {
-        Self { center_sigma: 0.01, scale_sigma: 0.05, seed: 0 }
+        Self {
+            center_sigma: 0.01,
+            scale_sigma: 0.05,
+            seed: 0,
+        }
     }
 }
 
@@ -36,7 +40,9 @@ pub fn standard_normal(rng: &mut ChaCha8Rng) -> f64 {
 
 /// FNV-1a: a stable hash of an episode id (the RNG stream of its noise).
 fn stable_hash(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
 }
 
 impl DetectionNoise {
@@ -54,7 +60,8 @@ impl DetectionNoise {
                 *c += self.center_sigma * standard_normal(rng) as f32;
             }
             for h in o.half_extents.iter_mut() {
-                let factor = (1.0 + self.scale_sigma * standard_normal(rng) as f32).max(MIN_SCALE_FACTOR);
+                let factor =
+                    (1.0 + self.scale_sigma * standard_normal(rng) as f32).max(MIN_SCALE_FACTOR);
                 *h *= factor;
             }
         }
@@ -81,22 +88,44 @@ mod tests {
     use crate::dataset::{DatasetFrame, Episode};
 
     fn dataset(episodes: usize, frames: usize) -> Dataset {
-        let obj = |id: &str, robot| ObjectBox { id: id.into(), class: id.into(), robot, center: vec![0.5, -0.25, 0.1], half_extents: vec![0.02, 0.03, 0.04], orientation: vec![] };
+        let obj = |id: &str, robot| ObjectBox {
+            id: id.into(),
+            class: id.into(),
+            robot,
+            center: vec![0.5, -0.25, 0.1],
+            half_extents: vec![0.02, 0.03, 0.04],
+            orientation: vec![],
+        };
         let episodes = (0..episodes)
             .map(|e| Episode {
                 id: format!("ep-{e}"),
                 source: PathBuf::from("x.jsonl"),
                 success: true,
                 frames: (0..frames)
-                    .map(|t| DatasetFrame { episode: format!("ep-{e}"), step: t as u64, objects: vec![obj("cube", false), obj("hand", true)], stages: Default::default(), success: None })
+                    .map(|t| DatasetFrame {
+                        episode: format!("ep-{e}"),
+                        step: t as u64,
+                        objects: vec![obj("cube", false), obj("hand", true)],
+                        stages: Default::default(),
+                        success: None,
+                    })
                     .collect(),
             })
             .collect();
-        Dataset { episodes, box_dim: 3 }
+        Dataset {
+            episodes,
+            box_dim: 3,
+        }
     }
 
     fn flat(d: &Dataset) -> Vec<f32> {
-        d.episodes.iter().flat_map(|e| &e.frames).flat_map(|f| &f.objects).flat_map(|o| o.center.iter().chain(&o.half_extents)).copied().collect()
+        d.episodes
+            .iter()
+            .flat_map(|e| &e.frames)
+            .flat_map(|f| &f.objects)
+            .flat_map(|o| o.center.iter().chain(&o.half_extents))
+            .copied()
+            .collect()
     }
 
     #[test]
@@ -105,14 +134,24 @@ mod tests {
         let n = DetectionNoise::default();
         let a = n.apply(&d);
         assert_eq!(flat(&a), flat(&n.apply(&d)), "same seed, same noise");
-        assert_ne!(flat(&a), flat(&DetectionNoise { seed: 1, ..n }.apply(&d)), "another seed, other noise");
+        assert_ne!(
+            flat(&a),
+            flat(&DetectionNoise { seed: 1, ..n }.apply(&d)),
+            "another seed, other noise"
+        );
         assert_ne!(flat(&a), flat(&d));
         // An episode's noise depends on its id only, not on its neighbours.
         let mut one = d.clone();
         one.episodes.drain(..2);
-        assert_eq!(flat(&n.apply(&one)), flat(&DetectionNoise::default().apply(&d))[flat(&d).len() / 3 * 2..].to_vec());
+        assert_eq!(
+            flat(&n.apply(&one)),
+            flat(&DetectionNoise::default().apply(&d))[flat(&d).len() / 3 * 2..].to_vec()
+        );
         // Distinct episodes get distinct noise.
-        assert_ne!(a.episodes[0].frames[0].objects, a.episodes[1].frames[0].objects);
+        assert_ne!(
+            a.episodes[0].frames[0].objects,
+            a.episodes[1].frames[0].objects
+        );
         // Metadata is untouched.
         assert!(a.episodes[0].frames[3].objects[1].robot);
         assert_eq!(a.episodes[0].frames[3].step, 3);
@@ -121,25 +160,48 @@ mod tests {
     #[test]
     fn noise_statistics_match_the_sigmas() {
         let d = dataset(20, 250);
-        let n = DetectionNoise { center_sigma: 0.01, scale_sigma: 0.05, seed: 7 };
+        let n = DetectionNoise {
+            center_sigma: 0.01,
+            scale_sigma: 0.05,
+            seed: 7,
+        };
         let noisy = n.apply(&d);
         let (mut dc, mut ds) = (vec![], vec![]);
         for (e0, e1) in d.episodes.iter().zip(&noisy.episodes) {
             for (f0, f1) in e0.frames.iter().zip(&e1.frames) {
                 for (o0, o1) in f0.objects.iter().zip(&f1.objects) {
-                    dc.extend(o0.center.iter().zip(&o1.center).map(|(a, b)| (b - a) as f64));
-                    ds.extend(o0.half_extents.iter().zip(&o1.half_extents).map(|(a, b)| (b / a - 1.0) as f64));
+                    dc.extend(
+                        o0.center
+                            .iter()
+                            .zip(&o1.center)
+                            .map(|(a, b)| (b - a) as f64),
+                    );
+                    ds.extend(
+                        o0.half_extents
+                            .iter()
+                            .zip(&o1.half_extents)
+                            .map(|(a, b)| (b / a - 1.0) as f64),
+                    );
                 }
             }
         }
         let stats = |x: &[f64]| {
             let m = x.iter().sum::<f64>() / x.len() as f64;
-            (m, (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / x.len() as f64).sqrt())
+            (
+                m,
+                (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / x.len() as f64).sqrt(),
+            )
         };
         let ((mc, sc), (ms, ss)) = (stats(&dc), stats(&ds));
         assert_eq!(dc.len(), 30_000);
-        assert!(mc.abs() < 3e-4 && (sc - 0.01).abs() < 3e-4, "centre noise mean {mc}, sd {sc}");
-        assert!(ms.abs() < 1.5e-3 && (ss - 0.05).abs() < 1.5e-3, "scale noise mean {ms}, sd {ss}");
+        assert!(
+            mc.abs() < 3e-4 && (sc - 0.01).abs() < 3e-4,
+            "centre noise mean {mc}, sd {sc}"
+        );
+        assert!(
+            ms.abs() < 1.5e-3 && (ss - 0.05).abs() < 1.5e-3,
+            "scale noise mean {ms}, sd {ss}"
+        );
         // Roughly Gaussian: about 68 % within one σ.
         let within = dc.iter().filter(|v| v.abs() < 0.01).count() as f64 / dc.len() as f64;
         assert!((within - 0.6827).abs() < 0.015, "{within}");
@@ -148,11 +210,28 @@ mod tests {
     #[test]
     fn half_extents_stay_positive_under_huge_scale_noise() {
         let d = dataset(4, 100);
-        let noisy = DetectionNoise { center_sigma: 0.0, scale_sigma: 3.0, seed: 3 }.apply(&d);
-        let h: Vec<f32> = noisy.episodes.iter().flat_map(|e| &e.frames).flat_map(|f| &f.objects).flat_map(|o| o.half_extents.clone()).collect();
+        let noisy = DetectionNoise {
+            center_sigma: 0.0,
+            scale_sigma: 3.0,
+            seed: 3,
+        }
+        .apply(&d);
+        let h: Vec<f32> = noisy
+            .episodes
+            .iter()
+            .flat_map(|e| &e.frames)
+            .flat_map(|f| &f.objects)
+            .flat_map(|o| o.half_extents.clone())
+            .collect();
         assert!(h.iter().all(|v| *v > 0.0 && v.is_finite()));
-        assert!(h.iter().any(|v| *v < 0.02 * 0.01), "the clamp was exercised");
+        assert!(
+            h.iter().any(|v| *v < 0.02 * 0.01),
+            "the clamp was exercised"
+        );
         // Zero centre noise leaves centres exactly as they were.
-        assert_eq!(noisy.episodes[0].frames[9].objects[0].center, d.episodes[0].frames[9].objects[0].center);
+        assert_eq!(
+            noisy.episodes[0].frames[9].objects[0].center,
+            d.episodes[0].frames[9].objects[0].center
+        );
     }
 }

@@ -61,7 +61,17 @@ impl RewardModel {
     ) -> Self {
         let fast_encoder = FastEncoder::new(&encoder, encoder.heads());
         let fast_classifier = FastClassifier::new(&classifier);
-        Self { scene, activity, params, goal_embedding, encoder, classifier, device, fast_encoder, fast_classifier }
+        Self {
+            scene,
+            activity,
+            params,
+            goal_embedding,
+            encoder,
+            classifier,
+            device,
+            fast_encoder,
+            fast_classifier,
+        }
     }
 
     pub fn fast_encoder(&self) -> &FastEncoder {
@@ -81,7 +91,10 @@ impl RewardModel {
         if batch.len == 0 {
             return Vec::new();
         }
-        let z = self.encoder.forward(GraphInput::from_batch(batch, &self.device)).embedding;
+        let z = self
+            .encoder
+            .forward(GraphInput::from_batch(batch, &self.device))
+            .embedding;
         let d = z.dims()[1];
         let flat = z.into_data().try_to_vec::<f32>().expect("f32 embeddings");
         flat.chunks(d).map(|c| c.to_vec()).collect()
@@ -92,39 +105,76 @@ impl RewardModel {
         if batch.len == 0 {
             return Vec::new();
         }
-        let z = self.encoder.forward(GraphInput::from_batch(batch, &self.device)).embedding;
+        let z = self
+            .encoder
+            .forward(GraphInput::from_batch(batch, &self.device))
+            .embedding;
         let d = z.dims()[1];
-        let probs = sigmoid(self.classifier.forward(z.clone())).into_data().try_to_vec::<f32>().expect("f32 probs");
+        let probs = sigmoid(self.classifier.forward(z.clone()))
+            .into_data()
+            .try_to_vec::<f32>()
+            .expect("f32 probs");
         let flat = z.into_data().try_to_vec::<f32>().expect("f32 embeddings");
         flat.chunks(d)
             .zip(probs)
             .map(|(z, goal_prob)| {
-                let distance = z.iter().zip(&self.goal_embedding).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
+                let distance = z
+                    .iter()
+                    .zip(&self.goal_embedding)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum::<f32>()
+                    .sqrt();
                 let goal = goal_prob >= self.params.goal_threshold;
-                let reward = -self.params.distance_scale * distance + if goal { self.params.beta } else { 0.0 };
-                FrameScore { reward, distance, goal_prob, goal }
+                let reward = -self.params.distance_scale * distance
+                    + if goal { self.params.beta } else { 0.0 };
+                FrameScore {
+                    reward,
+                    distance,
+                    goal_prob,
+                    goal,
+                }
             })
             .collect()
     }
 
     /// What [`Self::score`] computes, on the fast CPU path (single-threaded, no heap
     /// allocation once `scratch` and `out` have grown to the batch). `out` is cleared first.
-    pub fn score_fast(&self, batch: &GraphBatch, scratch: &mut fast::Scratch, out: &mut Vec<FrameScore>) {
+    pub fn score_fast(
+        &self,
+        batch: &GraphBatch,
+        scratch: &mut fast::Scratch,
+        out: &mut Vec<FrameScore>,
+    ) {
         out.clear();
         if batch.len == 0 {
             return;
         }
         let d = self.fast_encoder.embedding_dim();
-        let (mut z, mut probs) = (std::mem::take(&mut scratch.z), std::mem::take(&mut scratch.probs));
+        let (mut z, mut probs) = (
+            std::mem::take(&mut scratch.z),
+            std::mem::take(&mut scratch.probs),
+        );
         z.resize(batch.len * d, 0.0);
         probs.resize(batch.len, 0.0);
         self.fast_encoder.embed(batch, scratch, &mut z);
-        self.fast_classifier.probs(&z, batch.len, scratch, &mut probs);
+        self.fast_classifier
+            .probs(&z, batch.len, scratch, &mut probs);
         out.extend(z.chunks(d).zip(&probs).map(|(z, &goal_prob)| {
-            let distance = z.iter().zip(&self.goal_embedding).map(|(a, b)| (a - b) * (a - b)).sum::<f32>().sqrt();
+            let distance = z
+                .iter()
+                .zip(&self.goal_embedding)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f32>()
+                .sqrt();
             let goal = goal_prob >= self.params.goal_threshold;
-            let reward = -self.params.distance_scale * distance + if goal { self.params.beta } else { 0.0 };
-            FrameScore { reward, distance, goal_prob, goal }
+            let reward =
+                -self.params.distance_scale * distance + if goal { self.params.beta } else { 0.0 };
+            FrameScore {
+                reward,
+                distance,
+                goal_prob,
+                goal,
+            }
         }));
         scratch.z = z;
         scratch.probs = probs;
@@ -132,12 +182,24 @@ impl RewardModel {
 
     /// Scores of a whole episode (activity computed as the server would).
     pub fn score_episode(&self, ep: &crate::Episode) -> Vec<FrameScore> {
-        self.score_trajectory(&ep.frames.iter().map(|f| f.objects.as_slice()).collect::<Vec<_>>())
+        self.score_trajectory(
+            &ep.frames
+                .iter()
+                .map(|f| f.objects.as_slice())
+                .collect::<Vec<_>>(),
+        )
     }
 
     /// Embeddings of a whole trajectory (activity computed as the server would).
     pub fn embed_trajectory(&self, ep: &crate::Episode) -> Vec<Vec<f32>> {
-        self.embed(&self.trajectory_batch(&ep.frames.iter().map(|f| f.objects.as_slice()).collect::<Vec<_>>()))
+        self.embed(
+            &self.trajectory_batch(
+                &ep.frames
+                    .iter()
+                    .map(|f| f.objects.as_slice())
+                    .collect::<Vec<_>>(),
+            ),
+        )
     }
 
     /// Embeddings of a trajectory's frames (activity computed as the server would).

@@ -82,10 +82,15 @@ impl GraphFeatures {
 
     pub fn validate(&self, box_dim: usize) -> Result<(), String> {
         if self.position == NodePosition::Height && box_dim != 3 {
-            return Err(format!("graph.position 'height' needs 3D boxes (the data has {box_dim}D)"));
+            return Err(format!(
+                "graph.position 'height' needs 3D boxes (the data has {box_dim}D)"
+            ));
         }
         if self.scale.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
-            return Err(format!("graph.scale must be finite and > 0 (got {:?})", self.scale));
+            return Err(format!(
+                "graph.scale must be finite and > 0 (got {:?})",
+                self.scale
+            ));
         }
         Ok(())
     }
@@ -106,14 +111,20 @@ impl fmt::Display for FieldError {
 
 impl FieldError {
     pub fn new(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        Self { field: field.into(), reason: reason.into() }
+        Self {
+            field: field.into(),
+            reason: reason.into(),
+        }
     }
 }
 
 /// Structural checks every frame must pass, with or without a model: ids, classes, finite
 /// boxes of one dimension (2 or 3), non-negative extents. Returns the box dimension
 /// (`None` for a frame with no objects).
-pub fn validate_objects(objects: &[ObjectBox], expected_dim: Option<usize>) -> Result<Option<usize>, FieldError> {
+pub fn validate_objects(
+    objects: &[ObjectBox],
+    expected_dim: Option<usize>,
+) -> Result<Option<usize>, FieldError> {
     let mut dim = expected_dim;
     // Served frames are small: a quadratic scan finds duplicates without allocating.
     let mut ids = (objects.len() > 64).then(|| HashSet::with_capacity(objects.len()));
@@ -127,14 +138,20 @@ pub fn validate_objects(objects: &[ObjectBox], expected_dim: Option<usize>) -> R
             None => objects[..i].iter().any(|p| p.id == o.id),
         };
         if duplicate {
-            return Err(FieldError::new(f("id"), format!("duplicate id '{}'", clip(&o.id))));
+            return Err(FieldError::new(
+                f("id"),
+                format!("duplicate id '{}'", clip(&o.id)),
+            ));
         }
         if o.class.is_empty() {
             return Err(FieldError::new(f("class"), "empty class"));
         }
         let n = o.center.len();
         if n != 2 && n != 3 {
-            return Err(FieldError::new(f("center"), format!("{n} coordinates; boxes are 2D or 3D")));
+            return Err(FieldError::new(
+                f("center"),
+                format!("{n} coordinates; boxes are 2D or 3D"),
+            ));
         }
         if o.half_extents.len() != n {
             return Err(FieldError::new(
@@ -144,13 +161,19 @@ pub fn validate_objects(objects: &[ObjectBox], expected_dim: Option<usize>) -> R
         }
         match dim {
             Some(d) if d != n => {
-                return Err(FieldError::new(f("center"), format!("{n}D box in a {d}D dataset")));
+                return Err(FieldError::new(
+                    f("center"),
+                    format!("{n}D box in a {d}D dataset"),
+                ));
             }
             _ => dim = Some(n),
         }
         for (k, v) in o.center.iter().enumerate() {
             if !v.is_finite() {
-                return Err(FieldError::new(format!("objects[{i}].center[{k}]"), format!("not finite ({v})")));
+                return Err(FieldError::new(
+                    format!("objects[{i}].center[{k}]"),
+                    format!("not finite ({v})"),
+                ));
             }
         }
         for (k, v) in o.half_extents.iter().enumerate() {
@@ -163,7 +186,11 @@ pub fn validate_objects(objects: &[ObjectBox], expected_dim: Option<usize>) -> R
         }
         check_orientation(i, &o.orientation, n)?;
     }
-    Ok(if objects.is_empty() { expected_dim } else { dim })
+    Ok(if objects.is_empty() {
+        expected_dim
+    } else {
+        dim
+    })
 }
 
 /// Largest `| ‖q‖ − 1 |` of an orientation quaternion.
@@ -175,17 +202,31 @@ fn check_orientation(i: usize, q: &[f32], dim: usize) -> Result<(), FieldError> 
     match q.len() {
         0 => return Ok(()),
         4 => {}
-        n => return Err(FieldError::new(field(), format!("{n} values; an orientation is a unit quaternion [w, x, y, z] (or absent)"))),
+        n => {
+            return Err(FieldError::new(
+                field(),
+                format!("{n} values; an orientation is a unit quaternion [w, x, y, z] (or absent)"),
+            ))
+        }
     }
     if dim != 3 {
-        return Err(FieldError::new(field(), format!("orientation on a {dim}D box; only 3D boxes have one")));
+        return Err(FieldError::new(
+            field(),
+            format!("orientation on a {dim}D box; only 3D boxes have one"),
+        ));
     }
     if let Some(k) = q.iter().position(|v| !v.is_finite()) {
-        return Err(FieldError::new(format!("objects[{i}].orientation[{k}]"), format!("not finite ({})", q[k])));
+        return Err(FieldError::new(
+            format!("objects[{i}].orientation[{k}]"),
+            format!("not finite ({})", q[k]),
+        ));
     }
     let norm = q.iter().map(|v| v * v).sum::<f32>().sqrt();
     if (norm - 1.0).abs() > UNIT_TOLERANCE {
-        return Err(FieldError::new(field(), format!("not a unit quaternion (norm {norm}, must be within {UNIT_TOLERANCE} of 1)")));
+        return Err(FieldError::new(
+            field(),
+            format!("not a unit quaternion (norm {norm}, must be within {UNIT_TOLERANCE} of 1)"),
+        ));
     }
     Ok(())
 }
@@ -225,16 +266,43 @@ pub struct SceneSpec {
 }
 
 impl SceneSpec {
-    pub fn new(box_dim: usize, classes: Vec<String>, slots: Vec<String>, max_objects: usize, origin: Vec<f32>, scale: f32) -> Self {
-        let mut s = Self { box_dim, classes, slots, max_objects, origin, scale, graph: GraphFeatures::default(), class_index: HashMap::new(), slot_index: HashMap::new() };
+    pub fn new(
+        box_dim: usize,
+        classes: Vec<String>,
+        slots: Vec<String>,
+        max_objects: usize,
+        origin: Vec<f32>,
+        scale: f32,
+    ) -> Self {
+        let mut s = Self {
+            box_dim,
+            classes,
+            slots,
+            max_objects,
+            origin,
+            scale,
+            graph: GraphFeatures::default(),
+            class_index: HashMap::new(),
+            slot_index: HashMap::new(),
+        };
         s.reindex();
         s
     }
 
     /// Rebuilds the lookup tables (after deserialising).
     pub fn reindex(&mut self) {
-        self.class_index = self.classes.iter().enumerate().map(|(i, c)| (c.clone(), i)).collect();
-        self.slot_index = self.slots.iter().enumerate().map(|(i, c)| (c.clone(), i)).collect();
+        self.class_index = self
+            .classes
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (c.clone(), i))
+            .collect();
+        self.slot_index = self
+            .slots
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (c.clone(), i))
+            .collect();
     }
 
     /// Derives the spec from training frames: vocabulary, slots, node budget, workspace.
@@ -268,9 +336,23 @@ impl SceneSpec {
             }
         }
         classes.sort();
-        let origin: Vec<f32> = (0..box_dim).map(|d| if lo[d].is_finite() { 0.5 * (lo[d] + hi[d]) } else { 0.0 }).collect();
+        let origin: Vec<f32> = (0..box_dim)
+            .map(|d| {
+                if lo[d].is_finite() {
+                    0.5 * (lo[d] + hi[d])
+                } else {
+                    0.0
+                }
+            })
+            .collect();
         let scale = (0..box_dim)
-            .map(|d| if lo[d].is_finite() { 0.5 * (hi[d] - lo[d]) } else { 0.0 })
+            .map(|d| {
+                if lo[d].is_finite() {
+                    0.5 * (hi[d] - lo[d])
+                } else {
+                    0.0
+                }
+            })
             .fold(0.0f32, f32::max)
             .max(1e-6);
         Self::new(box_dim, classes, slots, max_objects, origin, scale)
@@ -293,7 +375,10 @@ impl SceneSpec {
                 if let Some(k) = vals.iter().position(|v| v.abs() > MAX_COORDINATE) {
                     return Err(FieldError::new(
                         format!("objects[{i}].{name}[{k}]"),
-                        format!("{} is out of range (|value| <= {MAX_COORDINATE} m)", vals[k]),
+                        format!(
+                            "{} is out of range (|value| <= {MAX_COORDINATE} m)",
+                            vals[k]
+                        ),
                     ));
                 }
             }
@@ -305,7 +390,11 @@ impl SceneSpec {
         if objects.len() > self.max_objects {
             return Err(FieldError::new(
                 "objects",
-                format!("{} objects, the model takes at most {}", objects.len(), self.max_objects),
+                format!(
+                    "{} objects, the model takes at most {}",
+                    objects.len(),
+                    self.max_objects
+                ),
             ));
         }
         validate_objects(objects, Some(self.box_dim))?;
@@ -313,7 +402,11 @@ impl SceneSpec {
             if self.class_id(&o.class).is_none() {
                 return Err(FieldError::new(
                     format!("objects[{i}].class"),
-                    format!("unknown class '{}' (vocabulary: {})", clip(&o.class), self.classes.join(", ")),
+                    format!(
+                        "unknown class '{}' (vocabulary: {})",
+                        clip(&o.class),
+                        self.classes.join(", ")
+                    ),
                 ));
             }
         }
@@ -367,7 +460,12 @@ pub struct GraphBatch {
 
 impl GraphBatch {
     pub fn new(spec: &SceneSpec) -> Self {
-        Self { nodes: spec.max_objects, box_dim: spec.box_dim, edge_width: spec.edge_width(), ..Default::default() }
+        Self {
+            nodes: spec.max_objects,
+            box_dim: spec.box_dim,
+            edge_width: spec.edge_width(),
+            ..Default::default()
+        }
     }
 
     /// A batch without robot nodes, `nodes` wide (the most non-robot objects a frame has).
@@ -375,7 +473,11 @@ impl GraphBatch {
     /// so the encoder's output is the same as on a full batch, at a fraction of the work:
     /// StackCube's graphs have 3 task objects and 12 robot links.
     pub fn compact(spec: &SceneSpec, nodes: usize) -> Self {
-        Self { nodes: nodes.max(1), compact: true, ..Self::new(spec) }
+        Self {
+            nodes: nodes.max(1),
+            compact: true,
+            ..Self::new(spec)
+        }
     }
 
     pub fn clear(&mut self) {
@@ -390,7 +492,9 @@ impl GraphBatch {
 
     /// Appends one checked frame (`spec.check` passed). `active[i]` is object i's activity.
     pub fn push(&mut self, spec: &SceneSpec, objects: &[ObjectBox], active: &[bool], alpha: f32) {
-        debug_assert!(active.len() == objects.len() && (self.compact || objects.len() <= self.nodes));
+        debug_assert!(
+            active.len() == objects.len() && (self.compact || objects.len() <= self.nodes)
+        );
         let (n, d, g) = (self.nodes, spec.box_dim, spec.geometry_width());
         let inv = 1.0 / spec.scale;
         let base_geo = self.geometry.len();
@@ -424,14 +528,24 @@ impl GraphBatch {
                 NodePosition::None => d,
             };
             for k in 0..d {
-                row[k] = if k < horizontal { 0.0 } else { (o.center[k] - spec.origin[k]) * inv };
+                row[k] = if k < horizontal {
+                    0.0
+                } else {
+                    (o.center[k] - spec.origin[k]) * inv
+                };
                 row[d + k] = o.half_extents[k] * inv;
             }
         }
         let ew = self.edge_width;
         let base_edge = self.edges.len();
         self.edges.resize(base_edge + n * n * ew, 0.0);
-        let position = |k: usize| if compact { objects[..k].iter().filter(|o| !o.robot).count() } else { k };
+        let position = |k: usize| {
+            if compact {
+                objects[..k].iter().filter(|o| !o.robot).count()
+            } else {
+                k
+            }
+        };
         for (ka, a) in objects.iter().enumerate() {
             if a.robot {
                 continue;
@@ -466,7 +580,10 @@ pub fn edge_features(a: &ObjectBox, b: &ObjectBox, set: EdgeSet, inv: f32, out: 
         for k in 0..d {
             let dc = b.center[k] - a.center[k];
             out[2 + k] = dc * inv;
-            out[2 + d + k] = (dc.abs() - a.half_extents[k] - b.half_extents[k]).max(0.0).copysign(dc) * inv;
+            out[2 + d + k] = (dc.abs() - a.half_extents[k] - b.half_extents[k])
+                .max(0.0)
+                .copysign(dc)
+                * inv;
         }
     } else {
         let (mut ha, mut hb) = ([0.0f32; 3], [0.0f32; 3]);
@@ -497,12 +614,18 @@ impl GraphBatch {
     pub fn extend_from(&mut self, other: &GraphBatch, row: usize) {
         let (n, g) = (other.nodes, 2 * other.box_dim);
         let e = n * n * other.edge_width;
-        self.class_ids.extend_from_slice(&other.class_ids[row * n..(row + 1) * n]);
-        self.node_mask.extend_from_slice(&other.node_mask[row * n..(row + 1) * n]);
-        self.pool_weight.extend_from_slice(&other.pool_weight[row * n..(row + 1) * n]);
-        self.slots.extend_from_slice(&other.slots[row * n..(row + 1) * n]);
-        self.geometry.extend_from_slice(&other.geometry[row * n * g..(row + 1) * n * g]);
-        self.edges.extend_from_slice(&other.edges[row * e..(row + 1) * e]);
+        self.class_ids
+            .extend_from_slice(&other.class_ids[row * n..(row + 1) * n]);
+        self.node_mask
+            .extend_from_slice(&other.node_mask[row * n..(row + 1) * n]);
+        self.pool_weight
+            .extend_from_slice(&other.pool_weight[row * n..(row + 1) * n]);
+        self.slots
+            .extend_from_slice(&other.slots[row * n..(row + 1) * n]);
+        self.geometry
+            .extend_from_slice(&other.geometry[row * n * g..(row + 1) * n * g]);
+        self.edges
+            .extend_from_slice(&other.edges[row * e..(row + 1) * e]);
         self.len += 1;
     }
 }
@@ -518,30 +641,62 @@ mod tests {
     use super::*;
 
     pub fn obj(id: &str, class: &str, robot: bool, c: &[f32], h: &[f32]) -> ObjectBox {
-        ObjectBox { id: id.into(), class: class.into(), robot, center: c.to_vec(), half_extents: h.to_vec(), orientation: vec![] }
+        ObjectBox {
+            id: id.into(),
+            class: class.into(),
+            robot,
+            center: c.to_vec(),
+            half_extents: h.to_vec(),
+            orientation: vec![],
+        }
     }
 
     #[test]
     fn bad_orientations_are_refused_naming_the_field() {
-        let cube = |q: &[f32]| ObjectBox { orientation: q.to_vec(), ..obj("a", "cube", false, &[0.0, 0.0, 0.1], &[0.02; 3]) };
+        let cube = |q: &[f32]| ObjectBox {
+            orientation: q.to_vec(),
+            ..obj("a", "cube", false, &[0.0, 0.0, 0.1], &[0.02; 3])
+        };
         let other = obj("b", "cube", false, &[0.1, 0.0, 0.1], &[0.02; 3]);
-        let field = |q: &[f32]| validate_objects(&[other.clone(), cube(q)], None).map_err(|e| e.field);
+        let field =
+            |q: &[f32]| validate_objects(&[other.clone(), cube(q)], None).map_err(|e| e.field);
         let s = std::f32::consts::FRAC_1_SQRT_2;
         assert_eq!(field(&[]), Ok(Some(3)), "absent = axis-aligned");
         assert_eq!(field(&[1.0, 0.0, 0.0, 0.0]), Ok(Some(3)));
         assert_eq!(field(&[s, 0.0, 0.0, s]), Ok(Some(3)), "90° yaw");
-        assert_eq!(field(&[1.0005, 0.0, 0.0, 0.0]), Ok(Some(3)), "within 1e-3 of unit");
+        assert_eq!(
+            field(&[1.0005, 0.0, 0.0, 0.0]),
+            Ok(Some(3)),
+            "within 1e-3 of unit"
+        );
         for q in [&[1.0f32][..], &[1.0, 0.0, 0.0], &[1.0, 0.0, 0.0, 0.0, 0.0]] {
             assert_eq!(field(q), Err("objects[1].orientation".into()), "{q:?}");
         }
-        assert_eq!(field(&[1.0, 0.0, f32::NAN, 0.0]), Err("objects[1].orientation[2]".into()));
-        assert_eq!(field(&[f32::INFINITY, 0.0, 0.0, 0.0]), Err("objects[1].orientation[0]".into()));
-        assert_eq!(field(&[1.002, 0.0, 0.0, 0.0]), Err("objects[1].orientation".into()), "non-unit");
-        assert_eq!(field(&[0.0; 4]), Err("objects[1].orientation".into()), "zero");
+        assert_eq!(
+            field(&[1.0, 0.0, f32::NAN, 0.0]),
+            Err("objects[1].orientation[2]".into())
+        );
+        assert_eq!(
+            field(&[f32::INFINITY, 0.0, 0.0, 0.0]),
+            Err("objects[1].orientation[0]".into())
+        );
+        assert_eq!(
+            field(&[1.002, 0.0, 0.0, 0.0]),
+            Err("objects[1].orientation".into()),
+            "non-unit"
+        );
+        assert_eq!(
+            field(&[0.0; 4]),
+            Err("objects[1].orientation".into()),
+            "zero"
+        );
         let e = validate_objects(&[other.clone(), cube(&[2.0, 0.0, 0.0, 0.0])], None).unwrap_err();
         assert!(e.reason.contains("unit quaternion"), "{e}");
         // 2D boxes have no orientation.
-        let flat = ObjectBox { orientation: vec![1.0, 0.0, 0.0, 0.0], ..obj("f", "cube", false, &[0.0, 0.0], &[0.1, 0.1]) };
+        let flat = ObjectBox {
+            orientation: vec![1.0, 0.0, 0.0, 0.0],
+            ..obj("f", "cube", false, &[0.0, 0.0], &[0.1, 0.1])
+        };
         let e = validate_objects(&[flat], None).unwrap_err();
         assert_eq!(e.field, "objects[0].orientation");
         assert!(e.reason.contains("2D"), "{e}");
@@ -549,18 +704,32 @@ mod tests {
         let frame = vec![other.clone(), cube(&[s, 0.0, 0.0, s])];
         let spec = SceneSpec::fit(3, std::iter::once(frame.as_slice()));
         assert!(spec.check(&frame).is_ok());
-        assert_eq!(spec.check(&[other, cube(&[0.5, 0.5, 0.5, 0.6])]).unwrap_err().field, "objects[1].orientation");
+        assert_eq!(
+            spec.check(&[other, cube(&[0.5, 0.5, 0.5, 0.6])])
+                .unwrap_err()
+                .field,
+            "objects[1].orientation"
+        );
     }
 
     #[test]
     fn orientation_is_optional_in_files() {
         let o = obj("a", "cube", false, &[0.0, 0.0, 0.1], &[0.02; 3]);
         let text = serde_json::to_string(&o).unwrap();
-        assert!(!text.contains("orientation"), "absent orientations are not written: {text}");
+        assert!(
+            !text.contains("orientation"),
+            "absent orientations are not written: {text}"
+        );
         assert_eq!(serde_json::from_str::<ObjectBox>(&text).unwrap(), o);
-        let yawed = ObjectBox { orientation: vec![0.0, 0.0, 0.0, 1.0], ..o };
+        let yawed = ObjectBox {
+            orientation: vec![0.0, 0.0, 0.0, 1.0],
+            ..o
+        };
         let text = serde_json::to_string(&yawed).unwrap();
-        assert!(text.ends_with(r#""orientation":[0.0,0.0,0.0,1.0]}"#), "{text}");
+        assert!(
+            text.ends_with(r#""orientation":[0.0,0.0,0.0,1.0]}"#),
+            "{text}"
+        );
         assert_eq!(serde_json::from_str::<ObjectBox>(&text).unwrap(), yawed);
     }
 
@@ -577,7 +746,10 @@ mod tests {
 
     #[test]
     fn spec_checks_classes_count_and_dimension() {
-        let frame = vec![obj("a", "block", false, &[0.0, 0.0], &[0.1, 0.1]), obj("g", "gripper", true, &[0.5, 0.5], &[0.1, 0.1])];
+        let frame = vec![
+            obj("a", "block", false, &[0.0, 0.0], &[0.1, 0.1]),
+            obj("g", "gripper", true, &[0.5, 0.5], &[0.1, 0.1]),
+        ];
         let spec = SceneSpec::fit(2, std::iter::once(frame.as_slice()));
         assert_eq!(spec.classes, vec!["block", "gripper"]);
         assert_eq!(spec.slots, vec!["a"]);
@@ -599,7 +771,13 @@ mod tests {
         vec![
             obj("a", "cube_red", false, &[0.1 + dx, 0.0 + dy, 0.06], &h),
             obj("b", "cube_green", false, &[0.1 + dx, 0.0 + dy, 0.02], &h),
-            obj("t", "table", false, &[0.0 + dx, 0.0 + dy, -0.5], &[1.0, 1.0, 0.5]),
+            obj(
+                "t",
+                "table",
+                false,
+                &[0.0 + dx, 0.0 + dy, -0.5],
+                &[1.0, 1.0, 0.5],
+            ),
             obj("g", "robot_hand", true, &[0.3, 0.2, 0.3], &h),
         ]
     }
@@ -607,20 +785,30 @@ mod tests {
     #[test]
     fn relational_edges_say_which_box_is_on_top() {
         let frame = frame3(0.0, 0.0);
-        let graph = GraphFeatures { edges: EdgeSet::Relational, position: NodePosition::Absolute, scale: None };
+        let graph = GraphFeatures {
+            edges: EdgeSet::Relational,
+            position: NodePosition::Absolute,
+            scale: None,
+        };
         let spec = SceneSpec::fit(3, std::iter::once(frame.as_slice())).with_graph(graph);
         assert_eq!(spec.edge_width(), 8);
         let mut e = [0.0f32; 8];
         // a → b: b is 4 cm below a, touching (gap 0 on every axis).
         edge_features(&frame[0], &frame[1], EdgeSet::Relational, 1.0, &mut e);
         assert!((e[0] - 0.04).abs() < 1e-6 && e[1] == 0.0);
-        assert!((e[4] + 0.04).abs() < 1e-6 && e[2].abs() < 1e-6 && e[3].abs() < 1e-6, "offset {e:?}");
+        assert!(
+            (e[4] + 0.04).abs() < 1e-6 && e[2].abs() < 1e-6 && e[3].abs() < 1e-6,
+            "offset {e:?}"
+        );
         assert!(e[5..].iter().all(|v| *v == 0.0));
         // b → a, with a lifted 10 cm: a is above b with a 6 cm gap along z, signed up.
         let mut lifted = frame[0].clone();
         lifted.center[2] += 0.06;
         edge_features(&frame[1], &lifted, EdgeSet::Relational, 1.0, &mut e);
-        assert!((e[7] - 0.06).abs() < 1e-6 && (e[4] - 0.1).abs() < 1e-6, "{e:?}");
+        assert!(
+            (e[7] - 0.06).abs() < 1e-6 && (e[4] - 0.1).abs() < 1e-6,
+            "{e:?}"
+        );
         // The distance set is the first two features.
         let mut d = [0.0f32; 2];
         edge_features(&frame[1], &lifted, EdgeSet::Distance, 1.0, &mut d);
@@ -628,14 +816,20 @@ mod tests {
         let mut b = GraphBatch::new(&spec);
         b.push(&spec, &frame, &[false; 4], 2.0);
         assert_eq!(b.edges.len(), 4 * 4 * 8);
-        assert!(b.edges[3 * 4 * 8..].iter().all(|v| *v == 0.0), "robot row is masked");
+        assert!(
+            b.edges[3 * 4 * 8..].iter().all(|v| *v == 0.0),
+            "robot row is masked"
+        );
     }
 
     #[test]
     fn oriented_edges_add_the_offset_in_the_first_box_frame() {
         let s = std::f32::consts::FRAC_1_SQRT_2;
         let mut frame = frame3(0.0, 0.0);
-        let graph = GraphFeatures { edges: EdgeSet::Oriented, ..GraphFeatures::default() };
+        let graph = GraphFeatures {
+            edges: EdgeSet::Oriented,
+            ..GraphFeatures::default()
+        };
         let spec = SceneSpec::fit(3, std::iter::once(frame.as_slice())).with_graph(graph);
         assert_eq!(spec.edge_width(), 11);
         assert_eq!(graph.edge_width(2), 8);
@@ -650,12 +844,28 @@ mod tests {
         let mut beside = frame[1].clone();
         beside.center = vec![0.15, 0.0, 0.06];
         edge_features(&frame[0], &beside, EdgeSet::Oriented, 1.0, &mut ori);
-        assert!((ori[2] - 0.05).abs() < 1e-6 && ori[3].abs() < 1e-6, "world offset {ori:?}");
-        assert!(ori[8].abs() < 1e-6 && (ori[9] + 0.05).abs() < 1e-6 && ori[10].abs() < 1e-6, "offset in a's frame {ori:?}");
+        assert!(
+            (ori[2] - 0.05).abs() < 1e-6 && ori[3].abs() < 1e-6,
+            "world offset {ori:?}"
+        );
+        assert!(
+            ori[8].abs() < 1e-6 && (ori[9] + 0.05).abs() < 1e-6 && ori[10].abs() < 1e-6,
+            "offset in a's frame {ori:?}"
+        );
         // 1 cm apart along x (a cube yawed 90° is the same cube): as axis-aligned.
-        assert!((ori[1] - 0.01).abs() < 1e-6 && (ori[5] - 0.01).abs() < 1e-6 && ori[6..8].iter().all(|v| v.abs() < 1e-6), "{ori:?}");
+        assert!(
+            (ori[1] - 0.01).abs() < 1e-6
+                && (ori[5] - 0.01).abs() < 1e-6
+                && ori[6..8].iter().all(|v| v.abs() < 1e-6),
+            "{ori:?}"
+        );
         // A 45° yaw widens a's world box: the relational signed gaps use it.
-        frame[0].orientation = vec![(std::f32::consts::FRAC_PI_8).cos(), 0.0, 0.0, (std::f32::consts::FRAC_PI_8).sin()];
+        frame[0].orientation = vec![
+            (std::f32::consts::FRAC_PI_8).cos(),
+            0.0,
+            0.0,
+            (std::f32::consts::FRAC_PI_8).sin(),
+        ];
         beside.center = vec![0.1 + 0.02 * 2f32.sqrt() + 0.02 + 0.01, 0.0, 0.06];
         edge_features(&frame[0], &beside, EdgeSet::Oriented, 1.0, &mut ori);
         assert!((ori[5] - 0.01).abs() < 1e-6, "signed gap along x {ori:?}");
@@ -665,30 +875,55 @@ mod tests {
         b.push(&spec, &frame, &[false; 4], 2.0);
         assert_eq!(b.edges.len(), 4 * 4 * 11);
         let o = GraphFeatures::default();
-        assert_eq!(serde_json::to_string(&GraphFeatures { edges: EdgeSet::Oriented, ..o }).unwrap(), r#"{"edges":"oriented","position":"absolute"}"#);
+        assert_eq!(
+            serde_json::to_string(&GraphFeatures {
+                edges: EdgeSet::Oriented,
+                ..o
+            })
+            .unwrap(),
+            r#"{"edges":"oriented","position":"absolute"}"#
+        );
     }
 
     #[test]
     fn height_position_makes_graphs_invariant_to_planar_translation() {
-        let graph = GraphFeatures { edges: EdgeSet::Relational, position: NodePosition::Height, scale: None };
-        let spec = SceneSpec::fit(3, std::iter::once(frame3(0.0, 0.0).as_slice())).with_graph(graph);
+        let graph = GraphFeatures {
+            edges: EdgeSet::Relational,
+            position: NodePosition::Height,
+            scale: None,
+        };
+        let spec =
+            SceneSpec::fit(3, std::iter::once(frame3(0.0, 0.0).as_slice())).with_graph(graph);
         let batch = |dx, dy| {
             let mut b = GraphBatch::new(&spec);
             b.push(&spec, &frame3(dx, dy), &[true, false, false, false], 2.0);
             b
         };
         let (a, moved) = (batch(0.0, 0.0), batch(0.25, -0.13));
-        for (x, y) in a.geometry.iter().zip(&moved.geometry).chain(a.edges.iter().zip(&moved.edges)) {
+        for (x, y) in a
+            .geometry
+            .iter()
+            .zip(&moved.geometry)
+            .chain(a.edges.iter().zip(&moved.edges))
+        {
             assert!((x - y).abs() < 1e-5, "{x} vs {y}");
         }
         // Heights still count.
         assert!(a.geometry[2] != 0.0 && a.geometry[0] == 0.0);
-        assert!(GraphFeatures { position: NodePosition::Height, ..graph }.validate(2).is_err());
+        assert!(GraphFeatures {
+            position: NodePosition::Height,
+            ..graph
+        }
+        .validate(2)
+        .is_err());
     }
 
     #[test]
     fn robot_nodes_are_masked_in_features() {
-        let frame = vec![obj("a", "block", false, &[0.0, 0.0], &[0.1, 0.1]), obj("g", "gripper", true, &[0.5, 0.5], &[0.1, 0.1])];
+        let frame = vec![
+            obj("a", "block", false, &[0.0, 0.0], &[0.1, 0.1]),
+            obj("g", "gripper", true, &[0.5, 0.5], &[0.1, 0.1]),
+        ];
         let spec = SceneSpec::fit(2, std::iter::once(frame.as_slice()));
         let mut b = GraphBatch::new(&spec);
         b.push(&spec, &frame, &[true, true], 2.0);

@@ -10,7 +10,9 @@ use burn::tensor::activation::sigmoid;
 use burn::tensor::TensorData;
 use gordon_core::activity::ActivityConfig;
 use gordon_core::fast::{FastClassifier, FastEncoder, Isa, Scratch};
-use gordon_core::model::{GoalClassifier, GoalClassifierConfig, GraphEncoder, GraphEncoderConfig, GraphInput};
+use gordon_core::model::{
+    GoalClassifier, GoalClassifierConfig, GraphEncoder, GraphEncoderConfig, GraphInput,
+};
 use gordon_core::reward::{FrameScore, RewardModel, RewardParams};
 use gordon_core::scene::{EdgeSet, GraphBatch, GraphFeatures, NodePosition, SceneSpec};
 use gordon_core::{device, ObjectBox};
@@ -58,11 +60,23 @@ const CLASSES: [&str; 4] = ["block", "gripper", "region", "tool"];
 fn spec(box_dim: usize, max_objects: usize) -> SceneSpec {
     let slots = (0..max_objects).map(|i| format!("o{i}")).collect();
     let origin = (0..box_dim).map(|d| 0.1 * d as f32).collect();
-    SceneSpec::new(box_dim, CLASSES.iter().map(|c| c.to_string()).collect(), slots, max_objects, origin, 0.8)
+    SceneSpec::new(
+        box_dim,
+        CLASSES.iter().map(|c| c.to_string()).collect(),
+        slots,
+        max_objects,
+        origin,
+        0.8,
+    )
 }
 
 /// `real` objects and `robots` robot objects (in shuffled positions).
-fn frame(rng: &mut ChaCha8Rng, spec: &SceneSpec, real: usize, robots: usize) -> (Vec<ObjectBox>, Vec<bool>) {
+fn frame(
+    rng: &mut ChaCha8Rng,
+    spec: &SceneSpec,
+    real: usize,
+    robots: usize,
+) -> (Vec<ObjectBox>, Vec<bool>) {
     let mut robot: Vec<bool> = (0..real + robots).map(|i| i >= real).collect();
     for i in (1..robot.len()).rev() {
         robot.swap(i, rng.random_range(0..=i));
@@ -72,13 +86,28 @@ fn frame(rng: &mut ChaCha8Rng, spec: &SceneSpec, real: usize, robots: usize) -> 
         .enumerate()
         .map(|(i, &r)| ObjectBox {
             id: format!("o{i}"),
-            class: if r { "gripper".into() } else { CLASSES[[0, 2, 3][rng.random_range(0..3)]].into() },
+            class: if r {
+                "gripper".into()
+            } else {
+                CLASSES[[0, 2, 3][rng.random_range(0..3)]].into()
+            },
             robot: r,
-            center: (0..spec.box_dim).map(|_| rng.random_range(-1.0..1.0)).collect(),
-            half_extents: (0..spec.box_dim).map(|_| rng.random_range(0.02..0.3)).collect(),
+            center: (0..spec.box_dim)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect(),
+            half_extents: (0..spec.box_dim)
+                .map(|_| rng.random_range(0.02..0.3))
+                .collect(),
             // Oriented edge sets: random unit quaternions on 3D boxes, some left axis-aligned
             // (drawn last, so the other sets keep their random stream).
-            orientation: if spec.graph.edges == EdgeSet::Oriented && spec.box_dim == 3 && rng.random_bool(0.8) { random_quaternion(rng) } else { vec![] },
+            orientation: if spec.graph.edges == EdgeSet::Oriented
+                && spec.box_dim == 3
+                && rng.random_bool(0.8)
+            {
+                random_quaternion(rng)
+            } else {
+                vec![]
+            },
         })
         .collect();
     let active = (0..real + robots).map(|_| rng.random_bool(0.4)).collect();
@@ -100,7 +129,12 @@ fn batch(rng: &mut ChaCha8Rng, spec: &SceneSpec, extra: usize) -> GraphBatch {
     batch_into(rng, spec, extra, GraphBatch::new(spec))
 }
 
-fn batch_into(rng: &mut ChaCha8Rng, spec: &SceneSpec, extra: usize, mut b: GraphBatch) -> GraphBatch {
+fn batch_into(
+    rng: &mut ChaCha8Rng,
+    spec: &SceneSpec,
+    extra: usize,
+    mut b: GraphBatch,
+) -> GraphBatch {
     let m = spec.max_objects;
     let mut sizes: Vec<(usize, usize)> = (0..=m).map(|n| (n, 0)).collect();
     sizes.extend((0..m).map(|n| (n, 1)));
@@ -126,7 +160,11 @@ fn randomise_norms<M: ModuleSnapshot>(mut module: M, rng: &mut ChaCha8Rng) -> M 
             let n = t.shape.iter().product::<usize>();
             let base = if t.name.ends_with(".gamma") { 1.0 } else { 0.0 };
             let v: Vec<f32> = (0..n).map(|_| base + rng.random_range(-0.5..0.5)).collect();
-            burn::store::bridge::from_data(TensorData::new(v, t.shape.clone()), t.name.clone(), None)
+            burn::store::bridge::from_data(
+                TensorData::new(v, t.shape.clone()),
+                t.name.clone(),
+                None,
+            )
         })
         .collect();
     let res = module.apply(tensors, None, None, false);
@@ -140,11 +178,33 @@ struct Model {
     classifier: GoalClassifier,
 }
 
-fn model(box_dim: usize, max_objects: usize, hidden: usize, layers: usize, heads: usize, embedding: usize, seed: u64) -> Model {
-    model_with(spec(box_dim, max_objects), hidden, layers, heads, embedding, seed)
+fn model(
+    box_dim: usize,
+    max_objects: usize,
+    hidden: usize,
+    layers: usize,
+    heads: usize,
+    embedding: usize,
+    seed: u64,
+) -> Model {
+    model_with(
+        spec(box_dim, max_objects),
+        hidden,
+        layers,
+        heads,
+        embedding,
+        seed,
+    )
 }
 
-fn model_with(spec: SceneSpec, hidden: usize, layers: usize, heads: usize, embedding: usize, seed: u64) -> Model {
+fn model_with(
+    spec: SceneSpec,
+    hidden: usize,
+    layers: usize,
+    heads: usize,
+    embedding: usize,
+    seed: u64,
+) -> Model {
     let box_dim = spec.box_dim;
     let dev = device::inference();
     dev.seed(seed);
@@ -157,16 +217,26 @@ fn model_with(spec: SceneSpec, hidden: usize, layers: usize, heads: usize, embed
         .with_edge_features(spec.edge_width());
     let encoder = randomise_norms(cfg.init(&dev), &mut rng);
     let classifier = GoalClassifierConfig::new(embedding).init(&dev);
-    Model { spec, encoder, classifier }
+    Model {
+        spec,
+        encoder,
+        classifier,
+    }
 }
 
 fn isas() -> Vec<Isa> {
-    [Isa::Avx512, Isa::Avx2, Isa::Generic].into_iter().filter(|i| i.supported()).collect()
+    [Isa::Avx512, Isa::Avx2, Isa::Generic]
+        .into_iter()
+        .filter(|i| i.supported())
+        .collect()
 }
 
 fn max_err(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 /// Checks embeddings and probabilities of `m` on batches from `seed`; returns the worst errors.
@@ -174,8 +244,14 @@ fn check(m: &Model, seed: u64, extra: usize) -> (f32, f32) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let b = batch(&mut rng, &m.spec, extra);
     let dev = device::inference();
-    let z = m.encoder.forward(GraphInput::from_batch(&b, &dev)).embedding;
-    let want_p = sigmoid(m.classifier.forward(z.clone())).into_data().try_to_vec::<f32>().unwrap();
+    let z = m
+        .encoder
+        .forward(GraphInput::from_batch(&b, &dev))
+        .embedding;
+    let want_p = sigmoid(m.classifier.forward(z.clone()))
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
     let want_z = z.into_data().try_to_vec::<f32>().unwrap();
     assert!(want_z.iter().all(|v| v.is_finite()));
     let (mut ez, mut ep) = (0.0f32, 0.0f32);
@@ -208,7 +284,11 @@ fn check(m: &Model, seed: u64, extra: usize) -> (f32, f32) {
             assert!(e <= TOL, "{isa:?} single graph {row}: error {e}");
         }
     }
-    eprintln!("max |Δz| {ez:.2e}, max |Δp| {ep:.2e} over {} graphs, ISAs {:?}", b.len, isas());
+    eprintln!(
+        "max |Δz| {ez:.2e}, max |Δp| {ep:.2e} over {} graphs, ISAs {:?}",
+        b.len,
+        isas()
+    );
     (ez, ep)
 }
 
@@ -252,7 +332,11 @@ fn odd_shapes_match_burn() {
 fn relational_edges_match_burn() {
     // 8 edge features (3D: distance, gap, offset ×3, signed gap ×3) and 6 (2D).
     for (dim, nodes, seed) in [(3, 12, 21), (2, 7, 22)] {
-        let graph = GraphFeatures { edges: EdgeSet::Relational, position: NodePosition::Absolute, scale: None };
+        let graph = GraphFeatures {
+            edges: EdgeSet::Relational,
+            position: NodePosition::Absolute,
+            scale: None,
+        };
         let m = model_with(spec(dim, nodes).with_graph(graph), 64, 2, 4, 16, seed);
         assert_eq!(m.spec.edge_width(), 2 + 2 * dim);
         check(&m, seed + 100, 30);
@@ -264,7 +348,11 @@ fn oriented_edges_match_burn() {
     // 11 edge features (3D: relational and the offset in the first box's frame ×3; boxes
     // with random orientations) and 8 (2D, axis-aligned).
     for (dim, nodes, seed) in [(3, 12, 31), (2, 7, 32)] {
-        let graph = GraphFeatures { edges: EdgeSet::Oriented, position: NodePosition::Absolute, scale: None };
+        let graph = GraphFeatures {
+            edges: EdgeSet::Oriented,
+            position: NodePosition::Absolute,
+            scale: None,
+        };
         let m = model_with(spec(dim, nodes).with_graph(graph), 64, 2, 4, 16, seed);
         assert_eq!(m.spec.edge_width(), 2 + 3 * dim);
         let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
@@ -277,16 +365,35 @@ fn oriented_edges_match_burn() {
 #[test]
 fn compact_batches_embed_as_full_ones() {
     // Training batches leave robot nodes out; the embedding must not change.
-    let graph = GraphFeatures { edges: EdgeSet::Relational, position: NodePosition::Height, scale: None };
+    let graph = GraphFeatures {
+        edges: EdgeSet::Relational,
+        position: NodePosition::Height,
+        scale: None,
+    };
     let m = model_with(spec(3, 12).with_graph(graph), 64, 2, 4, 16, 23);
     let mut rng = ChaCha8Rng::seed_from_u64(24);
     let full = batch(&mut rng, &m.spec, 20);
     let mut rng = ChaCha8Rng::seed_from_u64(24);
-    let compact = batch_into(&mut rng, &m.spec, 20, GraphBatch::compact(&m.spec, m.spec.slots.len()));
+    let compact = batch_into(
+        &mut rng,
+        &m.spec,
+        20,
+        GraphBatch::compact(&m.spec, m.spec.slots.len()),
+    );
     // Robots sit at shuffled positions in the full batch and are packed out of the compact one.
-    assert!(full.node_mask.iter().sum::<f32>() == compact.node_mask.iter().sum::<f32>() && full.len == compact.len);
+    assert!(
+        full.node_mask.iter().sum::<f32>() == compact.node_mask.iter().sum::<f32>()
+            && full.len == compact.len
+    );
     let dev = device::inference();
-    let embed = |b: &GraphBatch| m.encoder.forward(GraphInput::from_batch(b, &dev)).embedding.into_data().try_to_vec::<f32>().unwrap();
+    let embed = |b: &GraphBatch| {
+        m.encoder
+            .forward(GraphInput::from_batch(b, &dev))
+            .embedding
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    };
     let e = max_err(&embed(&full), &embed(&compact));
     assert!(e <= 1e-5, "compact vs full: {e}");
 }
@@ -302,18 +409,45 @@ fn reward_model(m: Model) -> RewardModel {
         threshold_rule: "test".into(),
         goal_fraction: 0.1,
     };
-    RewardModel::new(m.spec, ActivityConfig::default(), params, goal, m.encoder, m.classifier, device::inference())
+    RewardModel::new(
+        m.spec,
+        ActivityConfig::default(),
+        params,
+        goal,
+        m.encoder,
+        m.classifier,
+        device::inference(),
+    )
 }
 
 fn assert_scores_close(got: &[FrameScore], want: &[FrameScore]) {
     assert_eq!(got.len(), want.len());
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!((g.reward - w.reward).abs() <= TOL, "frame {i}: reward {} vs {}", g.reward, w.reward);
-        assert!((g.distance - w.distance).abs() <= TOL, "frame {i}: distance {} vs {}", g.distance, w.distance);
-        assert!((g.goal_prob - w.goal_prob).abs() <= TOL, "frame {i}: goal_prob {} vs {}", g.goal_prob, w.goal_prob);
+        assert!(
+            (g.reward - w.reward).abs() <= TOL,
+            "frame {i}: reward {} vs {}",
+            g.reward,
+            w.reward
+        );
+        assert!(
+            (g.distance - w.distance).abs() <= TOL,
+            "frame {i}: distance {} vs {}",
+            g.distance,
+            w.distance
+        );
+        assert!(
+            (g.goal_prob - w.goal_prob).abs() <= TOL,
+            "frame {i}: goal_prob {} vs {}",
+            g.goal_prob,
+            w.goal_prob
+        );
         // The goal bit may only differ when the probability sits on the threshold.
         if g.goal != w.goal {
-            assert!((w.goal_prob - 0.5).abs() <= TOL, "frame {i}: goal bit differs at p = {}", w.goal_prob);
+            assert!(
+                (w.goal_prob - 0.5).abs() <= TOL,
+                "frame {i}: goal bit differs at p = {}",
+                w.goal_prob
+            );
         }
     }
 }
@@ -346,7 +480,11 @@ fn warm_score_fast_does_not_allocate() {
     let mut out = Vec::new();
     rm.score_fast(&big, &mut scratch, &mut out); // warm-up
     let first = out.clone();
-    for (b, name) in [(&big, "same batch"), (&small, "smaller batch"), (&big, "same batch again")] {
+    for (b, name) in [
+        (&big, "same batch"),
+        (&small, "smaller batch"),
+        (&big, "same batch again"),
+    ] {
         let before = allocations();
         rm.score_fast(b, &mut scratch, &mut out);
         let n = allocations() - before;
@@ -366,16 +504,26 @@ fn gelu_and_exp_match_burn() {
     let want_gelu = gelu(t).into_data().try_to_vec::<f32>().unwrap();
     // Softmax arguments are ≤ 0 (shifted by the row maximum).
     let neg: Vec<f32> = xs.iter().map(|x| -7.0 * x.abs()).collect();
-    let want_exp = Tensor::<1>::from_data(TensorData::new(neg.clone(), [neg.len()]), &dev).exp().into_data().try_to_vec::<f32>().unwrap();
+    let want_exp = Tensor::<1>::from_data(TensorData::new(neg.clone(), [neg.len()]), &dev)
+        .exp()
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
     for isa in isas() {
         let mut got = vec![0.0; xs.len()];
         gordon_core::fast::testing::gelu(isa, &xs, &mut got);
         for ((&x, &g), &w) in xs.iter().zip(&got).zip(&want_gelu) {
-            assert!((g - w).abs() <= 1e-6 * w.abs().max(1.0), "{isa:?}: gelu({x}) = {g}, want {w}");
+            assert!(
+                (g - w).abs() <= 1e-6 * w.abs().max(1.0),
+                "{isa:?}: gelu({x}) = {g}, want {w}"
+            );
         }
         gordon_core::fast::testing::exp(isa, &neg, &mut got);
         for ((&x, &g), &w) in neg.iter().zip(&got).zip(&want_exp) {
-            assert!((g - w).abs() <= 4e-7 * w + 1e-37, "{isa:?}: exp({x}) = {g}, want {w}");
+            assert!(
+                (g - w).abs() <= 4e-7 * w + 1e-37,
+                "{isa:?}: exp({x}) = {g}, want {w}"
+            );
         }
     }
 }

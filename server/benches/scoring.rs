@@ -14,7 +14,14 @@ use prost::Message;
 
 fn frame(episode: &str, step: u64) -> proto::Frame {
     let x = 0.2 + 0.001 * (step % 500) as f32;
-    let obj = |id: &str, robot: bool, c: [f32; 2], h: f32| proto::Object { id: id.into(), class: id.into(), robot, center: c.to_vec(), half_extents: vec![h, h], orientation: vec![] };
+    let obj = |id: &str, robot: bool, c: [f32; 2], h: f32| proto::Object {
+        id: id.into(),
+        class: id.into(),
+        robot,
+        center: c.to_vec(),
+        half_extents: vec![h, h],
+        orientation: vec![],
+    };
     proto::Frame {
         episode_id: episode.into(),
         step,
@@ -34,7 +41,12 @@ fn scoring(c: &mut Criterion) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
     let registry = ModelRegistry::new(&root);
     registry.load_root();
-    let scorer = Scorer::new(Arc::new(registry), Limits::default(), EpisodeLimits::default(), Arc::new(Metrics::default()));
+    let scorer = Scorer::new(
+        Arc::new(registry),
+        Limits::default(),
+        EpisodeLimits::default(),
+        Arc::new(Metrics::default()),
+    );
     let mut group = c.benchmark_group("score_request");
     for batch in [1usize, 32, 256] {
         group.throughput(Throughput::Elements(batch as u64));
@@ -45,12 +57,21 @@ fn scoring(c: &mut Criterion) {
                 || {
                     let frames = (0..batch).map(|e| frame(&format!("e{e}"), step)).collect();
                     step += 1;
-                    proto::ScoreRequest { task: "stub-place1".into(), sequence: step, frames }.encode_to_vec()
+                    proto::ScoreRequest {
+                        task: "stub-place1".into(),
+                        sequence: step,
+                        frames,
+                    }
+                    .encode_to_vec()
                 },
                 |bytes| {
                     let req = proto::ScoreRequest::decode(bytes.as_slice()).expect("decode");
                     let resp = scorer.score(&req).expect("scored");
-                    assert!(resp.results[0].error.is_none(), "{:?}", resp.results[0].error);
+                    assert!(
+                        resp.results[0].error.is_none(),
+                        "{:?}",
+                        resp.results[0].error
+                    );
                     resp
                 },
                 BatchSize::SmallInput,

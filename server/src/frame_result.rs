@@ -93,12 +93,26 @@ mod tests {
             task_done: false,
             version: Bytes::from_static(b"12"),
             model_hash: Bytes::from_static(b"abcdef"),
-            error: Some(FrameError { field: "objects[1].center[0]".into(), reason: "not finite".into() }),
+            error: Some(FrameError {
+                field: "objects[1].center[0]".into(),
+                reason: "not finite".into(),
+            }),
             goal_streak: 3,
         };
         let theirs = Generated::decode(ours.encode_to_vec().as_slice()).unwrap();
-        assert_eq!((theirs.version.as_str(), theirs.model_hash.as_str(), theirs.subtask, theirs.goal_streak), ("12", "abcdef", 2, 3));
+        assert_eq!(
+            (
+                theirs.version.as_str(),
+                theirs.model_hash.as_str(),
+                theirs.subtask,
+                theirs.goal_streak
+            ),
+            ("12", "abcdef", 2, 3)
+        );
         assert_eq!(theirs.encode_to_vec(), ours.encode_to_vec());
-        assert_eq!(FrameResult::decode(theirs.encode_to_vec().as_slice()).unwrap(), ours);
+        assert_eq!(
+            FrameResult::decode(theirs.encode_to_vec().as_slice()).unwrap(),
+            ours
+        );
     }
 }

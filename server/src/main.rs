@@ -7,7 +7,11 @@ use clap::{Parser, Subcommand, ValueEnum};
 mod commands;
 
 #[derive(Parser, Debug)]
-#[command(name = "gordon", version, about = "GORDON: object-centric learned rewards for robot RL")]
+#[command(
+    name = "gordon",
+    version,
+    about = "GORDON: object-centric learned rewards for robot RL"
+)]
 struct Cli {
     /// Log format.
     #[arg(long, global = true, env = "GORDON_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
@@ -94,7 +98,11 @@ struct ServeArgs {
     #[arg(long, env = "GORDON_MAX_CONNECTION_AGE_S", default_value_t = 1800.0)]
     max_connection_age_s: f64,
     /// Streams still open on an aged connection are cut after this (seconds).
-    #[arg(long, env = "GORDON_MAX_CONNECTION_AGE_GRACE_S", default_value_t = 30.0)]
+    #[arg(
+        long,
+        env = "GORDON_MAX_CONNECTION_AGE_GRACE_S",
+        default_value_t = 30.0
+    )]
     max_connection_age_grace_s: f64,
     /// On SIGTERM, report NOT_SERVING this long (seconds) before refusing new connections.
     #[arg(long, env = "GORDON_DRAIN_DELAY_S", default_value_t = 0.0)]
@@ -110,7 +118,10 @@ fn seconds(name: &str, v: f64) -> anyhow::Result<std::time::Duration> {
 
 fn admin_token(file: Option<&std::path::Path>) -> anyhow::Result<Option<String>> {
     let token = match file {
-        Some(f) => Some(std::fs::read_to_string(f).map_err(|e| anyhow::anyhow!("--admin-token-file {}: {e}", f.display()))?),
+        Some(f) => Some(
+            std::fs::read_to_string(f)
+                .map_err(|e| anyhow::anyhow!("--admin-token-file {}: {e}", f.display()))?,
+        ),
         None => std::env::var("GORDON_ADMIN_TOKEN").ok(),
     };
     match token.map(|t| t.trim().to_string()) {
@@ -129,7 +140,10 @@ impl ServeArgs {
             admin_listen: self.admin_listen,
             metrics_listen: self.metrics_listen,
             max_message_bytes: self.max_message_bytes,
-            limits: Limits { max_frames: self.max_frames_per_request, ..Limits::default() },
+            limits: Limits {
+                max_frames: self.max_frames_per_request,
+                ..Limits::default()
+            },
             batcher: BatcherConfig {
                 max_batch_frames: self.max_batch_frames.max(1),
                 max_delay: std::time::Duration::from_micros(self.max_batch_delay_us),
@@ -147,7 +161,10 @@ impl ServeArgs {
             keepalive_interval: seconds("keepalive-s", self.keepalive_s)?,
             keepalive_timeout: seconds("keepalive-timeout-s", self.keepalive_timeout_s)?,
             max_connection_age: seconds("max-connection-age-s", self.max_connection_age_s)?,
-            max_connection_age_grace: seconds("max-connection-age-grace-s", self.max_connection_age_grace_s)?,
+            max_connection_age_grace: seconds(
+                "max-connection-age-grace-s",
+                self.max_connection_age_grace_s,
+            )?,
             drain_delay: seconds("drain-delay-s", self.drain_delay_s)?,
             shutdown_grace: seconds("shutdown-grace-s", self.shutdown_grace_s)?,
         })
@@ -159,7 +176,10 @@ fn init_tracing(format: LogFormat) {
     let filter = EnvFilter::try_from_env("GORDON_LOG").unwrap_or_else(|_| EnvFilter::new("info"));
     // Logs go to stderr: stdout carries the `listening on` line and command output.
     use std::io::IsTerminal;
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(std::io::stderr().is_terminal());
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal());
     match format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),
@@ -176,7 +196,9 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(args) => commands::eval::run(args),
         Command::BenchLoad(args) => commands::bench_load::run(args),
         Command::Serve(args) => {
-            let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()?;
             let cfg = args.config()?;
             rt.block_on(gordon::service::run(cfg))
         }

@@ -35,7 +35,14 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn request(episodes: usize, step: u64) -> proto::ScoreRequest {
-    let obj = |id: &str, robot: bool, c: [f32; 2], h: f32| proto::Object { id: id.into(), class: id.into(), robot, center: c.to_vec(), half_extents: vec![h, h], orientation: vec![] };
+    let obj = |id: &str, robot: bool, c: [f32; 2], h: f32| proto::Object {
+        id: id.into(),
+        class: id.into(),
+        robot,
+        center: c.to_vec(),
+        half_extents: vec![h, h],
+        orientation: vec![],
+    };
     let frames = (0..episodes)
         .map(|e| {
             let x = 0.2 + 0.002 * step as f32 + 0.0001 * e as f32;
@@ -44,12 +51,21 @@ fn request(episodes: usize, step: u64) -> proto::ScoreRequest {
                 step,
                 reset: step == 0,
                 subtask: None,
-                objects: vec![obj("gripper", true, [x, 0.4], 0.03), obj("red_block", false, [x, 0.3], 0.025), obj("blue_block", false, [0.6, 0.2], 0.025), obj("red_region", false, [0.8, 0.8], 0.1)],
+                objects: vec![
+                    obj("gripper", true, [x, 0.4], 0.03),
+                    obj("red_block", false, [x, 0.3], 0.025),
+                    obj("blue_block", false, [0.6, 0.2], 0.025),
+                    obj("red_region", false, [0.8, 0.8], 0.1),
+                ],
                 end: false,
             }
         })
         .collect();
-    proto::ScoreRequest { task: "stub-place1".into(), sequence: step, frames }
+    proto::ScoreRequest {
+        task: "stub-place1".into(),
+        sequence: step,
+        frames,
+    }
 }
 
 fn allocations(scorer: &Scorer, req: &proto::ScoreRequest) -> usize {
@@ -65,7 +81,12 @@ fn allocations(scorer: &Scorer, req: &proto::ScoreRequest) -> usize {
 fn scoring_allocates_nothing_per_frame_once_warm() {
     let registry = ModelRegistry::new(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../models"));
     registry.load_root();
-    let scorer = Scorer::new(Arc::new(registry), Limits::default(), EpisodeLimits::default(), Arc::new(Metrics::default()));
+    let scorer = Scorer::new(
+        Arc::new(registry),
+        Limits::default(),
+        EpisodeLimits::default(),
+        Arc::new(Metrics::default()),
+    );
     // Warm-up: episodes created, buffers grown to the largest batch.
     for step in 0..3 {
         allocations(&scorer, &request(512, step));
@@ -79,6 +100,9 @@ fn scoring_allocates_nothing_per_frame_once_warm() {
     let (small, large) = (per_batch[2].1, per_batch[3].1);
     let per_frame = (large as f64 - small as f64) / (512.0 - 64.0);
     // Amortised growth of the per-batch maps is all that scales with the batch.
-    assert!(per_frame < 0.1, "{per_frame} allocations per frame: {per_batch:?}");
+    assert!(
+        per_frame < 0.1,
+        "{per_frame} allocations per frame: {per_batch:?}"
+    );
     assert!(small <= 200, "{per_batch:?}");
 }

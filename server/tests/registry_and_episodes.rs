@@ -32,7 +32,8 @@ fn copy_version(root: &Path, version: &str) {
         std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
     }
     let path = dst.join("manifest.json");
-    let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     m["version"] = serde_json::Value::String(version.into());
     std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
 }
@@ -47,11 +48,22 @@ fn paths_outside_the_models_root_are_refused() {
     copy_version(&outside, "9");
     #[cfg(unix)]
     std::os::unix::fs::symlink(outside.join("stub-place1/9"), dir.join("link")).unwrap();
-    for bad in ["../x/stub-place1/9", "/etc", "stub-place1/../stub-place1/1", "./stub-place1/1", "stub-place1/./1", "", "link"] {
+    for bad in [
+        "../x/stub-place1/9",
+        "/etc",
+        "stub-place1/../stub-place1/1",
+        "./stub-place1/1",
+        "stub-place1/./1",
+        "",
+        "link",
+    ] {
         let err = reg.load(bad, false).unwrap_err();
         assert!(matches!(err, RegistryError::PathRefused(_)), "{bad}: {err}");
     }
-    assert!(matches!(reg.load("stub-place1/2", false).unwrap_err(), RegistryError::NotFound(_)));
+    assert!(matches!(
+        reg.load("stub-place1/2", false).unwrap_err(),
+        RegistryError::NotFound(_)
+    ));
     assert_eq!(reg.active("stub-place1").unwrap().version, "1");
 }
 
@@ -62,29 +74,44 @@ fn versions_activate_roll_back_and_unload() {
     assert!(!reg.is_ready());
     let report = reg.load_root();
     assert!(reg.is_ready());
-    assert_eq!(report.loaded, vec![("stub-place1".to_string(), "1".to_string())]);
+    assert_eq!(
+        report.loaded,
+        vec![("stub-place1".to_string(), "1".to_string())]
+    );
     let v1 = reg.active("stub-place1").unwrap();
 
     copy_version(&dir, "2");
     let v2 = reg.load("stub-place1/2", false).unwrap();
     assert_ne!(v1.hash, v2.hash);
-    assert!(Arc::ptr_eq(&reg.active("stub-place1").unwrap(), &v1), "load without activate keeps the active version");
+    assert!(
+        Arc::ptr_eq(&reg.active("stub-place1").unwrap(), &v1),
+        "load without activate keeps the active version"
+    );
     // Loading the same bundle again is a no-op.
     assert!(Arc::ptr_eq(&reg.load("stub-place1/2", false).unwrap(), &v2));
 
     reg.activate("stub-place1", "2").unwrap();
     assert!(Arc::ptr_eq(&reg.active("stub-place1").unwrap(), &v2));
-    assert!(matches!(reg.unload("stub-place1", "2").unwrap_err(), RegistryError::Precondition(_)));
+    assert!(matches!(
+        reg.unload("stub-place1", "2").unwrap_err(),
+        RegistryError::Precondition(_)
+    ));
     reg.rollback("stub-place1").unwrap();
     assert!(Arc::ptr_eq(&reg.active("stub-place1").unwrap(), &v1));
-    assert!(matches!(reg.rollback("stub-place1").unwrap_err(), RegistryError::Precondition(_)));
+    assert!(matches!(
+        reg.rollback("stub-place1").unwrap_err(),
+        RegistryError::Precondition(_)
+    ));
     assert!(Arc::ptr_eq(&reg.unload("stub-place1", "2").unwrap(), &v2));
     assert_eq!(reg.snapshot().tasks["stub-place1"].versions.len(), 1);
 
     // A corrupt bundle is refused and changes nothing.
     copy_version(&dir, "3");
     std::fs::write(dir.join("stub-place1/3/goal.safetensors"), b"not a tensor").unwrap();
-    assert!(matches!(reg.load("stub-place1/3", true).unwrap_err(), RegistryError::Invalid(_)));
+    assert!(matches!(
+        reg.load("stub-place1/3", true).unwrap_err(),
+        RegistryError::Invalid(_)
+    ));
     assert!(Arc::ptr_eq(&reg.active("stub-place1").unwrap(), &v1));
 }
 
@@ -93,16 +120,28 @@ fn episode_store_evicts_lru_and_idle_and_remembers_why() {
     let reg = ModelRegistry::new(&bundled());
     reg.load_root();
     let model = reg.active("stub-place1").unwrap();
-    let limits = EpisodeLimits { max_episodes: 3, max_bytes: usize::MAX, idle_ttl: Duration::from_secs(10) };
+    let limits = EpisodeLimits {
+        max_episodes: 3,
+        max_bytes: usize::MAX,
+        idle_ttl: Duration::from_secs(10),
+    };
     let mut store = EpisodeStore::new(limits);
     let t0 = Instant::now();
     for (k, id) in ["a", "b", "c"].into_iter().enumerate() {
-        store.insert("t", id, EpisodeState::new(model.clone(), 0, t0 + Duration::from_millis(k as u64)));
+        store.insert(
+            "t",
+            id,
+            EpisodeState::new(model.clone(), 0, t0 + Duration::from_millis(k as u64)),
+        );
     }
     let per = store.bytes() / 3;
     assert!(per > 0);
     store.get_mut("t", "a").unwrap().last_seen = t0 + Duration::from_millis(5);
-    store.insert("t", "d", EpisodeState::new(model.clone(), 0, t0 + Duration::from_millis(6)));
+    store.insert(
+        "t",
+        "d",
+        EpisodeState::new(model.clone(), 0, t0 + Duration::from_millis(6)),
+    );
     assert_eq!(store.len(), 3);
     assert!(store.get_mut("t", "b").is_none());
     assert_eq!(store.eviction("t", "b"), Some(Eviction::Capacity));
@@ -116,7 +155,11 @@ fn episode_store_evicts_lru_and_idle_and_remembers_why() {
     assert_eq!(store.take_evictions(), [3, 0]);
 
     // A memory budget of two episodes caps the count at two.
-    let mut store = EpisodeStore::new(EpisodeLimits { max_episodes: 100, max_bytes: 2 * per, idle_ttl: Duration::from_secs(10) });
+    let mut store = EpisodeStore::new(EpisodeLimits {
+        max_episodes: 100,
+        max_bytes: 2 * per,
+        idle_ttl: Duration::from_secs(10),
+    });
     for id in ["a", "b", "c", "d"] {
         store.insert("t", id, EpisodeState::new(model.clone(), 0, Instant::now()));
     }
@@ -132,20 +175,25 @@ fn scene_frames(episode: &str, n: usize) -> Vec<proto::Frame> {
     (0..n)
         .map(|i| {
             let x = 0.1 + 0.01 * i as f32;
-            let obj = |id: &str, class: &str, robot: bool, c: [f32; 2], h: [f32; 2]| proto::Object {
-                id: id.into(),
-                class: class.into(),
-                robot,
-                center: c.to_vec(),
-                half_extents: h.to_vec(),
-                orientation: vec![],
-            };
+            let obj =
+                |id: &str, class: &str, robot: bool, c: [f32; 2], h: [f32; 2]| proto::Object {
+                    id: id.into(),
+                    class: class.into(),
+                    robot,
+                    center: c.to_vec(),
+                    half_extents: h.to_vec(),
+                    orientation: vec![],
+                };
             proto::Frame {
                 episode_id: episode.into(),
                 step: i as u64,
                 reset: i == 0,
                 subtask: None,
-                objects: vec![obj("gripper", "gripper", true, [x, 0.3], [0.03, 0.03]), obj("red_block", "red_block", false, [x, 0.2], [0.025, 0.025]), obj("red_region", "red_region", false, [0.7, 0.7], [0.1, 0.1])],
+                objects: vec![
+                    obj("gripper", "gripper", true, [x, 0.3], [0.03, 0.03]),
+                    obj("red_block", "red_block", false, [x, 0.2], [0.025, 0.025]),
+                    obj("red_region", "red_region", false, [0.7, 0.7], [0.1, 0.1]),
+                ],
                 end: false,
             }
         })
@@ -158,16 +206,32 @@ fn a_batch_of_requests_scores_exactly_like_one_request_at_a_time() {
     let make = || {
         let reg = ModelRegistry::new(&bundled());
         reg.load_root();
-        Scorer::new(Arc::new(reg), limits.clone(), EpisodeLimits::default(), Arc::new(Metrics::default()))
+        Scorer::new(
+            Arc::new(reg),
+            limits.clone(),
+            EpisodeLimits::default(),
+            Arc::new(Metrics::default()),
+        )
     };
     let classes = make().describe("stub-place1").unwrap().classes;
-    assert!(classes.iter().any(|c| c == "red_block") && classes.iter().any(|c| c == "gripper"), "{classes:?}");
+    assert!(
+        classes.iter().any(|c| c == "red_block") && classes.iter().any(|c| c == "gripper"),
+        "{classes:?}"
+    );
     let reqs: Vec<proto::ScoreRequest> = (0..6)
         .map(|k| {
             let frames = scene_frames(&format!("e{}", k % 3), 30);
             // Requests 0-2 hold the first 15 frames of e0..e2, 3-5 the rest.
-            let part = if k < 3 { frames[..15].to_vec() } else { frames[15..].to_vec() };
-            proto::ScoreRequest { task: "stub-place1".into(), sequence: k, frames: part }
+            let part = if k < 3 {
+                frames[..15].to_vec()
+            } else {
+                frames[15..].to_vec()
+            };
+            proto::ScoreRequest {
+                task: "stub-place1".into(),
+                sequence: k,
+                frames: part,
+            }
         })
         .collect();
     let one_by_one: Vec<_> = {
@@ -177,13 +241,23 @@ fn a_batch_of_requests_scores_exactly_like_one_request_at_a_time() {
     let batched: Vec<_> = {
         let s = make();
         let refs: Vec<&proto::ScoreRequest> = reqs.iter().collect();
-        s.score_batch(&refs).into_iter().map(Result::unwrap).collect()
+        s.score_batch(&refs)
+            .into_iter()
+            .map(Result::unwrap)
+            .collect()
     };
     assert_eq!(one_by_one, batched);
-    assert!(one_by_one.iter().flat_map(|r| &r.results).all(|r| r.error.is_none()));
+    assert!(one_by_one
+        .iter()
+        .flat_map(|r| &r.results)
+        .all(|r| r.error.is_none()));
     // One bad request in a batch fails alone.
     let s = make();
-    let bad = proto::ScoreRequest { task: "nope".into(), sequence: 9, frames: scene_frames("z", 1) };
+    let bad = proto::ScoreRequest {
+        task: "nope".into(),
+        sequence: 9,
+        frames: scene_frames("z", 1),
+    };
     let out = s.score_batch(&[&reqs[0], &bad, &reqs[3]]);
     assert!(out[0].is_ok() && out[1].is_err() && out[2].is_ok());
 }

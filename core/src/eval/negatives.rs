@@ -66,10 +66,19 @@ pub struct NegativeSet {
 
 impl NegativeSet {
     /// Reads `dir`'s kinds; `fresh` keeps only the successes of `fresh_data` (read from `fresh_source`).
-    pub fn read(dir: &Path, fresh_data: &Dataset, fresh_source: &Path) -> Result<Self, NegativesError> {
+    pub fn read(
+        dir: &Path,
+        fresh_data: &Dataset,
+        fresh_source: &Path,
+    ) -> Result<Self, NegativesError> {
         let kinds = read_kinds(dir)?;
         let fresh = successes_of(fresh_data, fresh_source)?;
-        Ok(Self { dir: dir.into(), fresh_source: fresh_source.into(), fresh, kinds })
+        Ok(Self {
+            dir: dir.into(),
+            fresh_source: fresh_source.into(),
+            fresh,
+            kinds,
+        })
     }
 }
 
@@ -79,7 +88,10 @@ pub fn successes_of(data: &Dataset, source: &Path) -> Result<Dataset, NegativesE
     if episodes.is_empty() {
         return Err(NegativesError::NoFresh(source.into()));
     }
-    Ok(Dataset { episodes, box_dim: data.box_dim })
+    Ok(Dataset {
+        episodes,
+        box_dim: data.box_dim,
+    })
 }
 
 /// Every `*.jsonl` of `dir` (sorted by name), one kind each, named by its file stem.
@@ -90,8 +102,14 @@ pub fn read_kinds(dir: &Path) -> Result<Vec<NegativeKind>, NegativesError> {
     if !dir.is_dir() {
         return Err(NegativesError::NotADir(dir.into()));
     }
-    let rd = std::fs::read_dir(dir).map_err(|source| DatasetError::Io { path: dir.into(), source })?;
-    let mut files: Vec<PathBuf> = rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "jsonl")).collect();
+    let rd = std::fs::read_dir(dir).map_err(|source| DatasetError::Io {
+        path: dir.into(),
+        source,
+    })?;
+    let mut files: Vec<PathBuf> = rd
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "jsonl"))
+        .collect();
     files.sort();
     if files.is_empty() {
         return Err(NegativesError::NoKinds(dir.into()));
@@ -102,7 +120,10 @@ pub fn read_kinds(dir: &Path) -> Result<Vec<NegativeKind>, NegativesError> {
 /// One kind file. Being in the negatives directory makes an episode a negative: only an
 /// explicit `success: true` on its last frame is refused.
 pub fn read_kind(path: &Path) -> Result<NegativeKind, NegativesError> {
-    let text = std::fs::read_to_string(path).map_err(|source| DatasetError::Io { path: path.into(), source })?;
+    let text = std::fs::read_to_string(path).map_err(|source| DatasetError::Io {
+        path: path.into(),
+        source,
+    })?;
     if text.trim().is_empty() {
         return Err(NegativesError::EmptyKind(path.into()));
     }
@@ -111,12 +132,22 @@ pub fn read_kind(path: &Path) -> Result<NegativeKind, NegativesError> {
     let mut data = reader.finish(path)?;
     for ep in &mut data.episodes {
         if ep.frames.last().and_then(|f| f.success) == Some(true) {
-            return Err(NegativesError::Success { path: path.into(), episode: ep.id.clone() });
+            return Err(NegativesError::Success {
+                path: path.into(),
+                episode: ep.id.clone(),
+            });
         }
         ep.success = false;
     }
-    let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-    Ok(NegativeKind { name, file: path.into(), data })
+    let name = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Ok(NegativeKind {
+        name,
+        file: path.into(),
+        data,
+    })
 }
 
 /// One episode's per-frame scores under one variant.
@@ -292,7 +323,11 @@ pub struct SetInfo {
 
 impl SetInfo {
     fn of(source: &Path, data: &Dataset) -> Self {
-        Self { source: source.into(), episodes: data.episodes.len(), frames: data.episodes.iter().map(|e| e.len()).sum() }
+        Self {
+            source: source.into(),
+            episodes: data.episodes.len(),
+            frames: data.episodes.iter().map(|e| e.len()).sum(),
+        }
     }
 }
 
@@ -310,7 +345,11 @@ impl NegativesReport {
         Self {
             dir: set.dir.clone(),
             fresh: SetInfo::of(&set.fresh_source, &set.fresh),
-            kinds: set.kinds.iter().map(|k| (k.name.clone(), SetInfo::of(&k.file, &k.data))).collect(),
+            kinds: set
+                .kinds
+                .iter()
+                .map(|k| (k.name.clone(), SetInfo::of(&k.file, &k.data)))
+                .collect(),
             variants: BTreeMap::new(),
         }
     }
@@ -325,11 +364,17 @@ pub(crate) struct Views {
 
 impl Views {
     fn new(data: &Dataset, noise: &DetectionNoise) -> Self {
-        Self { clean: data.clone(), noisy: noise.apply(data) }
+        Self {
+            clean: data.clone(),
+            noisy: noise.apply(data),
+        }
     }
 
     fn cleared(&self) -> Self {
-        Self { clean: without_robot_flags(&self.clean), noisy: without_robot_flags(&self.noisy) }
+        Self {
+            clean: without_robot_flags(&self.clean),
+            noisy: without_robot_flags(&self.noisy),
+        }
     }
 }
 
@@ -342,12 +387,26 @@ pub(crate) struct Prepared {
 
 impl Prepared {
     pub(crate) fn new(set: &NegativeSet, noise: &DetectionNoise) -> Self {
-        Self { fresh: Views::new(&set.fresh, noise), kinds: set.kinds.iter().map(|k| (k.name.clone(), Views::new(&k.data, noise))).collect() }
+        Self {
+            fresh: Views::new(&set.fresh, noise),
+            kinds: set
+                .kinds
+                .iter()
+                .map(|k| (k.name.clone(), Views::new(&k.data, noise)))
+                .collect(),
+        }
     }
 
     /// A copy with every robot flag cleared (the robot-included ablation's input).
     pub(crate) fn cleared(&self) -> Self {
-        Self { fresh: self.fresh.cleared(), kinds: self.kinds.iter().map(|(n, v)| (n.clone(), v.cleared())).collect() }
+        Self {
+            fresh: self.fresh.cleared(),
+            kinds: self
+                .kinds
+                .iter()
+                .map(|(n, v)| (n.clone(), v.cleared()))
+                .collect(),
+        }
     }
 
     /// Every frame valid for a model's scene (vocabulary, dimension, object count).
@@ -356,7 +415,14 @@ impl Prepared {
         for (what, data) in all.flat_map(|v| [("", &v.clean), ("noisy ", &v.noisy)]) {
             for ep in &data.episodes {
                 for f in &ep.frames {
-                    spec.check(&f.objects).map_err(|e| format!("{}: {what}episode '{}' step {}: {e}", ep.source.display(), ep.id, f.step))?;
+                    spec.check(&f.objects).map_err(|e| {
+                        format!(
+                            "{}: {what}episode '{}' step {}: {e}",
+                            ep.source.display(),
+                            ep.id,
+                            f.step
+                        )
+                    })?;
                 }
             }
         }
@@ -365,18 +431,28 @@ impl Prepared {
 }
 
 /// Every negatives number of one variant, `score` giving an episode's per-frame scores.
-pub(crate) fn evaluate_variant(set: &Prepared, goal_fraction: f32, score: impl Fn(&Episode) -> EpisodeScores) -> VariantNegatives {
+pub(crate) fn evaluate_variant(
+    set: &Prepared,
+    goal_fraction: f32,
+    score: impl Fn(&Episode) -> EpisodeScores,
+) -> VariantNegatives {
     let all = |d: &Dataset| d.episodes.iter().map(&score).collect::<Vec<_>>();
     let (fresh_clean, fresh_noisy) = (all(&set.fresh.clean), all(&set.fresh.noisy));
     let kinds = set
         .kinds
         .iter()
         .map(|(name, v)| {
-            let m = CleanNoisy { clean: kind_metrics(&fresh_clean, &all(&v.clean)), noisy: kind_metrics(&fresh_noisy, &all(&v.noisy)) };
+            let m = CleanNoisy {
+                clean: kind_metrics(&fresh_clean, &all(&v.clean)),
+                noisy: kind_metrics(&fresh_noisy, &all(&v.noisy)),
+            };
             (name.clone(), m)
         })
         .collect();
-    let fresh = CleanNoisy { clean: fresh_metrics(&fresh_clean, goal_fraction), noisy: fresh_metrics(&fresh_noisy, goal_fraction) };
+    let fresh = CleanNoisy {
+        clean: fresh_metrics(&fresh_clean, goal_fraction),
+        noisy: fresh_metrics(&fresh_noisy, goal_fraction),
+    };
     VariantNegatives { fresh, kinds }
 }
 
@@ -388,7 +464,11 @@ mod tests {
     use crate::{Bundle, TrainConfig};
 
     fn scores(id: &str, dense: &[f64], goal: Option<&[bool]>) -> EpisodeScores {
-        EpisodeScores { id: id.into(), dense: dense.to_vec(), goal: goal.map(|g| g.to_vec()) }
+        EpisodeScores {
+            id: id.into(),
+            dense: dense.to_vec(),
+            goal: goal.map(|g| g.to_vec()),
+        }
     }
 
     #[test]
@@ -402,21 +482,35 @@ mod tests {
         assert_eq!(end_win(&[1.0], &[]), None);
         // Only the final frame counts: a negative that ends lower loses whatever came before.
         let fresh = [scores("s", &[-9.0, -1.0], None)];
-        let neg = [scores("n", &[0.0, -2.0], None), scores("m", &[-5.0, -1.0], None)];
+        let neg = [
+            scores("n", &[0.0, -2.0], None),
+            scores("m", &[-5.0, -1.0], None),
+        ];
         assert_eq!(kind_metrics(&fresh, &neg).end_win, Some(0.75));
     }
 
     #[test]
     fn goal_fp_counts_episodes_on_which_the_bonus_ever_fires() {
         let f = false;
-        let neg = [scores("a", &[0.0; 3], Some(&[f, f, true])), scores("b", &[0.0; 3], Some(&[f, f, f])), scores("c", &[0.0; 3], Some(&[true, f, f]))];
+        let neg = [
+            scores("a", &[0.0; 3], Some(&[f, f, true])),
+            scores("b", &[0.0; 3], Some(&[f, f, f])),
+            scores("c", &[0.0; 3], Some(&[true, f, f])),
+        ];
         let (fp, ids) = goal_fp(&neg).unwrap();
         assert!((fp - 2.0 / 3.0).abs() < 1e-12);
         assert_eq!(ids, vec!["a".to_string(), "c".to_string()]);
-        assert_eq!(goal_fp(&[scores("a", &[0.0], None)]), None, "no classifier: no goal_fp");
+        assert_eq!(
+            goal_fp(&[scores("a", &[0.0], None)]),
+            None,
+            "no classifier: no goal_fp"
+        );
         assert_eq!(goal_fp(&[]), None);
         let m = kind_metrics(&[scores("s", &[-1.0; 3], None)], &neg);
-        assert_eq!(m.goal_fp_episodes.as_deref(), Some(&["a".to_string(), "c".to_string()][..]));
+        assert_eq!(
+            m.goal_fp_episodes.as_deref(),
+            Some(&["a".to_string(), "c".to_string()][..])
+        );
         assert_eq!((m.mean_return, m.episodes), (0.0, 3));
     }
 
@@ -431,18 +525,31 @@ mod tests {
         a[98] = false;
         let mut b = vec![false; 10];
         b[3] = true; // fires, but not in its final frame
-        let fresh = [scores("a", &[0.0; 100], Some(&a)), scores("b", &[0.0; 10], Some(&b))];
+        let fresh = [
+            scores("a", &[0.0; 100], Some(&a)),
+            scores("b", &[0.0; 10], Some(&b)),
+        ];
         let (recall, fires) = goal_recall(&fresh, 0.03).unwrap();
         assert!((recall - (2.0 / 3.0) / 2.0).abs() < 1e-12, "{recall}");
         assert_eq!(fires, 0.5);
         assert_eq!(goal_recall(&[scores("a", &[0.0], None)], 0.03), None);
-        let m = fresh_metrics(&[scores("up", &[-3.0, -2.0, -1.0], None), scores("down", &[-1.0, -2.0, -3.0], None)], 0.03);
-        assert_eq!((m.spearman_mean, m.spearman_min, m.mean_return), (0.0, -1.0, -6.0));
+        let m = fresh_metrics(
+            &[
+                scores("up", &[-3.0, -2.0, -1.0], None),
+                scores("down", &[-1.0, -2.0, -3.0], None),
+            ],
+            0.03,
+        );
+        assert_eq!(
+            (m.spearman_mean, m.spearman_min, m.mean_return),
+            (0.0, -1.0, -6.0)
+        );
         assert_eq!((m.goal_recall, m.goal_fires_episodes), (None, None));
     }
 
     fn tmp(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("gordon-negatives-{}-{name}", std::process::id()));
+        let d =
+            std::env::temp_dir().join(format!("gordon-negatives-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&d);
         std::fs::create_dir_all(&d).unwrap();
         d
@@ -455,23 +562,46 @@ mod tests {
         let d = tmp("bad");
         let e = read_kinds(&d.join("nope")).unwrap_err().to_string();
         assert!(e.ends_with("nope: no such directory"), "{e}");
-        assert!(read_kinds(&d).unwrap_err().to_string().ends_with("no <kind>.jsonl files"));
+        assert!(read_kinds(&d)
+            .unwrap_err()
+            .to_string()
+            .ends_with("no <kind>.jsonl files"));
         std::fs::write(d.join("arm_only.jsonl"), LINE.replace('E', "x") + "\n").unwrap();
         std::fs::write(d.join("misplaced.jsonl"), "\n").unwrap();
         let e = read_kinds(&d).unwrap_err().to_string();
         assert!(e.contains("misplaced.jsonl: empty"), "{e}");
-        assert!(read_kinds(&d.join("arm_only.jsonl")).unwrap_err().to_string().contains("not a directory"));
-        let won = format!("{}\n{}", LINE, LINE.replace("\"step\":0", "\"step\":1").replace("]}]}", "]}],\"success\":true}"));
+        assert!(read_kinds(&d.join("arm_only.jsonl"))
+            .unwrap_err()
+            .to_string()
+            .contains("not a directory"));
+        let won = format!(
+            "{}\n{}",
+            LINE,
+            LINE.replace("\"step\":0", "\"step\":1")
+                .replace("]}]}", "]}],\"success\":true}")
+        );
         std::fs::write(d.join("misplaced.jsonl"), won).unwrap();
         let e = read_kinds(&d).unwrap_err().to_string();
-        assert!(e.contains("misplaced.jsonl: episode 'E' is a success"), "{e}");
+        assert!(
+            e.contains("misplaced.jsonl: episode 'E' is a success"),
+            "{e}"
+        );
         // Without a success flag, an episode of a negatives file is a negative.
         std::fs::write(d.join("misplaced.jsonl"), LINE.to_string() + "\n").unwrap();
         let kinds = read_kinds(&d).unwrap();
-        assert_eq!(kinds.iter().map(|k| k.name.as_str()).collect::<Vec<_>>(), ["arm_only", "misplaced"]);
-        assert!(kinds.iter().flat_map(|k| &k.data.episodes).all(|e| !e.success));
+        assert_eq!(
+            kinds.iter().map(|k| k.name.as_str()).collect::<Vec<_>>(),
+            ["arm_only", "misplaced"]
+        );
+        assert!(kinds
+            .iter()
+            .flat_map(|k| &k.data.episodes)
+            .all(|e| !e.success));
         let only_failures = kinds[0].data.clone();
-        assert!(matches!(NegativeSet::read(&d, &only_failures, Path::new("val")), Err(NegativesError::NoFresh(_))));
+        assert!(matches!(
+            NegativeSet::read(&d, &only_failures, Path::new("val")),
+            Err(NegativesError::NoFresh(_))
+        ));
         std::fs::remove_dir_all(&d).unwrap();
     }
 
@@ -484,16 +614,37 @@ mod tests {
     /// the red region (`moves`), or the block never moves (arm only).
     fn placement(id: &str, dx: f32, moves: bool) -> Episode {
         let (block0, region, grip0) = ([0.3 + dx, 0.3], [0.5 + dx, 0.78], [0.5, 0.5]);
-        let lerp = |a: [f32; 2], b: [f32; 2], t: f32| [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t];
+        let lerp =
+            |a: [f32; 2], b: [f32; 2], t: f32| [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t];
         let frames = (0..48)
             .map(|t| {
-                let gripper = if t < 12 { lerp(grip0, block0, t as f32 / 12.0) } else { lerp(block0, region, ((t - 12) as f32 / 30.0).min(1.0)) };
+                let gripper = if t < 12 {
+                    lerp(grip0, block0, t as f32 / 12.0)
+                } else {
+                    lerp(block0, region, ((t - 12) as f32 / 30.0).min(1.0))
+                };
                 let block = if moves && t >= 12 { gripper } else { block0 };
-                let objects = vec![obj("gripper", true, gripper, 0.04), obj("red_block", false, block, 0.03), obj("blue_block", false, [0.75, 0.35], 0.03), obj("red_region", false, region, 0.08)];
-                DatasetFrame { episode: id.into(), step: t, objects, stages: Default::default(), success: Some(moves) }
+                let objects = vec![
+                    obj("gripper", true, gripper, 0.04),
+                    obj("red_block", false, block, 0.03),
+                    obj("blue_block", false, [0.75, 0.35], 0.03),
+                    obj("red_region", false, region, 0.08),
+                ];
+                DatasetFrame {
+                    episode: id.into(),
+                    step: t,
+                    objects,
+                    stages: Default::default(),
+                    success: Some(moves),
+                }
             })
             .collect();
-        Episode { id: id.into(), source: PathBuf::from(format!("{id}.jsonl")), frames, success: moves }
+        Episode {
+            id: id.into(),
+            source: PathBuf::from(format!("{id}.jsonl")),
+            frames,
+            success: moves,
+        }
     }
 
     fn stub_bundle() -> Bundle {
@@ -505,14 +656,37 @@ mod tests {
     fn bundled_model_ranks_placements_above_arm_only_and_is_deterministic() {
         let bundle = stub_bundle();
         let model = &bundle.model;
-        let fresh = Dataset { episodes: (0..3).map(|i| placement(&format!("s{i}"), 0.05 * i as f32, true)).collect(), box_dim: 2 };
-        let arm = Dataset { episodes: (0..3).map(|i| placement(&format!("a{i}"), 0.05 * i as f32, false)).collect(), box_dim: 2 };
-        let set = NegativeSet { dir: "neg".into(), fresh_source: "val".into(), fresh, kinds: vec![NegativeKind { name: "arm_only".into(), file: "arm_only.jsonl".into(), data: arm }] };
+        let fresh = Dataset {
+            episodes: (0..3)
+                .map(|i| placement(&format!("s{i}"), 0.05 * i as f32, true))
+                .collect(),
+            box_dim: 2,
+        };
+        let arm = Dataset {
+            episodes: (0..3)
+                .map(|i| placement(&format!("a{i}"), 0.05 * i as f32, false))
+                .collect(),
+            box_dim: 2,
+        };
+        let set = NegativeSet {
+            dir: "neg".into(),
+            fresh_source: "val".into(),
+            fresh,
+            kinds: vec![NegativeKind {
+                name: "arm_only".into(),
+                file: "arm_only.jsonl".into(),
+                data: arm,
+            }],
+        };
         let prepared = Prepared::new(&set, &DetectionNoise::default());
         prepared.check(&model.scene).unwrap();
         let ep = &set.fresh.episodes[0];
         assert_eq!(model_scores(model, ep).dense, dense_reward(model, ep));
-        let run = || evaluate_variant(&prepared, model.params.goal_fraction, |ep| model_scores(model, ep));
+        let run = || {
+            evaluate_variant(&prepared, model.params.goal_fraction, |ep| {
+                model_scores(model, ep)
+            })
+        };
         let r = run();
         assert_eq!(r, run(), "same inputs and seed, same numbers");
         let arm_only = &r.kinds["arm_only"];
@@ -527,18 +701,48 @@ mod tests {
     #[test]
     fn evaluate_reports_negatives_only_when_asked() {
         let bundle = stub_bundle();
-        let val = Dataset { episodes: vec![placement("s", 0.0, true), placement("f", 0.1, false)], box_dim: 2 };
-        let kinds = vec![NegativeKind { name: "arm_only".into(), file: "arm_only.jsonl".into(), data: Dataset { episodes: vec![placement("a", 0.0, false)], box_dim: 2 } }];
-        let set = NegativeSet { dir: "neg".into(), fresh_source: "val".into(), fresh: successes_of(&val, Path::new("val")).unwrap(), kinds };
+        let val = Dataset {
+            episodes: vec![placement("s", 0.0, true), placement("f", 0.1, false)],
+            box_dim: 2,
+        };
+        let kinds = vec![NegativeKind {
+            name: "arm_only".into(),
+            file: "arm_only.jsonl".into(),
+            data: Dataset {
+                episodes: vec![placement("a", 0.0, false)],
+                box_dim: 2,
+            },
+        }];
+        let set = NegativeSet {
+            dir: "neg".into(),
+            fresh_source: "val".into(),
+            fresh: successes_of(&val, Path::new("val")).unwrap(),
+            kinds,
+        };
         let cfg = TrainConfig::default();
-        let input = |negatives| EvalInput { train: &val, val: &val, model: Some((&bundle.model, serde_json::json!({}))), cfg: &cfg, noise: DetectionNoise::default(), variants: &[Variant::Ours], negatives, progress: false };
+        let input = |negatives| EvalInput {
+            train: &val,
+            val: &val,
+            model: Some((&bundle.model, serde_json::json!({}))),
+            cfg: &cfg,
+            noise: DetectionNoise::default(),
+            variants: &[Variant::Ours],
+            negatives,
+            progress: false,
+        };
         let plain = serde_json::to_value(evaluate(input(None)).unwrap().report).unwrap();
         assert!(plain.get("negatives").is_none());
         let with = serde_json::to_value(evaluate(input(Some(&set))).unwrap().report).unwrap();
-        assert_eq!(with["variants"], plain["variants"], "the existing numbers are unchanged");
+        assert_eq!(
+            with["variants"], plain["variants"],
+            "the existing numbers are unchanged"
+        );
         assert_eq!(with["negatives"]["fresh"]["episodes"], 1);
         let m = &with["negatives"]["variants"]["ours"]["kinds"]["arm_only"];
-        assert!(m["clean"]["end_win"].is_number() && m["noisy"]["goal_fp"].is_number(), "{m}");
+        assert!(
+            m["clean"]["end_win"].is_number() && m["noisy"]["goal_fp"].is_number(),
+            "{m}"
+        );
         // A negative the model cannot read is refused naming its file.
         let mut bad = set.clone();
         bad.kinds[0].data.episodes[0].frames[3].objects[1].class = "green_block".into();

@@ -54,7 +54,10 @@ impl FastEncoder {
         let (num_classes, ce) = (eshape[0], eshape[1]);
         let (win, bin, k_in, hidden) = w.linear("input");
         assert!(k_in > ce, "input layer narrower than the class embedding");
-        assert!(heads > 0 && hidden % heads == 0, "hidden {hidden} is not a multiple of heads {heads}");
+        assert!(
+            heads > 0 && hidden % heads == 0,
+            "hidden {hidden} is not a multiple of heads {heads}"
+        );
         let geometry = k_in - ce;
         let bin = bin.unwrap_or_else(|| vec![0.0; hidden]);
         let mut class_table = vec![0.0f32; num_classes * hidden];
@@ -70,7 +73,10 @@ impl FastEncoder {
         }
         let geo_w = win[ce * hidden..].to_vec();
         let mut layers: Vec<Layer> = Vec::new();
-        while w.opt(&format!("layers.{}.query.weight", layers.len())).is_some() {
+        while w
+            .opt(&format!("layers.{}.query.weight", layers.len()))
+            .is_some()
+        {
             let p = format!("layers.{}", layers.len());
             let (q, qb, _, _) = w.linear(&format!("{p}.query"));
             let (k, kb, _, _) = w.linear(&format!("{p}.key"));
@@ -79,17 +85,29 @@ impl FastEncoder {
             let mut wqkv = vec![0.0f32; h * 3 * h];
             for r in 0..h {
                 for (part, m) in [&q, &k, &v].into_iter().enumerate() {
-                    wqkv[r * 3 * h + part * h..r * 3 * h + (part + 1) * h].copy_from_slice(&m[r * h..(r + 1) * h]);
+                    wqkv[r * 3 * h + part * h..r * 3 * h + (part + 1) * h]
+                        .copy_from_slice(&m[r * h..(r + 1) * h]);
                 }
             }
             let zeros = vec![0.0f32; h];
-            let bqkv: Vec<f32> = [qb, kb, vb].iter().flat_map(|b| b.as_deref().unwrap_or(&zeros).to_vec()).collect();
+            let bqkv: Vec<f32> = [qb, kb, vb]
+                .iter()
+                .flat_map(|b| b.as_deref().unwrap_or(&zeros).to_vec())
+                .collect();
             let (we, eb, ek, en) = w.linear(&format!("{p}.edge"));
-            assert!((1..=MAX_EDGE_FEATURES).contains(&ek) && en == h, "edge projection must be [E <= {MAX_EDGE_FEATURES}, {h}], not [{ek}, {en}]");
-            assert!(layers.first().is_none_or(|l| l.we.len() == ek), "layers disagree on the edge width");
+            assert!(
+                (1..=MAX_EDGE_FEATURES).contains(&ek) && en == h,
+                "edge projection must be [E <= {MAX_EDGE_FEATURES}, {h}], not [{ek}, {en}]"
+            );
+            assert!(
+                layers.first().is_none_or(|l| l.we.len() == ek),
+                "layers disagree on the edge width"
+            );
             let norm = |n: &str| {
                 let g = w.get(&format!("{p}.{n}.gamma")).1.to_vec();
-                let b = w.opt(&format!("{p}.{n}.beta")).map_or_else(|| vec![0.0; h], |b| b.to_vec());
+                let b = w
+                    .opt(&format!("{p}.{n}.beta"))
+                    .map_or_else(|| vec![0.0; h], |b| b.to_vec());
                 (g, b)
             };
             layers.push(Layer {
@@ -150,7 +168,11 @@ impl FastEncoder {
     pub fn embed(&self, batch: &GraphBatch, scratch: &mut Scratch, out: &mut [f32]) {
         let (b, n) = (batch.len, batch.nodes);
         assert_eq!(out.len(), b * self.embedding, "out must be [B, D]");
-        assert_eq!(2 * batch.box_dim, self.geometry, "batch box_dim does not match the encoder");
+        assert_eq!(
+            2 * batch.box_dim,
+            self.geometry,
+            "batch box_dim does not match the encoder"
+        );
         assert!(
             batch.class_ids.len() == b * n
                 && batch.node_mask.len() == b * n
@@ -177,7 +199,14 @@ impl FastEncoder {
 
     /// Graphs `g0..g1` of `bt` into `out: [g1 − g0, D]`.
     #[inline(always)]
-    fn chunk<K: Kernel>(&self, bt: &GraphBatch, g0: usize, g1: usize, s: &mut Scratch, out: &mut [f32]) {
+    fn chunk<K: Kernel>(
+        &self,
+        bt: &GraphBatch,
+        g0: usize,
+        g1: usize,
+        s: &mut Scratch,
+        out: &mut [f32],
+    ) {
         let (n, h, geo) = (bt.nodes, self.hidden, self.geometry);
         let ng = g1 - g0;
         // Real nodes of each graph, in order.
@@ -199,7 +228,21 @@ impl FastEncoder {
         }
         s.rows.push(s.idx.len());
         let m = s.idx.len();
-        let Scratch { x, qkv, agg, mid, tmp, et, att, pooled, hid, rows, idx, eoff, .. } = s;
+        let Scratch {
+            x,
+            qkv,
+            agg,
+            mid,
+            tmp,
+            et,
+            att,
+            pooled,
+            hid,
+            rows,
+            idx,
+            eoff,
+            ..
+        } = s;
         let (rows, idx, eoff) = (&rows[..], &idx[..], &eoff[..]);
         let x = x.get(m * h);
         let qkv = qkv.get(m * 3 * h);
@@ -243,12 +286,56 @@ impl FastEncoder {
         }
 
         for l in &self.layers {
-            K::gemm(&Gemm { m, a: x, lda: h, w: &l.qkv, res: None, act: Act::None }, qkv, 3 * h);
+            K::gemm(
+                &Gemm {
+                    m,
+                    a: x,
+                    lda: h,
+                    w: &l.qkv,
+                    res: None,
+                    act: Act::None,
+                },
+                qkv,
+                3 * h,
+            );
             self.attention::<K>(l, qkv, agg, rows, eoff, (et, eo), att);
-            K::gemm(&Gemm { m, a: agg, lda: h, w: &l.out, res: Some((x, h)), act: Act::None }, tmp, h);
+            K::gemm(
+                &Gemm {
+                    m,
+                    a: agg,
+                    lda: h,
+                    w: &l.out,
+                    res: Some((x, h)),
+                    act: Act::None,
+                },
+                tmp,
+                h,
+            );
             kernels::layer_norm(tmp, x, h, &l.ln1.0, &l.ln1.1, LN_EPS);
-            K::gemm(&Gemm { m, a: x, lda: h, w: &l.mlp_in, res: None, act: Act::Gelu }, mid, 2 * h);
-            K::gemm(&Gemm { m, a: mid, lda: 2 * h, w: &l.mlp_out, res: Some((x, h)), act: Act::None }, tmp, h);
+            K::gemm(
+                &Gemm {
+                    m,
+                    a: x,
+                    lda: h,
+                    w: &l.mlp_in,
+                    res: None,
+                    act: Act::Gelu,
+                },
+                mid,
+                2 * h,
+            );
+            K::gemm(
+                &Gemm {
+                    m,
+                    a: mid,
+                    lda: 2 * h,
+                    w: &l.mlp_out,
+                    res: Some((x, h)),
+                    act: Act::None,
+                },
+                tmp,
+                h,
+            );
             kernels::layer_norm(tmp, x, h, &l.ln2.0, &l.ln2.1, LN_EPS);
         }
 
@@ -270,8 +357,30 @@ impl FastEncoder {
             }
         }
         let hid = hid.get(ng * h);
-        K::gemm(&Gemm { m: ng, a: pooled, lda: h, w: &self.head_in, res: None, act: Act::Relu }, hid, h);
-        K::gemm(&Gemm { m: ng, a: hid, lda: h, w: &self.head_out, res: None, act: Act::None }, out, self.embedding);
+        K::gemm(
+            &Gemm {
+                m: ng,
+                a: pooled,
+                lda: h,
+                w: &self.head_in,
+                res: None,
+                act: Act::Relu,
+            },
+            hid,
+            h,
+        );
+        K::gemm(
+            &Gemm {
+                m: ng,
+                a: hid,
+                lda: h,
+                w: &self.head_out,
+                res: None,
+                act: Act::None,
+            },
+            out,
+            self.embedding,
+        );
     }
 
     /// Masked multi-head attention with edge terms, per graph, vectorised over query nodes
@@ -294,7 +403,10 @@ impl FastEncoder {
         let ld = 3 * h;
         let inv_sqrt_dh = 1.0 / (dh as f32).sqrt();
         let m = *rows.last().unwrap();
-        let nmax = (0..rows.len() - 1).map(|g| rows[g + 1] - rows[g]).max().unwrap_or(0);
+        let nmax = (0..rows.len() - 1)
+            .map(|g| rows[g + 1] - rows[g])
+            .max()
+            .unwrap_or(0);
         assert!(qkv.len() >= m * ld && agg.len() >= m * h && att.len() >= dh * L + nmax * L);
         let (qt, lt) = att.split_at_mut(dh * L);
         let (qt, lt) = (qt.as_mut_ptr(), lt.as_mut_ptr());
@@ -307,20 +419,38 @@ impl FastEncoder {
             }
             let np = nn.div_ceil(L) * L;
             let ne = l.we.len();
-            let eg: [*const f32; MAX_EDGE_FEATURES] = std::array::from_fn(|c| if c < ne { et[c * eo + eoff[gi]..c * eo + eoff[gi] + nn * np].as_ptr() } else { std::ptr::null() });
+            let eg: [*const f32; MAX_EDGE_FEATURES] = std::array::from_fn(|c| {
+                if c < ne {
+                    et[c * eo + eoff[gi]..c * eo + eoff[gi] + nn * np].as_ptr()
+                } else {
+                    std::ptr::null()
+                }
+            });
             // SAFETY: every pointer below stays inside the slices bounded above: rows
             // r0..r0+nn of qkv / agg, nn·np edge entries, dh·16 + nn·16 floats of att.
             unsafe {
                 let row = |r: usize| qkv.as_ptr().add((r0 + r) * ld);
                 for hd in 0..heads {
                     let off = hd * dh;
-                    let we: [&[f32]; MAX_EDGE_FEATURES] = std::array::from_fn(|c| if c < ne { &l.we[c][off..off + dh] } else { &[][..] });
+                    let we: [&[f32]; MAX_EDGE_FEATURES] = std::array::from_fn(|c| {
+                        if c < ne {
+                            &l.we[c][off..off + dh]
+                        } else {
+                            &[][..]
+                        }
+                    });
                     let be = &l.be[off..off + dh];
                     for ib in (0..nn).step_by(L) {
                         let ni = L.min(nn - ib);
                         let block: u16 = if ni == L { u16::MAX } else { (1u16 << ni) - 1 };
                         // Valid keys of the block's queries: real, not the query itself.
-                        let valid = |j: usize| if (ib..ib + L).contains(&j) { block & !(1u16 << (j - ib)) } else { block };
+                        let valid = |j: usize| {
+                            if (ib..ib + L).contains(&j) {
+                                block & !(1u16 << (j - ib))
+                            } else {
+                                block
+                            }
+                        };
                         // Qt[d][i]: the block's queries, transposed (lanes past the block 0).
                         for li in 0..L {
                             let q = row(ib + li.min(ni - 1)).add(off);
@@ -331,7 +461,8 @@ impl FastEncoder {
                         }
                         // u_c = q · W_e[c], q · b_e: two chains each (even / odd d).
                         let z = K::vsplat(0.0);
-                        let (mut u, mut ub, mut v, mut vb) = ([z; MAX_EDGE_FEATURES], z, [z; MAX_EDGE_FEATURES], z);
+                        let (mut u, mut ub, mut v, mut vb) =
+                            ([z; MAX_EDGE_FEATURES], z, [z; MAX_EDGE_FEATURES], z);
                         let mut d = 0;
                         while d + 1 < dh {
                             let (qa, qb) = (K::vload(qt.add(d * L)), K::vload(qt.add((d + 1) * L)));
@@ -408,12 +539,24 @@ impl FastEncoder {
                         for i0 in (0..ni).step_by(4) {
                             let nr = 4.min(ni - i0);
                             let lis = [0, 1, 2, 3].map(|t| i0 + t.min(nr - 1));
-                            let init = |li: usize, d: usize| (0..ne).rev().fold(ssa[li] * be[d], |acc, c| K::madd(sa[c][li], we[c][d], acc));
+                            let init = |li: usize, d: usize| {
+                                (0..ne).rev().fold(ssa[li] * be[d], |acc, c| {
+                                    K::madd(sa[c][li], we[c][d], acc)
+                                })
+                            };
                             let mut dc = 0;
                             while dc + 16 <= dh {
                                 let wb = K::vload(be[dc..].as_ptr());
                                 let mut acc = lis.map(|li| {
-                                    (0..ne).rev().fold(K::vmul(K::vsplat(ssa[li]), wb), |acc, c| K::vfma(K::vsplat(sa[c][li]), K::vload(we[c][dc..].as_ptr()), acc))
+                                    (0..ne)
+                                        .rev()
+                                        .fold(K::vmul(K::vsplat(ssa[li]), wb), |acc, c| {
+                                            K::vfma(
+                                                K::vsplat(sa[c][li]),
+                                                K::vload(we[c][dc..].as_ptr()),
+                                                acc,
+                                            )
+                                        })
                                 });
                                 for j in 0..nn {
                                     let v = K::vload(row(j).add(2 * h + off + dc));
@@ -424,7 +567,10 @@ impl FastEncoder {
                                     acc[3] = K::vfma(K::vsplat(*ar.add(lis[3])), v, acc[3]);
                                 }
                                 for (t, acc) in acc.iter().enumerate().take(nr) {
-                                    K::vstore(agg.as_mut_ptr().add((r0 + ib + i0 + t) * h + off + dc), *acc);
+                                    K::vstore(
+                                        agg.as_mut_ptr().add((r0 + ib + i0 + t) * h + off + dc),
+                                        *acc,
+                                    );
                                 }
                                 dc += 16;
                             }
@@ -434,7 +580,11 @@ impl FastEncoder {
                                 for d in dc..dh {
                                     let mut acc = init(li, d);
                                     for j in 0..nn {
-                                        acc = K::madd(*lt.add(j * L + li), *row(j).add(2 * h + off + d), acc);
+                                        acc = K::madd(
+                                            *lt.add(j * L + li),
+                                            *row(j).add(2 * h + off + d),
+                                            acc,
+                                        );
                                     }
                                     *o.add(d) = acc;
                                 }

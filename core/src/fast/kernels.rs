@@ -30,7 +30,8 @@ impl Isa {
     pub fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
         {
-            let avx2 = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+            let avx2 = std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma");
             if avx2 && std::arch::is_x86_feature_detected!("avx512f") {
                 return Isa::Avx512;
             }
@@ -84,7 +85,9 @@ impl ABuf {
 
     pub(crate) fn as_slice(&self) -> &[f32] {
         // SAFETY: as in `get`.
-        unsafe { std::slice::from_raw_parts(self.lines.as_ptr() as *const f32, self.lines.len() * 16) }
+        unsafe {
+            std::slice::from_raw_parts(self.lines.as_ptr() as *const f32, self.lines.len() * 16)
+        }
     }
 
     /// Floats held.
@@ -129,7 +132,12 @@ impl Packed {
             assert_eq!(bias.len(), n, "bias shape");
             bd[..n].copy_from_slice(bias);
         }
-        Self { k, n, data, bias: b }
+        Self {
+            k,
+            n,
+            data,
+            bias: b,
+        }
     }
 
     fn panels(&self) -> usize {
@@ -173,7 +181,10 @@ impl Gemm<'_> {
         assert!(self.a.len() >= (m - 1) * self.lda + k, "gemm lhs too short");
         assert!(c.len() >= (m - 1) * ldc + n, "gemm output too short");
         if let Some((r, ldr)) = self.res {
-            assert!(ldr >= n && r.len() >= (m - 1) * ldr + n, "gemm residual too short");
+            assert!(
+                ldr >= n && r.len() >= (m - 1) * ldr + n,
+                "gemm residual too short"
+            );
         }
     }
 }
@@ -216,7 +227,14 @@ const EXP_C1: f32 = 0.693359375;
 #[allow(clippy::excessive_precision)]
 const EXP_C2: f32 = -2.12194440e-4;
 #[allow(clippy::excessive_precision)]
-const EXP_P: [f32; 6] = [1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1];
+const EXP_P: [f32; 6] = [
+    1.9875691500e-4,
+    1.3981999507e-3,
+    8.3334519073e-3,
+    4.1665795894e-2,
+    1.6666665459e-1,
+    5.0000001201e-1,
+];
 
 /// `erf` by Eigen's / XLA's rational approximation (absolute error < 2e-7, clamped to ±4).
 #[inline(always)]
@@ -316,7 +334,9 @@ unsafe fn ukr_portable<const MR: usize, const FMA: bool>(
 pub(crate) fn gemm_portable<const FMA: bool>(g: &Gemm, c: &mut [f32], ldc: usize) {
     g.check(c, ldc);
     let (k, n) = (g.w.k, g.w.n);
-    let (res, ldr) = g.res.map_or((std::ptr::null(), 0), |(r, l)| (r.as_ptr(), l));
+    let (res, ldr) = g
+        .res
+        .map_or((std::ptr::null(), 0), |(r, l)| (r.as_ptr(), l));
     let mut i = 0;
     while i < g.m {
         let mr = MR_PORTABLE.min(g.m - i);
@@ -326,14 +346,26 @@ pub(crate) fn gemm_portable<const FMA: bool>(g: &Gemm, c: &mut [f32], ldc: usize
             // columns 32p..32p+ncols.
             unsafe {
                 let a = g.a.as_ptr().add(i * g.lda);
-                let r = if res.is_null() { res } else { res.add(i * ldr + p * NR) };
+                let r = if res.is_null() {
+                    res
+                } else {
+                    res.add(i * ldr + p * NR)
+                };
                 let cc = c.as_mut_ptr().add(i * ldc + p * NR);
                 let (b, bias) = (g.w.panel(p), g.w.bias_panel(p));
                 match mr {
-                    4 => ukr_portable::<4, FMA>(k, a, g.lda, b, bias, r, ldr, cc, ldc, ncols, g.act),
-                    3 => ukr_portable::<3, FMA>(k, a, g.lda, b, bias, r, ldr, cc, ldc, ncols, g.act),
-                    2 => ukr_portable::<2, FMA>(k, a, g.lda, b, bias, r, ldr, cc, ldc, ncols, g.act),
-                    _ => ukr_portable::<1, FMA>(k, a, g.lda, b, bias, r, ldr, cc, ldc, ncols, g.act),
+                    4 => {
+                        ukr_portable::<4, FMA>(k, a, g.lda, b, bias, r, ldr, cc, ldc, ncols, g.act)
+                    }
+                    3 => {
+                        ukr_portable::<3, FMA>(k, a, g.lda, b, bias, r, ldr, cc, ldc, ncols, g.act)
+                    }
+                    2 => {
+                        ukr_portable::<2, FMA>(k, a, g.lda, b, bias, r, ldr, cc, ldc, ncols, g.act)
+                    }
+                    _ => {
+                        ukr_portable::<1, FMA>(k, a, g.lda, b, bias, r, ldr, cc, ldc, ncols, g.act)
+                    }
                 }
             }
         }
@@ -375,8 +407,14 @@ mod avx512 {
             Act::None => v,
             Act::Relu => _mm512_max_ps(v, _mm512_setzero_ps()),
             Act::Gelu => {
-                let e = erf(_mm512_mul_ps(v, _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2)));
-                _mm512_mul_ps(_mm512_mul_ps(_mm512_set1_ps(0.5), v), _mm512_add_ps(_mm512_set1_ps(1.0), e))
+                let e = erf(_mm512_mul_ps(
+                    v,
+                    _mm512_set1_ps(std::f32::consts::FRAC_1_SQRT_2),
+                ));
+                _mm512_mul_ps(
+                    _mm512_mul_ps(_mm512_set1_ps(0.5), v),
+                    _mm512_add_ps(_mm512_set1_ps(1.0), e),
+                )
             }
         }
     }
@@ -414,8 +452,18 @@ mod avx512 {
             ap = ap.add(1);
             bp = bp.add(NR);
         }
-        let m0: __mmask16 = if ncols >= 16 { 0xffff } else { ((1u32 << ncols) - 1) as u16 };
-        let m1: __mmask16 = if ncols >= 32 { 0xffff } else if ncols > 16 { ((1u32 << (ncols - 16)) - 1) as u16 } else { 0 };
+        let m0: __mmask16 = if ncols >= 16 {
+            0xffff
+        } else {
+            ((1u32 << ncols) - 1) as u16
+        };
+        let m1: __mmask16 = if ncols >= 32 {
+            0xffff
+        } else if ncols > 16 {
+            ((1u32 << (ncols - 16)) - 1) as u16
+        } else {
+            0
+        };
         for i in 0..MR {
             let (mut v0, mut v1) = (c0[i], c1[i]);
             if !res.is_null() {
@@ -435,14 +483,20 @@ mod avx512 {
     pub(super) unsafe fn gemm(g: &Gemm, c: &mut [f32], ldc: usize) {
         g.check(c, ldc);
         let (k, n) = (g.w.k, g.w.n);
-        let (res, ldr) = g.res.map_or((std::ptr::null(), 0), |(r, l)| (r.as_ptr(), l));
+        let (res, ldr) = g
+            .res
+            .map_or((std::ptr::null(), 0), |(r, l)| (r.as_ptr(), l));
         let mut i = 0;
         while i < g.m {
             let mr = MR_AVX512.min(g.m - i);
             for p in 0..g.w.panels() {
                 let ncols = NR.min(n - p * NR);
                 let a = g.a.as_ptr().add(i * g.lda);
-                let r = if res.is_null() { res } else { res.add(i * ldr + p * NR) };
+                let r = if res.is_null() {
+                    res
+                } else {
+                    res.add(i * ldr + p * NR)
+                };
                 let cc = c.as_mut_ptr().add(i * ldc + p * NR);
                 let (b, bias) = (g.w.panel(p), g.w.bias_panel(p));
                 macro_rules! call {
@@ -632,17 +686,26 @@ mod avx512_kernel {
         unsafe fn vexp(x: __m512) -> __m512 {
             // As the scalar `exp`: n = round(x·log2 e), r = x − n·ln2 (two parts), degree-6
             // polynomial, then scale by 2ⁿ.
-            let x = _mm512_max_ps(_mm512_min_ps(x, _mm512_set1_ps(88.7)), _mm512_set1_ps(-87.3));
-            let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
-                x,
-                _mm512_set1_ps(std::f32::consts::LOG2_E),
-            ));
-            let r = _mm512_fmadd_ps(n, _mm512_set1_ps(-EXP_C2), _mm512_fmadd_ps(n, _mm512_set1_ps(-EXP_C1), x));
+            let x = _mm512_max_ps(
+                _mm512_min_ps(x, _mm512_set1_ps(88.7)),
+                _mm512_set1_ps(-87.3),
+            );
+            let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+                _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)),
+            );
+            let r = _mm512_fmadd_ps(
+                n,
+                _mm512_set1_ps(-EXP_C2),
+                _mm512_fmadd_ps(n, _mm512_set1_ps(-EXP_C1), x),
+            );
             let mut y = _mm512_set1_ps(EXP_P[0]);
             for &c in &EXP_P[1..] {
                 y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(c));
             }
-            let y = _mm512_add_ps(_mm512_fmadd_ps(y, _mm512_mul_ps(r, r), r), _mm512_set1_ps(1.0));
+            let y = _mm512_add_ps(
+                _mm512_fmadd_ps(y, _mm512_mul_ps(r, r), r),
+                _mm512_set1_ps(1.0),
+            );
             _mm512_scalef_ps(y, n)
         }
     }
@@ -744,13 +807,25 @@ fn sq_dev(x: &[f32], mean: f32) -> f32 {
             acc[j] += d * d;
         }
     }
-    hsum16(acc) + chunks.remainder().iter().map(|v| (v - mean) * (v - mean)).sum::<f32>()
+    hsum16(acc)
+        + chunks
+            .remainder()
+            .iter()
+            .map(|v| (v - mean) * (v - mean))
+            .sum::<f32>()
 }
 
 /// Burn's LayerNorm on each `h`-wide row of `x` (stride `h`) into `y`: biased variance,
 /// `(x − μ) / √(σ² + ε) · γ + β`.
 #[inline(always)]
-pub(crate) fn layer_norm(x: &[f32], y: &mut [f32], h: usize, gamma: &[f32], beta: &[f32], eps: f32) {
+pub(crate) fn layer_norm(
+    x: &[f32],
+    y: &mut [f32],
+    h: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+) {
     for (xr, yr) in x.chunks_exact(h).zip(y.chunks_exact_mut(h)) {
         let mean = sum(xr) / h as f32;
         let var = sq_dev(xr, mean) / h as f32;
@@ -773,5 +848,10 @@ pub(crate) fn sum_products(a: &[f32], b: &[f32]) -> f32 {
             acc[j] += x[j] * y[j];
         }
     }
-    hsum16(acc) + ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum::<f32>()
+    hsum16(acc)
+        + ca.remainder()
+            .iter()
+            .zip(cb.remainder())
+            .map(|(x, y)| x * y)
+            .sum::<f32>()
 }

@@ -67,10 +67,21 @@ impl Scratch {
 
     /// Floats currently held (for memory accounting).
     pub fn floats(&self) -> usize {
-        [&self.x, &self.qkv, &self.agg, &self.mid, &self.tmp, &self.et, &self.att, &self.pooled, &self.hid, &self.cls]
-            .iter()
-            .map(|b| b.capacity())
-            .sum::<usize>()
+        [
+            &self.x,
+            &self.qkv,
+            &self.agg,
+            &self.mid,
+            &self.tmp,
+            &self.et,
+            &self.att,
+            &self.pooled,
+            &self.hid,
+            &self.cls,
+        ]
+        .iter()
+        .map(|b| b.capacity())
+        .sum::<usize>()
             + self.z.capacity()
             + self.probs.capacity()
     }
@@ -86,9 +97,13 @@ impl Weights {
             .into_iter()
             .map(|t| {
                 let name = t.name.clone();
-                let data = burn::store::bridge::into_data(t).unwrap_or_else(|e| panic!("parameter {name}: {e:?}"));
+                let data = burn::store::bridge::into_data(t)
+                    .unwrap_or_else(|e| panic!("parameter {name}: {e:?}"));
                 let shape = data.shape().to_vec();
-                let values = data.convert::<f32>().try_to_vec::<f32>().unwrap_or_else(|e| panic!("parameter {name}: {e:?}"));
+                let values = data
+                    .convert::<f32>()
+                    .try_to_vec::<f32>()
+                    .unwrap_or_else(|e| panic!("parameter {name}: {e:?}"));
                 (name, (shape, values))
             })
             .collect();
@@ -96,7 +111,10 @@ impl Weights {
     }
 
     pub(crate) fn get(&self, name: &str) -> (&[usize], &[f32]) {
-        let (s, v) = self.0.get(name).unwrap_or_else(|| panic!("fast path: no parameter {name}"));
+        let (s, v) = self
+            .0
+            .get(name)
+            .unwrap_or_else(|| panic!("fast path: no parameter {name}"));
         (s, v)
     }
 
@@ -108,7 +126,12 @@ impl Weights {
     pub(crate) fn linear(&self, prefix: &str) -> (Vec<f32>, Option<Vec<f32>>, usize, usize) {
         let (shape, w) = self.get(&format!("{prefix}.weight"));
         assert_eq!(shape.len(), 2, "{prefix}.weight is not a matrix");
-        (w.to_vec(), self.opt(&format!("{prefix}.bias")).map(|b| b.to_vec()), shape[0], shape[1])
+        (
+            w.to_vec(),
+            self.opt(&format!("{prefix}.bias")).map(|b| b.to_vec()),
+            shape[0],
+            shape[1],
+        )
     }
 
     pub(crate) fn packed(&self, prefix: &str) -> Packed {
@@ -132,8 +155,18 @@ impl FastClassifier {
         let w = Weights::of(classifier);
         let hidden = w.packed("hidden");
         let (lw, lb, k, n) = w.linear("logit");
-        assert!(k == hidden.n && n == 1, "classifier logit layer must be [{}, 1]", hidden.n);
-        Self { isa: Isa::detect(), embedding: hidden.k, hidden, logit_w: lw, logit_b: lb.map_or(0.0, |b| b[0]) }
+        assert!(
+            k == hidden.n && n == 1,
+            "classifier logit layer must be [{}, 1]",
+            hidden.n
+        );
+        Self {
+            isa: Isa::detect(),
+            embedding: hidden.k,
+            hidden,
+            logit_w: lw,
+            logit_b: lb.map_or(0.0, |b| b[0]),
+        }
     }
 
     /// Forces an instruction set (tests and benchmarks). Panics if the CPU lacks it.
@@ -156,7 +189,14 @@ impl FastClassifier {
             return;
         }
         let hbuf = scratch.cls.get(b * hd);
-        let g = Gemm { m: b, a: z, lda: d, w: &self.hidden, res: None, act: Act::Relu };
+        let g = Gemm {
+            m: b,
+            a: z,
+            lda: d,
+            w: &self.hidden,
+            res: None,
+            act: Act::Relu,
+        };
         dispatch!(self.isa, K => K::gemm(&g, hbuf, hd));
         for (o, h) in out.iter_mut().zip(hbuf.chunks_exact(hd)) {
             let logit = kernels::sum_products(h, &self.logit_w) + self.logit_b;
@@ -181,7 +221,14 @@ pub mod testing {
     pub fn gelu(isa: Isa, xs: &[f32], out: &mut [f32]) {
         assert!(isa.supported());
         let w = Packed::new(&[1.0], None, 1, 1);
-        let g = Gemm { m: xs.len(), a: xs, lda: 1, w: &w, res: None, act: Act::Gelu };
+        let g = Gemm {
+            m: xs.len(),
+            a: xs,
+            lda: 1,
+            w: &w,
+            res: None,
+            act: Act::Gelu,
+        };
         dispatch!(isa, K => K::gemm(&g, out, 1));
     }
 

@@ -17,7 +17,11 @@ pub struct ReconWeights {
 
 impl Default for ReconWeights {
     fn default() -> Self {
-        Self { lambda_box: 0.9, lambda_giou: 0.1, lambda_cls: 1.0 }
+        Self {
+            lambda_box: 0.9,
+            lambda_giou: 0.1,
+            lambda_cls: 1.0,
+        }
     }
 }
 
@@ -36,12 +40,18 @@ pub struct ReconTargets {
 /// Union and enclosing volume are clamped by 1e-6. Predicted extents enter as `|h|`.
 pub fn giou<const D: usize>(pred: Tensor<D>, target: Tensor<D>, box_dim: usize) -> Tensor<D> {
     let last = D - 1;
-    let split = |b: Tensor<D>| (b.clone().narrow(last, 0, box_dim), b.narrow(last, box_dim, box_dim).abs());
+    let split = |b: Tensor<D>| {
+        (
+            b.clone().narrow(last, 0, box_dim),
+            b.narrow(last, box_dim, box_dim).abs(),
+        )
+    };
     let (pc, ph) = split(pred);
     let (tc, th) = split(target);
     let (pmin, pmax) = (pc.clone() - ph.clone(), pc + ph.clone());
     let (tmin, tmax) = (tc.clone() - th.clone(), tc + th.clone());
-    let inter_side = (pmax.clone().min_pair(tmax.clone()) - pmin.clone().max_pair(tmin.clone())).clamp_min(0.0);
+    let inter_side =
+        (pmax.clone().min_pair(tmax.clone()) - pmin.clone().max_pair(tmin.clone())).clamp_min(0.0);
     let encl_side = pmax.max_pair(tmax) - pmin.min_pair(tmin);
     let inter = inter_side.prod_dim(last);
     let vp = ph.mul_scalar(2.0).prod_dim(last);
@@ -52,20 +62,31 @@ pub fn giou<const D: usize>(pred: Tensor<D>, target: Tensor<D>, box_dim: usize) 
 }
 
 /// Returns `(total, [l1, centroid, giou, cls])` with the total already weighted.
-pub fn reconstruction_loss(pred: &Reconstruction, target: &ReconTargets, box_dim: usize, w: ReconWeights) -> (Tensor<1>, [Tensor<1>; 4]) {
+pub fn reconstruction_loss(
+    pred: &Reconstruction,
+    target: &ReconTargets,
+    box_dim: usize,
+    w: ReconWeights,
+) -> (Tensor<1>, [Tensor<1>; 4]) {
     let present = target.present.clone();
     let count = present.clone().sum().clamp_min(1.0);
     let width = 2 * box_dim;
     let p3 = present.clone().unsqueeze_dim::<3>(2);
-    let l1 = ((pred.boxes.clone() - target.boxes.clone()).abs() * p3.clone()).sum() / count.clone().mul_scalar(width as f32);
+    let l1 = ((pred.boxes.clone() - target.boxes.clone()).abs() * p3.clone()).sum()
+        / count.clone().mul_scalar(width as f32);
     let dc = pred.boxes.clone().narrow(2, 0, box_dim) - target.boxes.clone().narrow(2, 0, box_dim);
-    let cent = ((dc.powi_scalar(2).sum_dim(2).add_scalar(1e-12)).sqrt() * p3.clone()).sum() / count.clone();
+    let cent = ((dc.powi_scalar(2).sum_dim(2).add_scalar(1e-12)).sqrt() * p3.clone()).sum()
+        / count.clone();
     let g = giou(pred.boxes.clone(), target.boxes.clone(), box_dim);
     let l_giou = ((g.neg().add_scalar(1.0)) * p3).sum() / count.clone();
     let logp = log_softmax(pred.class_logits.clone(), 2);
-    let picked = logp.gather(2, target.classes.clone().unsqueeze_dim::<3>(2)).squeeze_dim::<2>(2);
+    let picked = logp
+        .gather(2, target.classes.clone().unsqueeze_dim::<3>(2))
+        .squeeze_dim::<2>(2);
     let cls = (picked * present).sum().neg() / count;
-    let total = (l1.clone() + cent.clone()).mul_scalar(w.lambda_box) + l_giou.clone().mul_scalar(w.lambda_giou) + cls.clone().mul_scalar(w.lambda_cls);
+    let total = (l1.clone() + cent.clone()).mul_scalar(w.lambda_box)
+        + l_giou.clone().mul_scalar(w.lambda_giou)
+        + cls.clone().mul_scalar(w.lambda_cls);
     (total, [l1, cent, l_giou, cls])
 }
 
@@ -107,13 +128,25 @@ mod tests {
     #[test]
     fn giou_3d_hand_computed() {
         // Overlap: inter 1, union 15, enclosing 27 → 1/15 − 12/27.
-        let g = giou_of(cbox(&[0., 0., 0.], &[2., 2., 2.]), cbox(&[1., 1., 1.], &[3., 3., 3.]), 3);
+        let g = giou_of(
+            cbox(&[0., 0., 0.], &[2., 2., 2.]),
+            cbox(&[1., 1., 1.], &[3., 3., 3.]),
+            3,
+        );
         assert!((g - (1.0 / 15.0 - 12.0 / 27.0)).abs() < 1e-6, "{g}");
         // Disjoint along z: inter 0, union 2, enclosing 1·1·4 → −2/4.
-        let g = giou_of(cbox(&[0., 0., 0.], &[1., 1., 1.]), cbox(&[0., 0., 3.], &[1., 1., 4.]), 3);
+        let g = giou_of(
+            cbox(&[0., 0., 0.], &[1., 1., 1.]),
+            cbox(&[0., 0., 3.], &[1., 1., 4.]),
+            3,
+        );
         assert!((g + 0.5).abs() < 1e-6, "{g}");
         // Nested: 1/64.
-        let g = giou_of(cbox(&[0., 0., 0.], &[4., 4., 4.]), cbox(&[1., 1., 1.], &[2., 2., 2.]), 3);
+        let g = giou_of(
+            cbox(&[0., 0., 0.], &[4., 4., 4.]),
+            cbox(&[1., 1., 1.], &[2., 2., 2.]),
+            3,
+        );
         assert!((g - 1.0 / 64.0).abs() < 1e-6, "{g}");
     }
 }

@@ -30,9 +30,12 @@ pub fn tcc_loss(z: Tensor<3>, t: Tensor<2>, temperature: f32, variant: TccVarian
     let alpha = softmax(d1.mul_scalar(-scale), 3);
     let vs = z.clone().unsqueeze_dim::<4>(0).expand([b, b, f, d]);
     let soft = alpha.matmul(vs); // ṽ: [B_u, B_v, F, D]
-    // β_k back over U's frames.
+                                 // β_k back over U's frames.
     let us = z.reshape([b, 1, 1, f, d]);
-    let d2 = (soft.unsqueeze_dim::<5>(3) - us).powi_scalar(2).sum_dim(4).squeeze_dim::<4>(4);
+    let d2 = (soft.unsqueeze_dim::<5>(3) - us)
+        .powi_scalar(2)
+        .sum_dim(4)
+        .squeeze_dim::<4>(4);
     let beta = softmax(d2.mul_scalar(-scale), 3); // [B_u, B_v, F, F]
     let tk = t.clone().reshape([b, 1, 1, f]);
     let mu = (beta.clone() * tk.clone()).sum_dim(3).squeeze_dim::<3>(3); // [B_u, B_v, F]
@@ -41,13 +44,21 @@ pub fn tcc_loss(z: Tensor<3>, t: Tensor<2>, temperature: f32, variant: TccVarian
     let per_frame = match variant {
         TccVariant::RegressionMse => err,
         TccVariant::RegressionMseVar { lambda } => {
-            let var = (beta * (tk - mu.unsqueeze_dim::<4>(3)).powi_scalar(2)).sum_dim(3).squeeze_dim::<3>(3).clamp_min(1e-6);
+            let var = (beta * (tk - mu.unsqueeze_dim::<4>(3)).powi_scalar(2))
+                .sum_dim(3)
+                .squeeze_dim::<3>(3)
+                .clamp_min(1e-6);
             err / var.clone() + var.log().mul_scalar(lambda)
         }
     };
     // Exclude U = V pairs.
-    let off_diag = Tensor::<2>::eye(b, &per_frame.device()).neg().add_scalar(1.0).reshape([b, b, 1]);
-    (per_frame * off_diag).sum().div_scalar((b * (b - 1) * f) as f32)
+    let off_diag = Tensor::<2>::eye(b, &per_frame.device())
+        .neg()
+        .add_scalar(1.0)
+        .reshape([b, b, 1]);
+    (per_frame * off_diag)
+        .sum()
+        .div_scalar((b * (b - 1) * f) as f32)
 }
 
 #[cfg(test)]
@@ -71,9 +82,17 @@ mod tests {
                     continue;
                 }
                 for (i, ui) in u.iter().enumerate() {
-                    let alpha = softmax(&v.iter().map(|vj| -(ui - vj).powi(2) / (d * temp)).collect::<Vec<_>>());
+                    let alpha = softmax(
+                        &v.iter()
+                            .map(|vj| -(ui - vj).powi(2) / (d * temp))
+                            .collect::<Vec<_>>(),
+                    );
                     let soft: f64 = alpha.iter().zip(v).map(|(w, vj)| w * vj).sum();
-                    let beta = softmax(&u.iter().map(|uk| -(soft - uk).powi(2) / (d * temp)).collect::<Vec<_>>());
+                    let beta = softmax(
+                        &u.iter()
+                            .map(|uk| -(soft - uk).powi(2) / (d * temp))
+                            .collect::<Vec<_>>(),
+                    );
                     let mu: f64 = beta.iter().zip(&times[a]).map(|(w, t)| w * t).sum();
                     total += (times[a][i] - mu).powi(2);
                     count += 1.0;
@@ -93,13 +112,23 @@ mod tests {
         let z = Tensor::<3>::from_data(TensorData::new(flat, [2, 3, 1]), &device);
         let t = Tensor::<2>::from_data(TensorData::new(tflat, [2, 3]), &device);
         for temp in [0.1f32, 1.0] {
-            let got: f32 = tcc_loss(z.clone(), t.clone(), temp, TccVariant::RegressionMse).into_scalar();
+            let got: f32 =
+                tcc_loss(z.clone(), t.clone(), temp, TccVariant::RegressionMse).into_scalar();
             let want = by_hand(&seqs, &times, temp as f64);
-            assert!((got as f64 - want).abs() < 1e-5, "T={temp}: {got} vs {want}");
+            assert!(
+                (got as f64 - want).abs() < 1e-5,
+                "T={temp}: {got} vs {want}"
+            );
         }
         // A perfectly aligned, well separated pair regresses its own times: loss ≈ 0.
-        let z = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 10.0, 20.0, 0.0, 10.0, 20.0], [2, 3, 1]), &device);
-        let t = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 0.5, 1.0, 0.0, 0.5, 1.0], [2, 3]), &device);
+        let z = Tensor::<3>::from_data(
+            TensorData::new(vec![0.0f32, 10.0, 20.0, 0.0, 10.0, 20.0], [2, 3, 1]),
+            &device,
+        );
+        let t = Tensor::<2>::from_data(
+            TensorData::new(vec![0.0f32, 0.5, 1.0, 0.0, 0.5, 1.0], [2, 3]),
+            &device,
+        );
         let aligned: f32 = tcc_loss(z, t, 0.1, TccVariant::RegressionMse).into_scalar();
         assert!(aligned < 1e-6, "{aligned}");
     }

@@ -32,6 +32,8 @@ impl GoalClassifier {
     /// `[B, D]` → `[B]` logits.
     pub fn forward(&self, z: Tensor<2>) -> Tensor<1> {
         let [b, _] = z.dims();
-        self.logit.forward(relu(self.hidden.forward(z))).reshape([b])
+        self.logit
+            .forward(relu(self.hidden.forward(z)))
+            .reshape([b])
     }
 }

@@ -50,7 +50,11 @@ impl ReconstructionDecoderConfig {
         let lin = |i, o| LinearConfig::new(i, o).init(device);
         let h = self.hidden;
         ReconstructionDecoder {
-            queries: Initializer::Normal { mean: 0.0, std: 1.0 }.init([self.slots.max(1), h], device),
+            queries: Initializer::Normal {
+                mean: 0.0,
+                std: 1.0,
+            }
+            .init([self.slots.max(1), h], device),
             query: lin(h, h),
             key: lin(h, h),
             value: lin(h, h),
@@ -71,18 +75,33 @@ impl ReconstructionDecoder {
         let [b, n, h] = enc.nodes.dims();
         let s = self.queries.dims()[0];
         // Memory: [h̄, nodes…] with the pooled token always visible.
-        let memory = Tensor::cat(vec![enc.pooled.clone().unsqueeze_dim::<3>(1), enc.nodes.clone()], 1);
-        let visible = Tensor::cat(vec![Tensor::<2>::ones([b, 1], &node_mask.device()), node_mask], 1);
+        let memory = Tensor::cat(
+            vec![enc.pooled.clone().unsqueeze_dim::<3>(1), enc.nodes.clone()],
+            1,
+        );
+        let visible = Tensor::cat(
+            vec![Tensor::<2>::ones([b, 1], &node_mask.device()), node_mask],
+            1,
+        );
         let queries = self.queries.val().unsqueeze_dim::<3>(0).expand([b, s, h]);
         let q = split_heads(self.query.forward(queries.clone()), self.heads);
         let k = split_heads(self.key.forward(memory.clone()), self.heads);
         let v = split_heads(self.value.forward(memory), self.heads);
         let dh = h / self.heads;
         let logits = q.matmul(k.swap_dims(2, 3)).div_scalar((dh as f32).sqrt()); // [B, h, S, N+1]
-        let mask = visible.reshape([b, 1, 1, n + 1]).expand([b, self.heads, s, n + 1]);
+        let mask = visible
+            .reshape([b, 1, 1, n + 1])
+            .expand([b, self.heads, s, n + 1]);
         let attn = masked_softmax(logits, mask);
-        let y = self.norm1.forward(queries + self.out.forward(merge_heads(attn.matmul(v))));
-        let y = self.norm2.forward(y.clone() + self.mlp_out.forward(gelu(self.mlp_in.forward(y))));
-        Reconstruction { boxes: self.box_head.forward(y.clone()), class_logits: self.class_head.forward(y) }
+        let y = self
+            .norm1
+            .forward(queries + self.out.forward(merge_heads(attn.matmul(v))));
+        let y = self
+            .norm2
+            .forward(y.clone() + self.mlp_out.forward(gelu(self.mlp_in.forward(y))));
+        Reconstruction {
+            boxes: self.box_head.forward(y.clone()),
+            class_logits: self.class_head.forward(y),
+        }
     }
 }

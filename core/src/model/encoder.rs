@@ -73,15 +73,23 @@ impl GraphTransformerLayer {
         let k = split_heads(self.key.forward(x.clone()), heads);
         let v = split_heads(self.value.forward(x.clone()), heads);
         // Edge projection per pair and head: [B, h, N, N, dh].
-        let e = self.edge.forward(edges).reshape([b, n, n, heads, dh]).permute([0, 3, 1, 2, 4]);
+        let e = self
+            .edge
+            .forward(edges)
+            .reshape([b, n, n, heads, dh])
+            .permute([0, 3, 1, 2, 4]);
         // logits_ij = q_i · (k_j + e_ij) / √dh
         let qk = q.clone().matmul(k.swap_dims(2, 3));
-        let qe = (q.unsqueeze_dim::<5>(3) * e.clone()).sum_dim(4).squeeze_dim::<4>(4);
+        let qe = (q.unsqueeze_dim::<5>(3) * e.clone())
+            .sum_dim(4)
+            .squeeze_dim::<4>(4);
         let logits = (qk + qe).div_scalar((dh as f32).sqrt());
         let attn = masked_softmax(logits, adjacency.expand([b, heads, n, n]));
         // out_i = Σ_j a_ij (v_j + e_ij)
         let av = attn.clone().matmul(v);
-        let ae = (attn.unsqueeze_dim::<5>(4) * e).sum_dim(3).squeeze_dim::<4>(3);
+        let ae = (attn.unsqueeze_dim::<5>(4) * e)
+            .sum_dim(3)
+            .squeeze_dim::<4>(3);
         let agg = merge_heads(av + ae);
         let x = self.norm1.forward(x + self.out.forward(agg));
         let y = self.mlp_out.forward(gelu(self.mlp_in.forward(x.clone())));
@@ -111,11 +119,20 @@ pub struct Encoded {
 
 impl GraphEncoderConfig {
     pub fn init(&self, device: &Device) -> GraphEncoder {
-        assert!(self.hidden.is_multiple_of(self.heads), "hidden must be a multiple of heads");
+        assert!(
+            self.hidden.is_multiple_of(self.heads),
+            "hidden must be a multiple of heads"
+        );
         GraphEncoder {
-            class_embedding: EmbeddingConfig::new(self.num_classes.max(1), self.class_embedding).init(device),
-            input: LinearConfig::new(self.class_embedding + 2 * self.box_dim, self.hidden).init(device),
-            layers: (0..self.layers).map(|_| GraphTransformerLayer::new(self.hidden, self.heads, self.edge_features, device)).collect(),
+            class_embedding: EmbeddingConfig::new(self.num_classes.max(1), self.class_embedding)
+                .init(device),
+            input: LinearConfig::new(self.class_embedding + 2 * self.box_dim, self.hidden)
+                .init(device),
+            layers: (0..self.layers)
+                .map(|_| {
+                    GraphTransformerLayer::new(self.hidden, self.heads, self.edge_features, device)
+                })
+                .collect(),
             head_in: LinearConfig::new(self.hidden, self.hidden).init(device),
             head_out: LinearConfig::new(self.hidden, self.embedding).init(device),
         }
@@ -131,13 +148,20 @@ impl GraphEncoder {
     pub fn forward(&self, g: GraphInput) -> Encoded {
         let [b, n] = g.node_mask.dims();
         let mask3 = g.node_mask.clone().unsqueeze_dim::<3>(2); // [B, N, 1]
-        // Robot and padding nodes: features zeroed before message passing.
-        let features = Tensor::cat(vec![self.class_embedding.forward(g.class_ids), g.geometry], 2);
+                                                               // Robot and padding nodes: features zeroed before message passing.
+        let features = Tensor::cat(
+            vec![self.class_embedding.forward(g.class_ids), g.geometry],
+            2,
+        );
         let mut x = self.input.forward(features * mask3.clone()) * mask3.clone();
         // Adjacency: both ends real non-robot nodes, no self loops.
         let m = g.node_mask.clone();
-        let not_self = Tensor::<2>::eye(n, &m.device()).neg().add_scalar(1.0).unsqueeze_dim::<3>(0);
-        let adjacency = (m.clone().unsqueeze_dim::<3>(2) * m.unsqueeze_dim::<3>(1) * not_self).unsqueeze_dim::<4>(1);
+        let not_self = Tensor::<2>::eye(n, &m.device())
+            .neg()
+            .add_scalar(1.0)
+            .unsqueeze_dim::<3>(0);
+        let adjacency = (m.clone().unsqueeze_dim::<3>(2) * m.unsqueeze_dim::<3>(1) * not_self)
+            .unsqueeze_dim::<4>(1);
         for layer in &self.layers {
             x = layer.forward(x, g.edges.clone(), adjacency.clone()) * mask3.clone();
         }
@@ -145,7 +169,13 @@ impl GraphEncoder {
         let w = g.pool_weight.unsqueeze_dim::<3>(2); // [B, N, 1]
         let total = w.clone().sum_dim(1).clamp_min(1e-12); // [B, 1, 1]
         let pooled = ((x.clone() * w).sum_dim(1) / total).reshape([b, x.dims()[2]]);
-        let embedding = self.head_out.forward(relu(self.head_in.forward(pooled.clone())));
-        Encoded { embedding, pooled, nodes: x }
+        let embedding = self
+            .head_out
+            .forward(relu(self.head_in.forward(pooled.clone())));
+        Encoded {
+            embedding,
+            pooled,
+            nodes: x,
+        }
     }
 }

@@ -73,20 +73,33 @@ impl GraphIrlEncoder {
     pub fn forward(&self, g: GraphInput) -> Tensor<2> {
         let [b, n] = g.node_mask.dims();
         let mask3 = g.node_mask.clone().unsqueeze_dim::<3>(2); // [B, N, 1]
-        let features = Tensor::cat(vec![g.class_ids.one_hot::<3>(self.classes).float(), g.geometry], 2);
+        let features = Tensor::cat(
+            vec![g.class_ids.one_hot::<3>(self.classes).float(), g.geometry],
+            2,
+        );
         let x = self.norm_in.forward(relu(self.node_in.forward(features))) * mask3.clone(); // [B, N, H]
         let h = x.dims()[2];
         // Messages m_ij = MLP([x_i, x_j, d_ij]) over ordered pairs of real nodes, i ≠ j.
         let xi = x.clone().unsqueeze_dim::<4>(2).expand([b, n, n, h]);
         let xj = x.clone().unsqueeze_dim::<4>(1).expand([b, n, n, h]);
         let d = g.edges.narrow(3, 0, 1); // centre distance, [B, N, N, 1]
-        let m = relu(self.edge_out.forward(relu(self.edge_in.forward(Tensor::cat(vec![xi, xj, d], 3)))));
+        let m = relu(
+            self.edge_out
+                .forward(relu(self.edge_in.forward(Tensor::cat(vec![xi, xj, d], 3)))),
+        );
         let m_ = g.node_mask.clone();
-        let not_self = Tensor::<2>::eye(n, &m_.device()).neg().add_scalar(1.0).unsqueeze_dim::<3>(0);
-        let pairs = (m_.clone().unsqueeze_dim::<3>(2) * m_.unsqueeze_dim::<3>(1) * not_self).unsqueeze_dim::<4>(3); // [B, N, N, 1]
+        let not_self = Tensor::<2>::eye(n, &m_.device())
+            .neg()
+            .add_scalar(1.0)
+            .unsqueeze_dim::<3>(0);
+        let pairs = (m_.clone().unsqueeze_dim::<3>(2) * m_.unsqueeze_dim::<3>(1) * not_self)
+            .unsqueeze_dim::<4>(3); // [B, N, N, 1]
         let count = pairs.clone().sum_dim(2).clamp_min(1.0); // [B, N, 1, 1]
         let agg = ((m * pairs).sum_dim(2) / count).reshape([b, n, h]);
-        let update = self.node_out.forward(relu(self.node_hidden.forward(Tensor::cat(vec![x.clone(), agg], 2))));
+        let update = self.node_out.forward(relu(
+            self.node_hidden
+                .forward(Tensor::cat(vec![x.clone(), agg], 2)),
+        ));
         let u = self.norm_out.forward(x + update) * mask3.clone();
         // Mean over every real node.
         let total = mask3.sum_dim(1).clamp_min(1.0); // [B, 1, 1]
@@ -98,12 +111,18 @@ impl GraphIrlEncoder {
 /// Graphs of frames for the GraphIRL encoder: every object, the robot included, is an
 /// ordinary node (robot flags cleared, no activity weighting). `spec` must have been fitted
 /// on robot-cleared frames so robot classes are in its vocabulary.
-pub fn graphirl_batch<'a>(spec: &SceneSpec, frames: impl IntoIterator<Item = &'a [ObjectBox]>) -> GraphBatch {
+pub fn graphirl_batch<'a>(
+    spec: &SceneSpec,
+    frames: impl IntoIterator<Item = &'a [ObjectBox]>,
+) -> GraphBatch {
     let mut batch = GraphBatch::new(spec);
     let mut objects: Vec<ObjectBox> = Vec::new();
     for frame in frames {
         objects.clear();
-        objects.extend(frame.iter().map(|o| ObjectBox { robot: false, ..o.clone() }));
+        objects.extend(frame.iter().map(|o| ObjectBox {
+            robot: false,
+            ..o.clone()
+        }));
         let inactive = vec![false; objects.len()];
         batch.push(spec, &objects, &inactive, 1.0);
     }
@@ -116,7 +135,14 @@ mod tests {
     use crate::device;
 
     fn frame() -> Vec<ObjectBox> {
-        let o = |id: &str, class: &str, robot: bool, c: [f32; 2], h: [f32; 2]| ObjectBox { id: id.into(), class: class.into(), robot, center: c.to_vec(), half_extents: h.to_vec(), orientation: vec![] };
+        let o = |id: &str, class: &str, robot: bool, c: [f32; 2], h: [f32; 2]| ObjectBox {
+            id: id.into(),
+            class: class.into(),
+            robot,
+            center: c.to_vec(),
+            half_extents: h.to_vec(),
+            orientation: vec![],
+        };
         vec![
             o("gripper", "gripper", true, [0.6, 0.5], [0.04, 0.04]),
             o("red", "block", false, [0.1, 0.4], [0.03, 0.03]),
@@ -129,7 +155,12 @@ mod tests {
         let batch = graphirl_batch(spec, frames.iter().map(|f| f.as_slice()));
         let z = enc.forward(GraphInput::from_batch(&batch, &device::inference()));
         let d = z.dims()[1];
-        z.into_data().try_to_vec::<f32>().unwrap().chunks(d).map(|c| c.to_vec()).collect()
+        z.into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+            .chunks(d)
+            .map(|c| c.to_vec())
+            .collect()
     }
 
     #[test]
@@ -139,7 +170,10 @@ mod tests {
         spec.max_objects = 6; // padding must not matter either
         let dev = device::inference();
         dev.seed(5);
-        let enc = GraphIrlConfig::new(spec.classes.len(), 2).with_hidden(24).with_embedding(12).init(&dev);
+        let enc = GraphIrlConfig::new(spec.classes.len(), 2)
+            .with_hidden(24)
+            .with_embedding(12)
+            .init(&dev);
         let mut reversed = f.clone();
         reversed.reverse();
         let mut rotated = f.clone();
@@ -156,6 +190,9 @@ mod tests {
         let mut moved = f.clone();
         moved[0].center = vec![0.2, 0.1];
         let zm = embed(&enc, &spec, &[moved]);
-        assert!(z[0].iter().zip(&zm[0]).any(|(a, b)| (a - b).abs() > 1e-4), "the robot must count");
+        assert!(
+            z[0].iter().zip(&zm[0]).any(|(a, b)| (a - b).abs() > 1e-4),
+            "the robot must count"
+        );
     }
 }

@@ -24,9 +24,15 @@ impl GraphInput {
         Self {
             class_ids: Tensor::from_data(TensorData::new(b.class_ids.clone(), [b.len, n]), device),
             geometry: Tensor::from_data(TensorData::new(b.geometry.clone(), [b.len, n, g]), device),
-            edges: Tensor::from_data(TensorData::new(b.edges.clone(), [b.len, n, n, b.edge_width]), device),
+            edges: Tensor::from_data(
+                TensorData::new(b.edges.clone(), [b.len, n, n, b.edge_width]),
+                device,
+            ),
             node_mask: Tensor::from_data(TensorData::new(b.node_mask.clone(), [b.len, n]), device),
-            pool_weight: Tensor::from_data(TensorData::new(b.pool_weight.clone(), [b.len, n]), device),
+            pool_weight: Tensor::from_data(
+                TensorData::new(b.pool_weight.clone(), [b.len, n]),
+                device,
+            ),
         }
     }
 }

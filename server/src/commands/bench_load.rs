@@ -58,7 +58,11 @@ impl Walker {
                 orientation: vec![],
             })
             .collect();
-        Self { id, step: 0, objects }
+        Self {
+            id,
+            step: 0,
+            objects,
+        }
     }
 
     fn frame(&mut self, rng: &mut ChaCha8Rng, len: u64) -> proto::Frame {
@@ -68,7 +72,14 @@ impl Walker {
                 *c = (*c + rng.random_range(-0.01..0.01)).clamp(0.0, 1.0);
             }
         }
-        let f = proto::Frame { episode_id: self.id.clone(), step: self.step, reset, subtask: None, objects: self.objects.clone(), end: false };
+        let f = proto::Frame {
+            episode_id: self.id.clone(),
+            step: self.step,
+            reset,
+            subtask: None,
+            objects: self.objects.clone(),
+            end: false,
+        };
         self.step += 1;
         f
     }
@@ -81,30 +92,61 @@ struct StreamStats {
 }
 
 pub fn run(args: BenchLoadArgs) -> anyhow::Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     rt.block_on(run_async(args))
 }
 
 async fn run_async(args: BenchLoadArgs) -> anyhow::Result<()> {
-    let url = if args.target.contains("://") { args.target.clone() } else { format!("http://{}", args.target) };
-    let mut probe = RewardServiceClient::connect(url.clone()).await.with_context(|| format!("connect {url}"))?;
-    let task = probe.describe_task(proto::DescribeTaskRequest { task: args.task.clone() }).await.context("DescribeTask")?.into_inner();
+    let url = if args.target.contains("://") {
+        args.target.clone()
+    } else {
+        format!("http://{}", args.target)
+    };
+    let mut probe = RewardServiceClient::connect(url.clone())
+        .await
+        .with_context(|| format!("connect {url}"))?;
+    let task = probe
+        .describe_task(proto::DescribeTaskRequest {
+            task: args.task.clone(),
+        })
+        .await
+        .context("DescribeTask")?
+        .into_inner();
     let warmup = Duration::from_secs(1);
     let measured = Duration::from_secs_f64(args.seconds);
     let start = Instant::now() + Duration::from_millis(200);
     let mut handles = Vec::new();
     for s in 0..args.streams {
-        let (url, args_task, batch, len, seed) = (url.clone(), args.task.clone(), args.batch, args.episode_len, args.seed);
+        let (url, args_task, batch, len, seed) = (
+            url.clone(),
+            args.task.clone(),
+            args.batch,
+            args.episode_len,
+            args.seed,
+        );
         let task = task.clone();
         handles.push(tokio::spawn(async move {
             let mut rng = ChaCha8Rng::seed_from_u64(seed.wrapping_mul(1000).wrapping_add(s as u64));
-            let mut walkers: Vec<Walker> = (0..batch).map(|b| Walker::new(format!("bench-{s}-{b}"), &task, &mut rng)).collect();
-            let mut client = RewardServiceClient::connect(url).await?.max_decoding_message_size(64 << 20);
+            let mut walkers: Vec<Walker> = (0..batch)
+                .map(|b| Walker::new(format!("bench-{s}-{b}"), &task, &mut rng))
+                .collect();
+            let mut client = RewardServiceClient::connect(url)
+                .await?
+                .max_decoding_message_size(64 << 20);
             let (tx, rx) = mpsc::channel(1);
-            let mut responses = client.score_stream(ReceiverStream::new(rx)).await?.into_inner();
+            let mut responses = client
+                .score_stream(ReceiverStream::new(rx))
+                .await?
+                .into_inner();
             tokio::time::sleep_until(start.into()).await;
             let (measure_from, until) = (start + warmup, start + warmup + measured);
-            let mut stats = StreamStats { latencies_us: Vec::new(), frames: 0, errors: 0 };
+            let mut stats = StreamStats {
+                latencies_us: Vec::new(),
+                frames: 0,
+                errors: 0,
+            };
             let mut seq = 0u64;
             loop {
                 let now = Instant::now();
@@ -113,22 +155,38 @@ async fn run_async(args: BenchLoadArgs) -> anyhow::Result<()> {
                 }
                 let frames = walkers.iter_mut().map(|w| w.frame(&mut rng, len)).collect();
                 let sent = Instant::now();
-                tx.send(proto::ScoreRequest { task: args_task.clone(), sequence: seq, frames }).await?;
+                tx.send(proto::ScoreRequest {
+                    task: args_task.clone(),
+                    sequence: seq,
+                    frames,
+                })
+                .await?;
                 let resp = responses.message().await?.context("stream ended")?;
                 let took = sent.elapsed();
-                anyhow::ensure!(resp.sequence == seq, "out of order: sent {seq}, got {}", resp.sequence);
+                anyhow::ensure!(
+                    resp.sequence == seq,
+                    "out of order: sent {seq}, got {}",
+                    resp.sequence
+                );
                 seq += 1;
                 if sent >= measure_from {
-                    stats.latencies_us.push(took.as_micros().min(u32::MAX as u128) as u32);
+                    stats
+                        .latencies_us
+                        .push(took.as_micros().min(u32::MAX as u128) as u32);
                     stats.frames += resp.results.len() as u64;
-                    stats.errors += resp.results.iter().filter(|r| r.error.is_some()).count() as u64;
+                    stats.errors +=
+                        resp.results.iter().filter(|r| r.error.is_some()).count() as u64;
                 }
             }
             drop(tx);
             anyhow::Ok(stats)
         }));
     }
-    let mut all = StreamStats { latencies_us: Vec::new(), frames: 0, errors: 0 };
+    let mut all = StreamStats {
+        latencies_us: Vec::new(),
+        frames: 0,
+        errors: 0,
+    };
     for h in handles {
         let s = h.await??;
         all.latencies_us.extend(s.latencies_us);

@@ -41,12 +41,25 @@ pub fn run(args: DiscoverArgs) -> anyhow::Result<()> {
     let bundle = Bundle::load(&args.model, &gordon_core::device::inference())?;
     let data = Dataset::read(&args.demos)?;
     let demos: Vec<_> = data.successes().collect();
-    anyhow::ensure!(!demos.is_empty(), "{}: no successful demos", args.demos.display());
-    let text = args.config.as_ref().map(|p| std::fs::read_to_string(p).with_context(|| format!("read {}", p.display()))).transpose()?;
+    anyhow::ensure!(
+        !demos.is_empty(),
+        "{}: no successful demos",
+        args.demos.display()
+    );
+    let text = args
+        .config
+        .as_ref()
+        .map(|p| std::fs::read_to_string(p).with_context(|| format!("read {}", p.display())))
+        .transpose()?;
     let method = match args.method {
         MethodArg::Gordon => Method::Gordon(match &text {
             Some(t) => serde_json::from_str(t).context("discovery config")?,
-            None => bundle.manifest.discovery.as_ref().map(|d| d.config.clone()).unwrap_or_default(),
+            None => bundle
+                .manifest
+                .discovery
+                .as_ref()
+                .map(|d| d.config.clone())
+                .unwrap_or_default(),
         }),
         MethodArg::Uvd => Method::Uvd(match &text {
             Some(t) => serde_json::from_str::<UvdConfig>(t).context("uvd config")?,
@@ -54,9 +67,20 @@ pub fn run(args: DiscoverArgs) -> anyhow::Result<()> {
         }),
     };
     let result = discovery::run(&bundle.model, &demos, &method);
-    println!("method {}: M = {} over {} demos", result.method, result.subtasks, result.demos.len());
+    println!(
+        "method {}: M = {} over {} demos",
+        result.method,
+        result.subtasks,
+        result.demos.len()
+    );
     for d in &result.demos {
-        println!("  {:<20} frames {:>4}  boundaries {:?}  annotated {:?}", d.episode, d.frames, round(&d.boundaries), d.annotated.as_deref().map(round));
+        println!(
+            "  {:<20} frames {:>4}  boundaries {:?}  annotated {:?}",
+            d.episode,
+            d.frames,
+            round(&d.boundaries),
+            d.annotated.as_deref().map(round)
+        );
     }
     if let Some(q) = &result.quality {
         println!(
@@ -67,12 +91,24 @@ pub fn run(args: DiscoverArgs) -> anyhow::Result<()> {
         );
     }
     if let Some(p) = &args.plot {
-        let profiles: Vec<Vec<f64>> = discovery::profiles(&bundle.model, &demos).into_iter().map(|(_, p)| p).collect();
-        plot::profiles(p, &format!("{} — {} (M = {})", bundle.manifest.task, result.method, result.subtasks), &profiles, &result)?;
+        let profiles: Vec<Vec<f64>> = discovery::profiles(&bundle.model, &demos)
+            .into_iter()
+            .map(|(_, p)| p)
+            .collect();
+        plot::profiles(
+            p,
+            &format!(
+                "{} — {} (M = {})",
+                bundle.manifest.task, result.method, result.subtasks
+            ),
+            &profiles,
+            &result,
+        )?;
         println!("plot: {}", p.display());
     }
     if let Some(p) = &args.json {
-        std::fs::write(p, serde_json::to_string_pretty(&result)?).with_context(|| format!("write {}", p.display()))?;
+        std::fs::write(p, serde_json::to_string_pretty(&result)?)
+            .with_context(|| format!("write {}", p.display()))?;
     }
     Ok(())
 }

@@ -55,7 +55,13 @@ pub struct EvalArgs {
     #[arg(long, env = "GORDON_SEED")]
     seed: Option<u64>,
     /// Variants to evaluate.
-    #[arg(long, env = "GORDON_EVAL_VARIANTS", value_enum, value_delimiter = ',', default_value = "ours,robot,graphirl")]
+    #[arg(
+        long,
+        env = "GORDON_EVAL_VARIANTS",
+        value_enum,
+        value_delimiter = ',',
+        default_value = "ours,robot,graphirl"
+    )]
     variants: Vec<VariantArg>,
     /// Seed of the detection noise.
     #[arg(long, env = "GORDON_NOISE_SEED", default_value_t = 0)]
@@ -83,19 +89,34 @@ pub struct EvalArgs {
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
-    for (name, v) in [("center-sigma", args.center_sigma), ("scale-sigma", args.scale_sigma)] {
-        anyhow::ensure!(v.is_finite() && v >= 0.0, "--{name} must be finite and >= 0 (got {v})");
+    for (name, v) in [
+        ("center-sigma", args.center_sigma),
+        ("scale-sigma", args.scale_sigma),
+    ] {
+        anyhow::ensure!(
+            v.is_finite() && v >= 0.0,
+            "--{name} must be finite and >= 0 (got {v})"
+        );
     }
-    anyhow::ensure!(!args.variants.is_empty(), "--variants: name at least one of ours, robot, graphirl");
+    anyhow::ensure!(
+        !args.variants.is_empty(),
+        "--variants: name at least one of ours, robot, graphirl"
+    );
     let bundle = match &args.model {
-        Some(dir) => Some(Bundle::load(dir, &gordon_core::device::inference()).with_context(|| format!("--model {}", dir.display()))?),
+        Some(dir) => Some(
+            Bundle::load(dir, &gordon_core::device::inference())
+                .with_context(|| format!("--model {}", dir.display()))?,
+        ),
         None => None,
     };
     let mut cfg = match (&args.config, &bundle) {
-        (Some(p), _) => TrainConfig::from_json(&std::fs::read_to_string(p).with_context(|| format!("read {}", p.display()))?)
-            .with_context(|| format!("{}: invalid training config", p.display()))?,
+        (Some(p), _) => TrainConfig::from_json(
+            &std::fs::read_to_string(p).with_context(|| format!("read {}", p.display()))?,
+        )
+        .with_context(|| format!("{}: invalid training config", p.display()))?,
         (None, Some(b)) => match b.manifest.training.get("config") {
-            Some(c) => serde_json::from_value(c.clone()).with_context(|| format!("{}: the manifest's training config", b.dir.display()))?,
+            Some(c) => serde_json::from_value(c.clone())
+                .with_context(|| format!("{}: the manifest's training config", b.dir.display()))?,
             None => TrainConfig::default(),
         },
         (None, None) => TrainConfig::default(),
@@ -106,35 +127,69 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if let Some(s) = args.seed {
         cfg.seed = s;
     }
-    cfg.validate().map_err(|e| anyhow::anyhow!("invalid training config: {e}"))?;
-    let train = Dataset::read(&args.demos).with_context(|| format!("--demos {}", args.demos.display()))?;
+    cfg.validate()
+        .map_err(|e| anyhow::anyhow!("invalid training config: {e}"))?;
+    let train =
+        Dataset::read(&args.demos).with_context(|| format!("--demos {}", args.demos.display()))?;
     let val = Dataset::read(&args.val).with_context(|| format!("--val {}", args.val.display()))?;
     tracing::info!("training set {}: {train}", args.demos.display());
     tracing::info!("validation set {}: {val}", args.val.display());
-    let negatives = load_negatives(args.negatives.as_deref(), args.fresh.as_deref(), &val, &args.val)?;
-    let noise = DetectionNoise { center_sigma: args.center_sigma, scale_sigma: args.scale_sigma, seed: args.noise_seed };
+    let negatives = load_negatives(
+        args.negatives.as_deref(),
+        args.fresh.as_deref(),
+        &val,
+        &args.val,
+    )?;
+    let noise = DetectionNoise {
+        center_sigma: args.center_sigma,
+        scale_sigma: args.scale_sigma,
+        seed: args.noise_seed,
+    };
     let variants: Vec<Variant> = args.variants.iter().map(|v| (*v).into()).collect();
     let progress = args.progress || std::io::stderr().is_terminal();
     let model = bundle.as_ref().map(|b| {
         (&b.model, json!({"source": "bundle", "dir": b.dir, "task": b.manifest.task, "version": b.manifest.version, "hash": b.hash}))
     });
     let started = std::time::Instant::now();
-    let input = EvalInput { train: &train, val: &val, model, cfg: &cfg, noise, variants: &variants, negatives: negatives.as_ref(), progress };
+    let input = EvalInput {
+        train: &train,
+        val: &val,
+        model,
+        cfg: &cfg,
+        noise,
+        variants: &variants,
+        negatives: negatives.as_ref(),
+        progress,
+    };
     let outcome = evaluate(input).map_err(|e| match &e {
         EvalError::Validation(_) => anyhow::anyhow!("--val {}: {e}", args.val.display()),
         EvalError::Negatives(_) => anyhow::anyhow!("--negatives: {e}"),
-        EvalError::Train(_) | EvalError::Variant { .. } => anyhow::anyhow!("--demos {}: {e}", args.demos.display()),
+        EvalError::Train(_) | EvalError::Variant { .. } => {
+            anyhow::anyhow!("--demos {}: {e}", args.demos.display())
+        }
     })?;
     let total_seconds = started.elapsed().as_secs_f64();
     let r = &outcome.report;
 
-    println!("validation: {} successes, {} failures; noise: centre σ {}, scale σ {}, seed {}", r.val_successes, r.val_failures, noise.center_sigma, noise.scale_sigma, noise.seed);
-    println!("{:<10} {:>10} {:>10} {:>12}", "variant", "rho", "rho_noise", "train_s");
+    println!(
+        "validation: {} successes, {} failures; noise: centre σ {}, scale σ {}, seed {}",
+        r.val_successes, r.val_failures, noise.center_sigma, noise.scale_sigma, noise.seed
+    );
+    println!(
+        "{:<10} {:>10} {:>10} {:>12}",
+        "variant", "rho", "rho_noise", "train_s"
+    );
     let fmt = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.4}"));
     for v in &variants {
         let name = v.name();
         if let (Some(x), Some(t)) = (r.variants.get(name), outcome.timings.get(name)) {
-            println!("{:<10} {:>10} {:>10} {:>12.1}", name, fmt(x.rho), fmt(x.rho_noise), t.train_seconds);
+            println!(
+                "{:<10} {:>10} {:>10} {:>12.1}",
+                name,
+                fmt(x.rho),
+                fmt(x.rho_noise),
+                t.train_seconds
+            );
         }
     }
     if let Some(n) = &r.negatives {
@@ -156,7 +211,12 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
 }
 
 /// `--negatives DIR` with the fresh successes: `--fresh`'s successes, else --val's.
-fn load_negatives(dir: Option<&Path>, fresh: Option<&Path>, val: &Dataset, val_path: &Path) -> anyhow::Result<Option<NegativeSet>> {
+fn load_negatives(
+    dir: Option<&Path>,
+    fresh: Option<&Path>,
+    val: &Dataset,
+    val_path: &Path,
+) -> anyhow::Result<Option<NegativeSet>> {
     let Some(dir) = dir else { return Ok(None) };
     let set = match fresh {
         Some(p) => {
@@ -165,8 +225,16 @@ fn load_negatives(dir: Option<&Path>, fresh: Option<&Path>, val: &Dataset, val_p
         }
         None => NegativeSet::read(dir, val, val_path),
     };
-    let set = set.context(if fresh.is_some() { "--negatives / --fresh" } else { "--negatives (fresh successes: those in --val)" })?;
-    tracing::info!("fresh successes {}: {}", set.fresh_source.display(), set.fresh);
+    let set = set.context(if fresh.is_some() {
+        "--negatives / --fresh"
+    } else {
+        "--negatives (fresh successes: those in --val)"
+    })?;
+    tracing::info!(
+        "fresh successes {}: {}",
+        set.fresh_source.display(),
+        set.fresh
+    );
     for k in &set.kinds {
         tracing::info!("negatives {} ({}): {}", k.name, k.file.display(), k.data);
     }
@@ -178,20 +246,57 @@ fn load_negatives(dir: Option<&Path>, fresh: Option<&Path>, val: &Dataset, val_p
 fn print_negatives(n: &NegativesReport, variants: &[Variant]) {
     let f = |x: Option<f64>| x.map_or("-".to_string(), |v| format!("{v:.3}"));
     let pair = |c: Option<f64>, n: Option<f64>| format!("{}/{}", f(c), f(n));
-    println!("negatives {}: {} kinds; fresh successes: {} from {} (each cell clean/noisy)", n.dir.display(), n.kinds.len(), n.fresh.episodes, n.fresh.source.display());
-    println!("{:<10} {:<16} {:>5} {:>13} {:>13} {:>13}", "variant", "kind", "eps", "end_win", "rho", "goal_fp");
+    println!(
+        "negatives {}: {} kinds; fresh successes: {} from {} (each cell clean/noisy)",
+        n.dir.display(),
+        n.kinds.len(),
+        n.fresh.episodes,
+        n.fresh.source.display()
+    );
+    println!(
+        "{:<10} {:<16} {:>5} {:>13} {:>13} {:>13}",
+        "variant", "kind", "eps", "end_win", "rho", "goal_fp"
+    );
     for v in variants {
-        for (kind, CleanNoisy { clean: c, noisy: z }) in n.variants.get(v.name()).into_iter().flat_map(|x| &x.kinds) {
-            println!("{:<10} {:<16} {:>5} {:>13} {:>13} {:>13}", v.name(), kind, c.episodes, pair(c.end_win, z.end_win), pair(c.rho, z.rho), pair(c.goal_fp, z.goal_fp));
+        for (kind, CleanNoisy { clean: c, noisy: z }) in
+            n.variants.get(v.name()).into_iter().flat_map(|x| &x.kinds)
+        {
+            println!(
+                "{:<10} {:<16} {:>5} {:>13} {:>13} {:>13}",
+                v.name(),
+                kind,
+                c.episodes,
+                pair(c.end_win, z.end_win),
+                pair(c.rho, z.rho),
+                pair(c.goal_fp, z.goal_fp)
+            );
         }
     }
-    println!("{:<10} {:<16} {:>5} {:>13} {:>13} {:>13} {:>13}", "variant", "fresh", "eps", "goal_recall", "goal_fires", "spearman", "spearman_min");
+    println!(
+        "{:<10} {:<16} {:>5} {:>13} {:>13} {:>13} {:>13}",
+        "variant", "fresh", "eps", "goal_recall", "goal_fires", "spearman", "spearman_min"
+    );
     for v in variants {
         if let Some(x) = n.variants.get(v.name()) {
             let CleanNoisy { clean: c, noisy: z } = &x.fresh;
-            let (rc, fc) = (pair(c.goal_recall, z.goal_recall), pair(c.goal_fires_episodes, z.goal_fires_episodes));
-            let (sm, smin) = (pair(Some(c.spearman_mean), Some(z.spearman_mean)), pair(Some(c.spearman_min), Some(z.spearman_min)));
-            println!("{:<10} {:<16} {:>5} {:>13} {:>13} {:>13} {:>13}", v.name(), "successes", c.episodes, rc, fc, sm, smin);
+            let (rc, fc) = (
+                pair(c.goal_recall, z.goal_recall),
+                pair(c.goal_fires_episodes, z.goal_fires_episodes),
+            );
+            let (sm, smin) = (
+                pair(Some(c.spearman_mean), Some(z.spearman_mean)),
+                pair(Some(c.spearman_min), Some(z.spearman_min)),
+            );
+            println!(
+                "{:<10} {:<16} {:>5} {:>13} {:>13} {:>13} {:>13}",
+                v.name(),
+                "successes",
+                c.episodes,
+                rc,
+                fc,
+                sm,
+                smin
+            );
         }
     }
 }

@@ -23,7 +23,9 @@ pub fn run(args: ProfileArgs) -> anyhow::Result<()> {
     let bundle = Bundle::load(&args.model, &gordon_core::device::inference())?;
     let data = Dataset::read(&args.demos)?;
     let mut csv = match &args.csv {
-        Some(p) => Some(std::io::BufWriter::new(std::fs::File::create(p).with_context(|| format!("create {}", p.display()))?)),
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("create {}", p.display()))?,
+        )),
         None => None,
     };
     if let Some(w) = csv.as_mut() {
@@ -31,11 +33,18 @@ pub fn run(args: ProfileArgs) -> anyhow::Result<()> {
     }
     let s = bundle.model.params.distance_scale;
     let (mut pos, mut neg) = (vec![], vec![]);
-    println!("{:<24} {:>7} {:>6} {:>9} {:>9} {:>9} {:>6}", "episode", "success", "frames", "first", "last", "spearman", "goal");
+    println!(
+        "{:<24} {:>7} {:>6} {:>9} {:>9} {:>9} {:>6}",
+        "episode", "success", "frames", "first", "last", "spearman", "goal"
+    );
     for ep in &data.episodes {
         let frames: Vec<&[_]> = ep.frames.iter().map(|f| f.objects.as_slice()).collect();
         for (i, o) in frames.iter().enumerate() {
-            bundle.model.scene.check(o).with_context(|| format!("{} step {}", ep.id, ep.frames[i].step))?;
+            bundle
+                .model
+                .scene
+                .check(o)
+                .with_context(|| format!("{} step {}", ep.id, ep.frames[i].step))?;
         }
         let scores = bundle.model.score_trajectory(&frames);
         let dense: Vec<f64> = scores.iter().map(|x| -(s * x.distance) as f64).collect();
@@ -53,11 +62,22 @@ pub fn run(args: ProfileArgs) -> anyhow::Result<()> {
         if let Some(w) = csv.as_mut() {
             for (i, (f, x)) in ep.frames.iter().zip(&scores).enumerate() {
                 let t = i as f64 / (ep.len().max(2) - 1) as f64;
-                writeln!(w, "{},{},{},{t:.5},{},{},{},{}", ep.id, ep.success, f.step, x.reward, x.distance, x.goal_prob, x.goal)?;
+                writeln!(
+                    w,
+                    "{},{},{},{t:.5},{},{},{},{}",
+                    ep.id, ep.success, f.step, x.reward, x.distance, x.goal_prob, x.goal
+                )?;
             }
         }
-        if ep.success { pos.push(dense) } else { neg.push(dense) }
+        if ep.success {
+            pos.push(dense)
+        } else {
+            neg.push(dense)
+        }
     }
-    println!("rho (dense reward, successes / failures): {:?}", discrimination(&pos, &neg));
+    println!(
+        "rho (dense reward, successes / failures): {:?}",
+        discrimination(&pos, &neg)
+    );
     Ok(())
 }

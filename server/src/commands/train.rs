@@ -42,8 +42,10 @@ pub enum SubtasksArg {
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     let mut cfg = match &args.config {
-        Some(p) => TrainConfig::from_json(&std::fs::read_to_string(p).with_context(|| format!("read {}", p.display()))?)
-            .with_context(|| format!("{}: invalid training config", p.display()))?,
+        Some(p) => TrainConfig::from_json(
+            &std::fs::read_to_string(p).with_context(|| format!("read {}", p.display()))?,
+        )
+        .with_context(|| format!("{}: invalid training config", p.display()))?,
         None => TrainConfig::default(),
     };
     if let Some(s) = args.seed {

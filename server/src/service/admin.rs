@@ -21,9 +21,17 @@ impl AdminApi {
 
     /// `counts`: live episodes per model, from [`Scorer::episodes_by_model`] (taken once
     /// per call: it walks every episode).
-    fn status(&self, m: &Arc<LoadedModel>, counts: &[(Arc<LoadedModel>, usize)]) -> proto::ModelStatus {
+    fn status(
+        &self,
+        m: &Arc<LoadedModel>,
+        counts: &[(Arc<LoadedModel>, usize)],
+    ) -> proto::ModelStatus {
         let episodes = episodes_on(counts, m);
-        let active = self.scorer.registry().active(&m.task).is_some_and(|a| Arc::ptr_eq(&a, m));
+        let active = self
+            .scorer
+            .registry()
+            .active(&m.task)
+            .is_some_and(|a| Arc::ptr_eq(&a, m));
         proto::ModelStatus {
             task: m.task.clone(),
             version: m.version.clone(),
@@ -42,7 +50,10 @@ impl AdminApi {
 }
 
 fn episodes_on(counts: &[(Arc<LoadedModel>, usize)], m: &Arc<LoadedModel>) -> u32 {
-    counts.iter().find(|(x, _)| Arc::ptr_eq(x, m)).map_or(0, |(_, n)| *n as u32)
+    counts
+        .iter()
+        .find(|(x, _)| Arc::ptr_eq(x, m))
+        .map_or(0, |(_, n)| *n as u32)
 }
 
 fn not_ready(scorer: &Scorer) -> Result<(), Status> {
@@ -55,7 +66,10 @@ fn not_ready(scorer: &Scorer) -> Result<(), Status> {
 
 #[tonic::async_trait]
 impl AdminService for AdminApi {
-    async fn load_model(&self, request: Request<proto::LoadModelRequest>) -> Result<Response<proto::LoadModelResponse>, Status> {
+    async fn load_model(
+        &self,
+        request: Request<proto::LoadModelRequest>,
+    ) -> Result<Response<proto::LoadModelResponse>, Status> {
         not_ready(&self.scorer)?;
         let req = request.into_inner();
         let registry = self.scorer.registry().clone();
@@ -65,33 +79,65 @@ impl AdminService for AdminApi {
             .map_err(|e| Status::internal(e.to_string()))?
             .map_err(|e| Status::from(ServiceError::from(e)))?;
         self.changed(&m, SwapOp::Load);
-        Ok(Response::new(proto::LoadModelResponse { model: Some(self.status(&m, &self.scorer.episodes_by_model())) }))
+        Ok(Response::new(proto::LoadModelResponse {
+            model: Some(self.status(&m, &self.scorer.episodes_by_model())),
+        }))
     }
 
-    async fn activate_version(&self, request: Request<proto::ActivateVersionRequest>) -> Result<Response<proto::ModelStatus>, Status> {
+    async fn activate_version(
+        &self,
+        request: Request<proto::ActivateVersionRequest>,
+    ) -> Result<Response<proto::ModelStatus>, Status> {
         not_ready(&self.scorer)?;
         let req = request.into_inner();
-        let m = self.scorer.registry().activate(&req.task, &req.version).map_err(ServiceError::from)?;
+        let m = self
+            .scorer
+            .registry()
+            .activate(&req.task, &req.version)
+            .map_err(ServiceError::from)?;
         self.changed(&m, SwapOp::Activate);
-        Ok(Response::new(self.status(&m, &self.scorer.episodes_by_model())))
+        Ok(Response::new(
+            self.status(&m, &self.scorer.episodes_by_model()),
+        ))
     }
 
-    async fn rollback(&self, request: Request<proto::RollbackRequest>) -> Result<Response<proto::ModelStatus>, Status> {
+    async fn rollback(
+        &self,
+        request: Request<proto::RollbackRequest>,
+    ) -> Result<Response<proto::ModelStatus>, Status> {
         not_ready(&self.scorer)?;
-        let m = self.scorer.registry().rollback(&request.into_inner().task).map_err(ServiceError::from)?;
+        let m = self
+            .scorer
+            .registry()
+            .rollback(&request.into_inner().task)
+            .map_err(ServiceError::from)?;
         self.changed(&m, SwapOp::Rollback);
-        Ok(Response::new(self.status(&m, &self.scorer.episodes_by_model())))
+        Ok(Response::new(
+            self.status(&m, &self.scorer.episodes_by_model()),
+        ))
     }
 
-    async fn unload_model(&self, request: Request<proto::UnloadModelRequest>) -> Result<Response<proto::UnloadModelResponse>, Status> {
+    async fn unload_model(
+        &self,
+        request: Request<proto::UnloadModelRequest>,
+    ) -> Result<Response<proto::UnloadModelResponse>, Status> {
         not_ready(&self.scorer)?;
         let req = request.into_inner();
-        let m = self.scorer.registry().unload(&req.task, &req.version).map_err(ServiceError::from)?;
+        let m = self
+            .scorer
+            .registry()
+            .unload(&req.task, &req.version)
+            .map_err(ServiceError::from)?;
         self.changed(&m, SwapOp::Unload);
-        Ok(Response::new(proto::UnloadModelResponse { episodes: episodes_on(&self.scorer.episodes_by_model(), &m) }))
+        Ok(Response::new(proto::UnloadModelResponse {
+            episodes: episodes_on(&self.scorer.episodes_by_model(), &m),
+        }))
     }
 
-    async fn list_models(&self, request: Request<proto::ListModelsRequest>) -> Result<Response<proto::ListModelsResponse>, Status> {
+    async fn list_models(
+        &self,
+        request: Request<proto::ListModelsRequest>,
+    ) -> Result<Response<proto::ListModelsResponse>, Status> {
         not_ready(&self.scorer)?;
         let task = request.into_inner().task;
         let snap = self.scorer.registry().snapshot();
@@ -116,12 +162,16 @@ pub struct BearerAuth {
 
 impl BearerAuth {
     pub fn new(token: &str) -> Self {
-        Self { digest: Sha256::digest(token.as_bytes()).into() }
+        Self {
+            digest: Sha256::digest(token.as_bytes()).into(),
+        }
     }
 
     pub fn check(&self, req: Request<()>) -> Result<Request<()>, Status> {
         let Some(value) = req.metadata().get("authorization") else {
-            return Err(Status::unauthenticated("admin: missing 'authorization: Bearer <token>' metadata"));
+            return Err(Status::unauthenticated(
+                "admin: missing 'authorization: Bearer <token>' metadata",
+            ));
         };
         let given = value.as_bytes().strip_prefix(b"Bearer ").unwrap_or(b"");
         let digest: [u8; 32] = Sha256::digest(given).into();

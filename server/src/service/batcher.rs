@@ -31,7 +31,12 @@ pub struct BatcherConfig {
 
 impl Default for BatcherConfig {
     fn default() -> Self {
-        Self { max_batch_frames: 1024, max_delay: Duration::ZERO, max_queue_frames: 65_536, workers: 1 }
+        Self {
+            max_batch_frames: 1024,
+            max_delay: Duration::ZERO,
+            max_queue_frames: 65_536,
+            workers: 1,
+        }
     }
 }
 
@@ -53,9 +58,16 @@ impl Batcher {
     /// Starts the batching task on the current runtime.
     pub fn spawn(scorer: Arc<Scorer>, cfg: BatcherConfig) -> Self {
         let (tx, rx) = mpsc::unbounded_channel();
-        let permits = Arc::new(Semaphore::new(cfg.max_queue_frames.min(Semaphore::MAX_PERMITS)));
+        let permits = Arc::new(Semaphore::new(
+            cfg.max_queue_frames.min(Semaphore::MAX_PERMITS),
+        ));
         tokio::spawn(run(scorer.clone(), rx, permits.clone(), cfg.clone()));
-        Self { scorer, tx, permits, cfg }
+        Self {
+            scorer,
+            tx,
+            permits,
+            cfg,
+        }
     }
 
     pub fn scorer(&self) -> &Arc<Scorer> {
@@ -63,31 +75,54 @@ impl Batcher {
     }
 
     /// Queues a request and waits for its response.
-    pub async fn submit(&self, req: proto::ScoreRequest) -> Result<proto::ScoreResponse, ServiceError> {
+    pub async fn submit(
+        &self,
+        req: proto::ScoreRequest,
+    ) -> Result<proto::ScoreResponse, ServiceError> {
         self.scorer.check(&req)?;
         let n = req.frames.len();
-        let permit = self.permits.clone().try_acquire_many_owned(n as u32).map_err(|_| {
-            self.scorer.metrics().overloaded.inc();
-            let queued = self.cfg.max_queue_frames - self.permits.available_permits();
-            ServiceError::Overloaded {
-                message: format!("overloaded: {queued} frames queued (at most {}); retry later", self.cfg.max_queue_frames),
-                retry_after: Duration::from_millis(100),
-            }
-        })?;
-        self.scorer.metrics().queue_frames.set((self.cfg.max_queue_frames - self.permits.available_permits()) as i64);
+        let permit = self
+            .permits
+            .clone()
+            .try_acquire_many_owned(n as u32)
+            .map_err(|_| {
+                self.scorer.metrics().overloaded.inc();
+                let queued = self.cfg.max_queue_frames - self.permits.available_permits();
+                ServiceError::Overloaded {
+                    message: format!(
+                        "overloaded: {queued} frames queued (at most {}); retry later",
+                        self.cfg.max_queue_frames
+                    ),
+                    retry_after: Duration::from_millis(100),
+                }
+            })?;
+        self.scorer
+            .metrics()
+            .queue_frames
+            .set((self.cfg.max_queue_frames - self.permits.available_permits()) as i64);
         let (reply, rx) = oneshot::channel();
-        self.tx.send(Job { req, reply, permit }).map_err(|_| ServiceError::Unavailable("the scoring queue is closed".into()))?;
-        rx.await.map_err(|_| ServiceError::Internal("the batch was dropped".into()))?
+        self.tx
+            .send(Job { req, reply, permit })
+            .map_err(|_| ServiceError::Unavailable("the scoring queue is closed".into()))?;
+        rx.await
+            .map_err(|_| ServiceError::Internal("the batch was dropped".into()))?
     }
 }
 
-async fn run(scorer: Arc<Scorer>, mut rx: mpsc::UnboundedReceiver<Job>, permits: Arc<Semaphore>, cfg: BatcherConfig) {
+async fn run(
+    scorer: Arc<Scorer>,
+    mut rx: mpsc::UnboundedReceiver<Job>,
+    permits: Arc<Semaphore>,
+    cfg: BatcherConfig,
+) {
     let mut carry: Option<Job> = None;
     let workers = Arc::new(Semaphore::new(cfg.workers.max(1)));
     loop {
         // A free worker first: while all are busy, requests keep queueing and the next
         // batch is larger.
-        let Ok(worker) = workers.clone().acquire_owned().await else { return };
+        let Ok(worker) = workers.clone().acquire_owned().await else {
+            return;
+        };
         let first = match carry.take() {
             Some(j) => j,
             None => match rx.recv().await {
@@ -103,7 +138,12 @@ async fn run(scorer: Arc<Scorer>, mut rx: mpsc::UnboundedReceiver<Job>, permits:
                 Ok(j) => Some(j),
                 Err(mpsc::error::TryRecvError::Disconnected) => None,
                 Err(mpsc::error::TryRecvError::Empty) if cfg.max_delay.is_zero() => None,
-                Err(mpsc::error::TryRecvError::Empty) => tokio::time::timeout_at(deadline, rx.recv()).await.ok().flatten(),
+                Err(mpsc::error::TryRecvError::Empty) => {
+                    tokio::time::timeout_at(deadline, rx.recv())
+                        .await
+                        .ok()
+                        .flatten()
+                }
             };
             let Some(j) = next else { break };
             if frames + j.req.frames.len() > cfg.max_batch_frames {
@@ -140,7 +180,9 @@ async fn run(scorer: Arc<Scorer>, mut rx: mpsc::UnboundedReceiver<Job>, permits:
                     tracing::error!(error = %e, "scoring batch panicked");
                 }
             }
-            metrics.queue_frames.set((max_queue - permits.available_permits()) as i64);
+            metrics
+                .queue_frames
+                .set((max_queue - permits.available_permits()) as i64);
         });
     }
 }

@@ -44,7 +44,9 @@ impl<U: Message + Default + Send + 'static> Decoder for StrictDecoder<U> {
     type Error = Status;
 
     fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
-        self.0.decode(buf).map_err(|s| Status::invalid_argument(format!("malformed request: {}", s.message())))
+        self.0
+            .decode(buf)
+            .map_err(|s| Status::invalid_argument(format!("malformed request: {}", s.message())))
     }
 
     fn buffer_settings(&self) -> BufferSettings {
@@ -57,13 +59,19 @@ impl<U: Message + Default + Send + 'static> Decoder for StrictDecoder<U> {
 pub fn size_limit_is_resource_exhausted<B>(mut resp: http::Response<B>) -> http::Response<B> {
     let h = resp.headers();
     let out_of_range = h.get("grpc-status").is_some_and(|v| v == "11");
-    if out_of_range && h.get("grpc-message").and_then(|v| v.to_str().ok()).is_some_and(is_size_limit) {
-        resp.headers_mut().insert("grpc-status", http::HeaderValue::from_static("8"));
+    if out_of_range
+        && h.get("grpc-message")
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(is_size_limit)
+    {
+        resp.headers_mut()
+            .insert("grpc-status", http::HeaderValue::from_static("8"));
     }
     resp
 }
 
 /// Whether a (possibly percent-encoded) status message is tonic's size-limit error.
 pub fn is_size_limit(message: &str) -> bool {
-    message.contains("message length too large") || message.contains("message%20length%20too%20large")
+    message.contains("message length too large")
+        || message.contains("message%20length%20too%20large")
 }

@@ -4,7 +4,14 @@ use gordon_core::ObjectBox;
 use crate::proto;
 
 pub fn object(o: &proto::Object) -> ObjectBox {
-    ObjectBox { id: o.id.clone(), class: o.class.clone(), robot: o.robot, center: o.center.clone(), half_extents: o.half_extents.clone(), orientation: o.orientation.clone() }
+    ObjectBox {
+        id: o.id.clone(),
+        class: o.class.clone(),
+        robot: o.robot,
+        center: o.center.clone(),
+        half_extents: o.half_extents.clone(),
+        orientation: o.orientation.clone(),
+    }
 }
 
 /// Converts into a reusable buffer. Existing entries are overwritten with `clone_from`, which

@@ -31,8 +31,16 @@ pub struct EpisodeState {
 impl EpisodeState {
     pub fn new(model: Arc<LoadedModel>, last_step: u64, now: Instant) -> Self {
         let bytes = episode_bytes(&model);
-        let activity = EpisodeActivity::with_capacity(model.model.activity, model.model.scene.max_objects);
-        Self { activity, last_step, progress: Progress::default(), model, last_seen: now, bytes }
+        let activity =
+            EpisodeActivity::with_capacity(model.model.activity, model.model.scene.max_objects);
+        Self {
+            activity,
+            last_step,
+            progress: Progress::default(),
+            model,
+            last_seen: now,
+            bytes,
+        }
     }
 }
 
@@ -64,7 +72,11 @@ pub struct EpisodeLimits {
 
 impl Default for EpisodeLimits {
     fn default() -> Self {
-        Self { max_episodes: 100_000, max_bytes: 1 << 30, idle_ttl: Duration::from_secs(600) }
+        Self {
+            max_episodes: 100_000,
+            max_bytes: 1 << 30,
+            idle_ttl: Duration::from_secs(600),
+        }
     }
 }
 
@@ -103,8 +115,17 @@ impl Default for EpisodeStore {
 
 impl EpisodeStore {
     pub fn new(limits: EpisodeLimits) -> Self {
-        let tombstone_cap = NonZeroUsize::new(limits.max_episodes.clamp(1024, 1 << 20)).expect("non-zero");
-        Self { tasks: HashMap::new(), tombstones: HashMap::new(), len: 0, bytes: 0, limits, tombstone_cap, evicted: [0; 2] }
+        let tombstone_cap =
+            NonZeroUsize::new(limits.max_episodes.clamp(1024, 1 << 20)).expect("non-zero");
+        Self {
+            tasks: HashMap::new(),
+            tombstones: HashMap::new(),
+            len: 0,
+            bytes: 0,
+            limits,
+            tombstone_cap,
+            evicted: [0; 2],
+        }
     }
 
     pub fn limits(&self) -> &EpisodeLimits {
@@ -128,14 +149,20 @@ impl EpisodeStore {
         if let Some(t) = self.tombstones.get_mut(task) {
             t.pop(episode);
         }
-        while self.len > 0 && (self.len + 1 > self.limits.max_episodes || self.bytes + state.bytes > self.limits.max_bytes) {
+        while self.len > 0
+            && (self.len + 1 > self.limits.max_episodes
+                || self.bytes + state.bytes > self.limits.max_bytes)
+        {
             self.evict_oldest(Eviction::Capacity);
         }
         self.len += 1;
         self.bytes += state.bytes;
         let eps = match self.tasks.get_mut(task) {
             Some(e) => e,
-            None => self.tasks.entry(task.to_string()).or_insert_with(LruCache::unbounded),
+            None => self
+                .tasks
+                .entry(task.to_string())
+                .or_insert_with(LruCache::unbounded),
         };
         eps.put(episode.to_string(), state);
     }
@@ -148,14 +175,20 @@ impl EpisodeStore {
     }
 
     fn evict_oldest(&mut self, why: Eviction) {
-        let oldest = self.tasks.iter().filter_map(|(t, eps)| eps.peek_lru().map(|(_, s)| (s.last_seen, t.clone()))).min();
+        let oldest = self
+            .tasks
+            .iter()
+            .filter_map(|(t, eps)| eps.peek_lru().map(|(_, s)| (s.last_seen, t.clone())))
+            .min();
         if let Some((_, task)) = oldest {
             self.evict_lru_of(&task, why);
         }
     }
 
     fn evict_lru_of(&mut self, task: &str, why: Eviction) {
-        let Some((id, s)) = self.tasks.get_mut(task).and_then(LruCache::pop_lru) else { return };
+        let Some((id, s)) = self.tasks.get_mut(task).and_then(LruCache::pop_lru) else {
+            return;
+        };
         self.len -= 1;
         self.bytes -= s.bytes;
         self.evicted[why as usize] += 1;
@@ -163,7 +196,11 @@ impl EpisodeStore {
         let cap = self.tombstone_cap;
         match self.tombstones.get_mut(task) {
             Some(t) => t.put(id, why),
-            None => self.tombstones.entry(task.to_string()).or_insert_with(|| LruCache::new(cap)).put(id, why),
+            None => self
+                .tombstones
+                .entry(task.to_string())
+                .or_insert_with(|| LruCache::new(cap))
+                .put(id, why),
         };
     }
 
@@ -172,7 +209,12 @@ impl EpisodeStore {
         let ttl = self.limits.idle_ttl;
         let tasks: Vec<String> = self.tasks.keys().cloned().collect();
         for task in tasks {
-            while self.tasks.get(&task).and_then(|e| e.peek_lru()).is_some_and(|(_, s)| now.saturating_duration_since(s.last_seen) > ttl) {
+            while self
+                .tasks
+                .get(&task)
+                .and_then(|e| e.peek_lru())
+                .is_some_and(|(_, s)| now.saturating_duration_since(s.last_seen) > ttl)
+            {
                 self.evict_lru_of(&task, Eviction::Idle);
             }
         }

@@ -14,7 +14,10 @@ pub enum ServiceError {
     #[error("unknown task '{task}' (serving: {known})")]
     UnknownTask { task: String, known: String },
     #[error("{message}")]
-    Overloaded { message: String, retry_after: Duration },
+    Overloaded {
+        message: String,
+        retry_after: Duration,
+    },
     #[error("{0}")]
     Unavailable(String),
     #[error(transparent)]
@@ -30,7 +33,11 @@ impl From<ServiceError> for Status {
             ServiceError::UnknownTask { .. } => Code::NotFound,
             ServiceError::Overloaded { retry_after, .. } => {
                 // google.rpc.RetryInfo, the standard way to tell a client when to retry.
-                return Status::with_error_details(Code::ResourceExhausted, e.to_string(), ErrorDetails::with_retry_info(Some(*retry_after)));
+                return Status::with_error_details(
+                    Code::ResourceExhausted,
+                    e.to_string(),
+                    ErrorDetails::with_retry_info(Some(*retry_after)),
+                );
             }
             ServiceError::Unavailable(_) => Code::Unavailable,
             ServiceError::Registry(r) => match r {

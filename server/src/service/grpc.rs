@@ -21,7 +21,10 @@ pub struct RewardApi {
 
 impl RewardApi {
     pub fn new(batcher: Batcher, close_streams: watch::Receiver<bool>) -> Self {
-        Self { batcher, close_streams }
+        Self {
+            batcher,
+            close_streams,
+        }
     }
 
     fn scorer(&self) -> &Arc<Scorer> {
@@ -32,27 +35,44 @@ impl RewardApi {
 /// Records a request's outcome and latency.
 fn observe<T>(scorer: &Scorer, method: &'static str, started: Instant, res: &Result<T, Status>) {
     let code = res.as_ref().map_or_else(|s| s.code(), |_| tonic::Code::Ok);
-    scorer.metrics().request(method, code, started.elapsed().as_secs_f64());
+    scorer
+        .metrics()
+        .request(method, code, started.elapsed().as_secs_f64());
 }
 
-async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ServiceError> + Send + 'static) -> Result<T, Status> {
-    tokio::task::spawn_blocking(f).await.map_err(|e| Status::from(ServiceError::Internal(e.to_string())))?.map_err(Status::from)
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, ServiceError> + Send + 'static,
+) -> Result<T, Status> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| Status::from(ServiceError::Internal(e.to_string())))?
+        .map_err(Status::from)
 }
 
 type ResponseStream = Pin<Box<dyn Stream<Item = Result<proto::ScoreResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl RewardService for RewardApi {
-    async fn score(&self, request: Request<proto::ScoreRequest>) -> Result<Response<proto::ScoreResponse>, Status> {
+    async fn score(
+        &self,
+        request: Request<proto::ScoreRequest>,
+    ) -> Result<Response<proto::ScoreResponse>, Status> {
         let started = Instant::now();
-        let res = self.batcher.submit(request.into_inner()).await.map_err(Status::from);
+        let res = self
+            .batcher
+            .submit(request.into_inner())
+            .await
+            .map_err(Status::from);
         observe(self.scorer(), "Score", started, &res);
         res.map(Response::new)
     }
 
     type ScoreStreamStream = ResponseStream;
 
-    async fn score_stream(&self, request: Request<Streaming<proto::ScoreRequest>>) -> Result<Response<Self::ScoreStreamStream>, Status> {
+    async fn score_stream(
+        &self,
+        request: Request<Streaming<proto::ScoreRequest>>,
+    ) -> Result<Response<Self::ScoreStreamStream>, Status> {
         let mut inbound = request.into_inner();
         let batcher = self.batcher.clone();
         let mut closing = self.close_streams.clone();
@@ -73,7 +93,10 @@ impl RewardService for RewardApi {
                 let started = Instant::now();
                 let out = match item {
                     Ok(req) => batcher.submit(req).await.map_err(Status::from),
-                    Err(status) if status.code() == tonic::Code::OutOfRange && super::codec::is_size_limit(status.message()) => {
+                    Err(status)
+                        if status.code() == tonic::Code::OutOfRange
+                            && super::codec::is_size_limit(status.message()) =>
+                    {
                         Err(Status::resource_exhausted(status.message().to_string()))
                     }
                     Err(status) => Err(status),
@@ -88,29 +111,46 @@ impl RewardService for RewardApi {
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
-    async fn describe_task(&self, request: Request<proto::DescribeTaskRequest>) -> Result<Response<proto::DescribeTaskResponse>, Status> {
+    async fn describe_task(
+        &self,
+        request: Request<proto::DescribeTaskRequest>,
+    ) -> Result<Response<proto::DescribeTaskResponse>, Status> {
         let started = Instant::now();
-        let res = self.scorer().describe(&request.into_inner().task).map_err(Status::from);
+        let res = self
+            .scorer()
+            .describe(&request.into_inner().task)
+            .map_err(Status::from);
         observe(self.scorer(), "DescribeTask", started, &res);
         res.map(Response::new)
     }
 
-    async fn end_episodes(&self, request: Request<proto::EndEpisodesRequest>) -> Result<Response<proto::EndEpisodesResponse>, Status> {
+    async fn end_episodes(
+        &self,
+        request: Request<proto::EndEpisodesRequest>,
+    ) -> Result<Response<proto::EndEpisodesResponse>, Status> {
         let started = Instant::now();
         let scorer = self.scorer().clone();
         let req = request.into_inner();
-        let res = blocking(move || scorer.end_episodes(&req)).await.map(|ended| proto::EndEpisodesResponse { ended });
+        let res = blocking(move || scorer.end_episodes(&req))
+            .await
+            .map(|ended| proto::EndEpisodesResponse { ended });
         observe(self.scorer(), "EndEpisodes", started, &res);
         res.map(Response::new)
     }
 
-    async fn resume_episodes(&self, request: Request<proto::ResumeEpisodesRequest>) -> Result<Response<proto::ResumeEpisodesResponse>, Status> {
+    async fn resume_episodes(
+        &self,
+        request: Request<proto::ResumeEpisodesRequest>,
+    ) -> Result<Response<proto::ResumeEpisodesResponse>, Status> {
         let started = Instant::now();
         let scorer = self.scorer().clone();
         let req = request.into_inner();
-        let res = blocking(move || scorer.resume(&req))
-            .await
-            .map(|errs| proto::ResumeEpisodesResponse { errors: errs.into_iter().map(Option::unwrap_or_default).collect() });
+        let res =
+            blocking(move || scorer.resume(&req))
+                .await
+                .map(|errs| proto::ResumeEpisodesResponse {
+                    errors: errs.into_iter().map(Option::unwrap_or_default).collect(),
+                });
         observe(self.scorer(), "ResumeEpisodes", started, &res);
         res.map(Response::new)
     }

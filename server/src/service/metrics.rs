@@ -83,31 +83,85 @@ impl Default for Metrics {
     fn default() -> Self {
         let mut registry = Registry::with_prefix("gordon");
         let requests = Family::<RequestLabels, Counter>::default();
-        registry.register("requests", "gRPC requests by method and status code", requests.clone());
-        let request_seconds = HistogramFamily::<MethodLabels>::new_with_constructor(latency as fn() -> Histogram);
-        registry.register("request_duration_seconds", "Request latency, queueing included", request_seconds.clone());
+        registry.register(
+            "requests",
+            "gRPC requests by method and status code",
+            requests.clone(),
+        );
+        let request_seconds =
+            HistogramFamily::<MethodLabels>::new_with_constructor(latency as fn() -> Histogram);
+        registry.register(
+            "request_duration_seconds",
+            "Request latency, queueing included",
+            request_seconds.clone(),
+        );
         let frames = Family::<ModelLabels, Counter>::default();
-        registry.register("frames_scored", "Frames scored by task and model version", frames.clone());
+        registry.register(
+            "frames_scored",
+            "Frames scored by task and model version",
+            frames.clone(),
+        );
         let frame_errors = Family::<ErrorLabels, Counter>::default();
-        registry.register("frame_errors", "Frames refused, by task and offending field", frame_errors.clone());
-        let rewards = HistogramFamily::<ModelLabels>::new_with_constructor(reward as fn() -> Histogram);
-        registry.register("reward", "Rewards returned, by task and model version", rewards.clone());
+        registry.register(
+            "frame_errors",
+            "Frames refused, by task and offending field",
+            frame_errors.clone(),
+        );
+        let rewards =
+            HistogramFamily::<ModelLabels>::new_with_constructor(reward as fn() -> Histogram);
+        registry.register(
+            "reward",
+            "Rewards returned, by task and model version",
+            rewards.clone(),
+        );
         let batch_frames = Histogram::new(exponential_buckets(1.0, 2.0, 14));
-        registry.register("batch_frames", "Frames per batch (of the merged requests, refused frames included)", batch_frames.clone());
+        registry.register(
+            "batch_frames",
+            "Frames per batch (of the merged requests, refused frames included)",
+            batch_frames.clone(),
+        );
         let batch_requests = Histogram::new(exponential_buckets(1.0, 2.0, 10));
-        registry.register("batch_requests", "Requests merged into one batch", batch_requests.clone());
+        registry.register(
+            "batch_requests",
+            "Requests merged into one batch",
+            batch_requests.clone(),
+        );
         let queue_frames = Gauge::default();
-        registry.register("queue_frames", "Frames queued or being scored", queue_frames.clone());
+        registry.register(
+            "queue_frames",
+            "Frames queued or being scored",
+            queue_frames.clone(),
+        );
         let live_episodes = Gauge::default();
-        registry.register("live_episodes", "Episodes held by the server", live_episodes.clone());
+        registry.register(
+            "live_episodes",
+            "Episodes held by the server",
+            live_episodes.clone(),
+        );
         let episode_bytes = Gauge::default();
-        registry.register("episode_bytes", "Bytes charged for live episodes", episode_bytes.clone());
+        registry.register(
+            "episode_bytes",
+            "Bytes charged for live episodes",
+            episode_bytes.clone(),
+        );
         let evictions = Family::<ReasonLabels, Counter>::default();
-        registry.register("episode_evictions", "Episodes evicted, by reason (idle, capacity)", evictions.clone());
+        registry.register(
+            "episode_evictions",
+            "Episodes evicted, by reason (idle, capacity)",
+            evictions.clone(),
+        );
         let swaps = Family::<SwapLabels, Counter>::default();
-        registry.register("model_changes", "Admin model changes (load, activate, rollback, unload)", swaps.clone());
+        registry.register(
+            "model_changes",
+            "Admin model changes (load, activate, rollback, unload)",
+            swaps.clone(),
+        );
         let overloaded = Counter::default();
-        registry.register("overloaded", "Requests refused with RESOURCE_EXHAUSTED (queue full)", overloaded.clone());
+        registry.register(
+            "overloaded",
+            "Requests refused with RESOURCE_EXHAUSTED (queue full)",
+            overloaded.clone(),
+        );
         Self {
             registry,
             requests,
@@ -129,17 +183,34 @@ impl Default for Metrics {
 
 impl Metrics {
     pub fn request(&self, method: &'static str, code: tonic::Code, seconds: f64) {
-        self.requests.get_or_create(&RequestLabels { method, code: code_name(code) }).inc();
-        self.request_seconds.get_or_create(&MethodLabels { method }).observe(seconds);
+        self.requests
+            .get_or_create(&RequestLabels {
+                method,
+                code: code_name(code),
+            })
+            .inc();
+        self.request_seconds
+            .get_or_create(&MethodLabels { method })
+            .observe(seconds);
     }
 
     /// Counts scored frames and their rewards, once per model per batch.
-    pub fn record_frames(&self, batches: &[(Arc<LoadedModel>, GraphBatch)], rewards: impl Iterator<Item = (usize, f32)>) {
+    pub fn record_frames(
+        &self,
+        batches: &[(Arc<LoadedModel>, GraphBatch)],
+        rewards: impl Iterator<Item = (usize, f32)>,
+    ) {
         let mut per: Vec<Option<(Counter, Histogram)>> = vec![None; batches.len()];
         for (b, r) in rewards {
             let (c, h) = per[b].get_or_insert_with(|| {
-                let l = ModelLabels { task: batches[b].0.task.clone(), version: batches[b].0.version.clone() };
-                (self.frames.get_or_create(&l).clone(), self.rewards.get_or_create(&l).clone())
+                let l = ModelLabels {
+                    task: batches[b].0.task.clone(),
+                    version: batches[b].0.version.clone(),
+                };
+                (
+                    self.frames.get_or_create(&l).clone(),
+                    self.rewards.get_or_create(&l).clone(),
+                )
             });
             c.inc();
             h.observe(r as f64);
@@ -147,7 +218,12 @@ impl Metrics {
     }
 
     pub fn frame_error(&self, task: &str, reason: &'static str) {
-        self.frame_errors.get_or_create(&ErrorLabels { task: task.to_string(), reason }).inc();
+        self.frame_errors
+            .get_or_create(&ErrorLabels {
+                task: task.to_string(),
+                reason,
+            })
+            .inc();
     }
 
     pub fn episodes_changed(&self, store: &mut EpisodeStore) {
@@ -155,20 +231,30 @@ impl Metrics {
         self.episode_bytes.set(store.bytes() as i64);
         let [idle, cap] = store.take_evictions();
         if idle > 0 {
-            self.evictions.get_or_create(&ReasonLabels { reason: "idle" }).inc_by(idle);
+            self.evictions
+                .get_or_create(&ReasonLabels { reason: "idle" })
+                .inc_by(idle);
         }
         if cap > 0 {
-            self.evictions.get_or_create(&ReasonLabels { reason: "capacity" }).inc_by(cap);
+            self.evictions
+                .get_or_create(&ReasonLabels { reason: "capacity" })
+                .inc_by(cap);
         }
     }
 
     pub fn swap(&self, task: &str, op: &'static str) {
-        self.swaps.get_or_create(&SwapLabels { task: task.to_string(), op }).inc();
+        self.swaps
+            .get_or_create(&SwapLabels {
+                task: task.to_string(),
+                op,
+            })
+            .inc();
     }
 
     pub fn encode(&self) -> String {
         let mut s = String::new();
-        prometheus_client::encoding::text::encode(&mut s, &self.registry).expect("writing to a String");
+        prometheus_client::encoding::text::encode(&mut s, &self.registry)
+            .expect("writing to a String");
         s
     }
 }
@@ -197,16 +283,31 @@ pub fn code_name(code: tonic::Code) -> &'static str {
 }
 
 /// Serves `GET /metrics` on its own listener until `shutdown` resolves.
-pub async fn serve(listener: tokio::net::TcpListener, metrics: Arc<Metrics>, shutdown: impl std::future::Future<Output = ()> + Send + 'static) -> anyhow::Result<()> {
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    metrics: Arc<Metrics>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
     use axum::routing::get;
     let app = axum::Router::new().route(
         "/metrics",
         get(move || {
             let m = metrics.clone();
-            async move { ([("content-type", "application/openmetrics-text; version=1.0.0; charset=utf-8")], m.encode()) }
+            async move {
+                (
+                    [(
+                        "content-type",
+                        "application/openmetrics-text; version=1.0.0; charset=utf-8",
+                    )],
+                    m.encode(),
+                )
+            }
         }),
     );
-    axum::serve(listener, app).with_graceful_shutdown(shutdown).await.context("metrics server")
+    axum::serve(listener, app)
+        .with_graceful_shutdown(shutdown)
+        .await
+        .context("metrics server")
 }
 
 pub fn local_addr(l: &tokio::net::TcpListener) -> SocketAddr {

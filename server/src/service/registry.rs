@@ -36,8 +36,15 @@ pub struct LoadedModel {
 
 impl LoadedModel {
     fn new(b: Bundle, path: String) -> Self {
-        let stages = if b.subtasks.is_empty() { vec![b.model.clone()] } else { b.subtasks };
-        let (version_bytes, hash_bytes) = (bytes::Bytes::from(b.manifest.version.clone()), bytes::Bytes::from(b.hash.clone()));
+        let stages = if b.subtasks.is_empty() {
+            vec![b.model.clone()]
+        } else {
+            b.subtasks
+        };
+        let (version_bytes, hash_bytes) = (
+            bytes::Bytes::from(b.manifest.version.clone()),
+            bytes::Bytes::from(b.hash.clone()),
+        );
         Self {
             task: b.manifest.task.clone(),
             version: b.manifest.version.clone(),
@@ -84,7 +91,11 @@ impl Snapshot {
     }
 
     pub fn tasks(&self) -> Vec<String> {
-        self.tasks.iter().filter(|(_, t)| t.active.is_some()).map(|(k, _)| k.clone()).collect()
+        self.tasks
+            .iter()
+            .filter(|(_, t)| t.active.is_some())
+            .map(|(k, _)| k.clone())
+            .collect()
     }
 
     pub fn version(&self, task: &str, version: &str) -> Option<&Arc<LoadedModel>> {
@@ -152,7 +163,12 @@ impl ModelRegistry {
     /// [`ModelRegistry::load_root`] ran.
     pub fn new(root: &Path) -> Self {
         let root = root.canonicalize().unwrap_or_else(|_| root.to_path_buf());
-        Self { root, snapshot: ArcSwap::from_pointee(Snapshot::default()), write: Mutex::new(()), ready: AtomicBool::new(false) }
+        Self {
+            root,
+            snapshot: ArcSwap::from_pointee(Snapshot::default()),
+            write: Mutex::new(()),
+            ready: AtomicBool::new(false),
+        }
     }
 
     /// A ready registry holding the given models (tests and benchmarks).
@@ -190,7 +206,11 @@ impl ModelRegistry {
     }
 
     pub fn is_empty(&self) -> bool {
-        self.snapshot.load().tasks.values().all(|t| t.active.is_none())
+        self.snapshot
+            .load()
+            .tasks
+            .values()
+            .all(|t| t.active.is_none())
     }
 
     /// Loads every `<task>/<version>/manifest.json` under the root and marks the
@@ -199,7 +219,11 @@ impl ModelRegistry {
         let mut report = LoadReport::default();
         let mut dirs: Vec<PathBuf> = Vec::new();
         for task in read_dirs(&self.root) {
-            dirs.extend(read_dirs(&task).into_iter().filter(|v| v.join(gordon_core::bundle::MANIFEST).is_file()));
+            dirs.extend(
+                read_dirs(&task)
+                    .into_iter()
+                    .filter(|v| v.join(gordon_core::bundle::MANIFEST).is_file()),
+            );
         }
         dirs.sort();
         let loaded = self.update(|snap| {
@@ -208,7 +232,9 @@ impl ModelRegistry {
                     Ok(m) => {
                         report.loaded.push((m.task.clone(), m.version.clone()));
                         let t = snap.tasks.entry(m.task.clone()).or_default();
-                        let replace = t.active().is_none_or(|cur| version_key(&m.version) > version_key(&cur.version));
+                        let replace = t
+                            .active()
+                            .is_none_or(|cur| version_key(&m.version) > version_key(&cur.version));
                         if replace {
                             t.active = Some(m.version.clone());
                         }
@@ -222,20 +248,30 @@ impl ModelRegistry {
             }
             Ok(())
         });
-        debug_assert!(loaded.is_ok(), "loading the root refuses bundles one by one");
+        debug_assert!(
+            loaded.is_ok(),
+            "loading the root refuses bundles one by one"
+        );
         self.ready.store(true, Ordering::Release);
         report
     }
 
     /// A bundle directory as shown to admins: relative to the models root.
     fn relative(&self, dir: &Path) -> String {
-        dir.strip_prefix(&self.root).unwrap_or(dir).to_string_lossy().into_owned()
+        dir.strip_prefix(&self.root)
+            .unwrap_or(dir)
+            .to_string_lossy()
+            .into_owned()
     }
 
     fn load_bundle(&self, dir: &Path, rel: String) -> Result<LoadedModel, RegistryError> {
         let device = gordon_core::device::inference();
-        let b = Bundle::load(dir, &device).map_err(|e| RegistryError::Invalid(format!("{}: {e}", dir.display())))?;
-        let dir_task = dir.parent().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned());
+        let b = Bundle::load(dir, &device)
+            .map_err(|e| RegistryError::Invalid(format!("{}: {e}", dir.display())))?;
+        let dir_task = dir
+            .parent()
+            .and_then(|p| p.file_name())
+            .map(|n| n.to_string_lossy().into_owned());
         if dir_task.as_deref() != Some(b.manifest.task.as_str()) {
             tracing::warn!(dir = %dir.display(), task = %b.manifest.task, "bundle's task differs from its directory name; serving it under its manifest task");
         }
@@ -251,19 +287,33 @@ impl ModelRegistry {
         }
         let p = Path::new(path);
         if p.is_absolute() || p.has_root() {
-            return Err(RegistryError::PathRefused(format!("'{path}' is absolute; give a path relative to the models root")));
+            return Err(RegistryError::PathRefused(format!(
+                "'{path}' is absolute; give a path relative to the models root"
+            )));
         }
         // Raw segments too: `Path::components` drops interior `.`.
-        if p.components().any(|c| !matches!(c, Component::Normal(_))) || path.split(['/', '\\']).any(|seg| seg == "." || seg == "..") {
-            return Err(RegistryError::PathRefused(format!("'{path}' has '.' or '..' components; they are refused")));
+        if p.components().any(|c| !matches!(c, Component::Normal(_)))
+            || path.split(['/', '\\']).any(|seg| seg == "." || seg == "..")
+        {
+            return Err(RegistryError::PathRefused(format!(
+                "'{path}' has '.' or '..' components; they are refused"
+            )));
         }
         let joined = self.root.join(p);
-        let canon = joined.canonicalize().map_err(|e| RegistryError::NotFound(format!("'{path}' under the models root: {e}")))?;
+        let canon = joined
+            .canonicalize()
+            .map_err(|e| RegistryError::NotFound(format!("'{path}' under the models root: {e}")))?;
         if !canon.starts_with(&self.root) {
-            return Err(RegistryError::PathRefused(format!("'{path}' resolves outside the models root (symlink to {})", canon.display())));
+            return Err(RegistryError::PathRefused(format!(
+                "'{path}' resolves outside the models root (symlink to {})",
+                canon.display()
+            )));
         }
         if !canon.join(gordon_core::bundle::MANIFEST).is_file() {
-            return Err(RegistryError::NotFound(format!("'{path}' has no {}", gordon_core::bundle::MANIFEST)));
+            return Err(RegistryError::NotFound(format!(
+                "'{path}' has no {}",
+                gordon_core::bundle::MANIFEST
+            )));
         }
         Ok(canon)
     }
@@ -302,7 +352,9 @@ impl ModelRegistry {
     pub fn activate(&self, task: &str, version: &str) -> Result<Arc<LoadedModel>, RegistryError> {
         self.update(|snap| {
             let t = task_mut(snap, task)?;
-            let m = t.versions.get(version).cloned().ok_or_else(|| RegistryError::UnknownModel(format!("{task} version {version} is not loaded")))?;
+            let m = t.versions.get(version).cloned().ok_or_else(|| {
+                RegistryError::UnknownModel(format!("{task} version {version} is not loaded"))
+            })?;
             set_active(t, version);
             Ok(m)
         })
@@ -318,7 +370,9 @@ impl ModelRegistry {
                     return Ok(m);
                 }
             }
-            Err(RegistryError::Precondition(format!("{task}: no earlier active version to roll back to")))
+            Err(RegistryError::Precondition(format!(
+                "{task}: no earlier active version to roll back to"
+            )))
         })
     }
 
@@ -327,9 +381,13 @@ impl ModelRegistry {
         self.update(|snap| {
             let t = task_mut(snap, task)?;
             if t.active.as_deref() == Some(version) {
-                return Err(RegistryError::Precondition(format!("{task} version {version} is active; activate another version first")));
+                return Err(RegistryError::Precondition(format!(
+                    "{task} version {version} is active; activate another version first"
+                )));
             }
-            let m = t.versions.remove(version).ok_or_else(|| RegistryError::UnknownModel(format!("{task} version {version} is not loaded")))?;
+            let m = t.versions.remove(version).ok_or_else(|| {
+                RegistryError::UnknownModel(format!("{task} version {version} is not loaded"))
+            })?;
             t.history.retain(|v| v != version);
             if t.versions.is_empty() {
                 snap.tasks.remove(task);
@@ -340,7 +398,10 @@ impl ModelRegistry {
 
     /// Applies an admin change to a copy of the snapshot and publishes it with one atomic
     /// store; a failed change publishes nothing. Changes are serialised; readers never wait.
-    fn update<T>(&self, change: impl FnOnce(&mut Snapshot) -> Result<T, RegistryError>) -> Result<T, RegistryError> {
+    fn update<T>(
+        &self,
+        change: impl FnOnce(&mut Snapshot) -> Result<T, RegistryError>,
+    ) -> Result<T, RegistryError> {
         let _w = self.write.lock().unwrap_or_else(|e| e.into_inner());
         let mut snap = (**self.snapshot.load()).clone();
         let out = change(&mut snap)?;
@@ -350,7 +411,9 @@ impl ModelRegistry {
 }
 
 fn task_mut<'a>(snap: &'a mut Snapshot, task: &str) -> Result<&'a mut TaskModels, RegistryError> {
-    snap.tasks.get_mut(task).ok_or_else(|| RegistryError::UnknownModel(format!("task '{task}' has no loaded versions")))
+    snap.tasks
+        .get_mut(task)
+        .ok_or_else(|| RegistryError::UnknownModel(format!("task '{task}' has no loaded versions")))
 }
 
 fn set_active(t: &mut TaskModels, version: &str) {
@@ -367,7 +430,12 @@ fn read_dirs(p: &Path) -> Vec<PathBuf> {
         .into_iter()
         .flatten()
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir() && !p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')))
+        .filter(|p| {
+            p.is_dir()
+                && !p
+                    .file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+        })
         .collect();
     v.sort();
     v

@@ -36,7 +36,10 @@ pub struct Limits {
 
 impl Default for Limits {
     fn default() -> Self {
-        Self { max_frames: 4096, max_id_bytes: 256 }
+        Self {
+            max_frames: 4096,
+            max_id_bytes: 256,
+        }
     }
 }
 
@@ -63,8 +66,19 @@ pub struct Scorer {
 }
 
 impl Scorer {
-    pub fn new(registry: Arc<ModelRegistry>, limits: Limits, episode_limits: EpisodeLimits, metrics: Arc<Metrics>) -> Self {
-        Self { registry, episodes: Mutex::new(EpisodeStore::new(episode_limits)), limits, metrics, buffers: Mutex::new(Vec::new()) }
+    pub fn new(
+        registry: Arc<ModelRegistry>,
+        limits: Limits,
+        episode_limits: EpisodeLimits,
+        metrics: Arc<Metrics>,
+    ) -> Self {
+        Self {
+            registry,
+            episodes: Mutex::new(EpisodeStore::new(episode_limits)),
+            limits,
+            metrics,
+            buffers: Mutex::new(Vec::new()),
+        }
     }
 
     pub fn registry(&self) -> &Arc<ModelRegistry> {
@@ -81,7 +95,10 @@ impl Scorer {
 
     /// Live episodes per loaded model.
     pub fn episodes_by_model(&self) -> Vec<(Arc<LoadedModel>, usize)> {
-        self.episodes.lock().map(|e| e.count_by_model()).unwrap_or_default()
+        self.episodes
+            .lock()
+            .map(|e| e.count_by_model())
+            .unwrap_or_default()
     }
 
     fn model(&self, task: &str) -> Result<Arc<LoadedModel>, ServiceError> {
@@ -89,9 +106,17 @@ impl Scorer {
             return Err(ServiceError::Unavailable("models are still loading".into()));
         }
         if task.is_empty() {
-            return Err(ServiceError::InvalidArgument { field: "task", reason: "empty task name".into() });
+            return Err(ServiceError::InvalidArgument {
+                field: "task",
+                reason: "empty task name".into(),
+            });
         }
-        self.registry.active(task).ok_or_else(|| ServiceError::UnknownTask { task: clip(task), known: self.registry.tasks().join(", ") })
+        self.registry
+            .active(task)
+            .ok_or_else(|| ServiceError::UnknownTask {
+                task: clip(task),
+                known: self.registry.tasks().join(", "),
+            })
     }
 
     /// Request-level checks, done when a request is queued and again when it is scored;
@@ -99,12 +124,19 @@ impl Scorer {
     pub fn check(&self, req: &proto::ScoreRequest) -> Result<Arc<LoadedModel>, ServiceError> {
         let model = self.model(&req.task)?;
         if req.frames.is_empty() {
-            return Err(ServiceError::InvalidArgument { field: "frames", reason: "no frames".into() });
+            return Err(ServiceError::InvalidArgument {
+                field: "frames",
+                reason: "no frames".into(),
+            });
         }
         if req.frames.len() > self.limits.max_frames {
             return Err(ServiceError::InvalidArgument {
                 field: "frames",
-                reason: format!("{} frames, at most {} per request", req.frames.len(), self.limits.max_frames),
+                reason: format!(
+                    "{} frames, at most {} per request",
+                    req.frames.len(),
+                    self.limits.max_frames
+                ),
             });
         }
         Ok(model)
@@ -112,18 +144,27 @@ impl Scorer {
 
     /// Scores one request on its own (blocking).
     pub fn score(&self, req: &proto::ScoreRequest) -> Result<proto::ScoreResponse, ServiceError> {
-        self.score_batch(&[req]).pop().expect("one result per request")
+        self.score_batch(&[req])
+            .pop()
+            .expect("one result per request")
     }
 
     /// Scores several requests as one batch, in order (blocking: run it off the reactor).
     /// The result is the same as scoring them one after the other.
-    pub fn score_batch(&self, reqs: &[&proto::ScoreRequest]) -> Vec<Result<proto::ScoreResponse, ServiceError>> {
-        let mut out: Vec<Result<proto::ScoreResponse, ServiceError>> = Vec::with_capacity(reqs.len());
+    pub fn score_batch(
+        &self,
+        reqs: &[&proto::ScoreRequest],
+    ) -> Vec<Result<proto::ScoreResponse, ServiceError>> {
+        let mut out: Vec<Result<proto::ScoreResponse, ServiceError>> =
+            Vec::with_capacity(reqs.len());
         let mut actives: Vec<Option<Arc<LoadedModel>>> = Vec::with_capacity(reqs.len());
         for req in reqs {
             match self.check(req) {
                 Ok(m) => {
-                    out.push(Ok(proto::ScoreResponse { sequence: req.sequence, results: vec![proto::FrameResult::default(); req.frames.len()] }));
+                    out.push(Ok(proto::ScoreResponse {
+                        sequence: req.sequence,
+                        results: vec![proto::FrameResult::default(); req.frames.len()],
+                    }));
                     actives.push(Some(m));
                 }
                 Err(e) => {
@@ -138,7 +179,10 @@ impl Scorer {
         let mut flags = Vec::new();
         let mut refused: Vec<(usize, &'static str)> = Vec::new();
         let Ok(mut episodes) = self.lock() else {
-            return reqs.iter().map(|_| Err(ServiceError::Internal("episode store poisoned".into()))).collect();
+            return reqs
+                .iter()
+                .map(|_| Err(ServiceError::Internal("episode store poisoned".into())))
+                .collect();
         };
         let now = Instant::now();
         for (r, req) in reqs.iter().enumerate() {
@@ -146,10 +190,22 @@ impl Scorer {
             let Ok(resp) = &mut out[r] else { continue };
             for (i, frame) in req.frames.iter().enumerate() {
                 objects_into(&frame.objects, &mut objects);
-                match admit(&mut episodes, &self.limits, &req.task, active, frame, &objects, &mut flags, now) {
+                match admit(
+                    &mut episodes,
+                    &self.limits,
+                    &req.task,
+                    active,
+                    frame,
+                    &objects,
+                    &mut flags,
+                    now,
+                ) {
                     Err(e) => {
                         refused.push((r, error_reason(&e.field)));
-                        resp.results[i].error = Some(proto::FrameError { field: e.field, reason: e.reason });
+                        resp.results[i].error = Some(proto::FrameError {
+                            field: e.field,
+                            reason: e.reason,
+                        });
                     }
                     Ok((model, before, at_rest)) => {
                         let b = match batches.iter().position(|(m, _)| Arc::ptr_eq(m, &model)) {
@@ -161,13 +217,26 @@ impl Scorer {
                         };
                         let (m, batch) = &mut batches[b];
                         batch.push(&m.model.scene, &objects, &flags, m.model.activity.alpha);
-                        pending.push(Pending { req: r, batch: b, row: batch.len - 1, frame: i, before, subtask_override: frame.subtask, at_rest });
+                        pending.push(Pending {
+                            req: r,
+                            batch: b,
+                            row: batch.len - 1,
+                            frame: i,
+                            before,
+                            subtask_override: frame.subtask,
+                            at_rest,
+                        });
                     }
                 }
             }
         }
         drop(episodes);
-        let mut buffers = self.buffers.lock().ok().and_then(|mut b| b.pop()).unwrap_or_default();
+        let mut buffers = self
+            .buffers
+            .lock()
+            .ok()
+            .and_then(|mut b| b.pop())
+            .unwrap_or_default();
         let outcome = progress(&mut buffers, reqs, &batches, &pending);
         if let Ok(mut b) = self.buffers.lock() {
             b.push(buffers);
@@ -177,9 +246,15 @@ impl Scorer {
                 let (m, _) = &batches[p.batch];
                 let frame = &reqs[p.req].frames[p.frame];
                 if let Ok(resp) = &mut out[p.req] {
-                    if !(score.reward.is_finite() && score.distance.is_finite() && score.goal_prob.is_finite()) {
+                    if !(score.reward.is_finite()
+                        && score.distance.is_finite()
+                        && score.goal_prob.is_finite())
+                    {
                         // Never hand a NaN to an RL learner: refuse the frame instead.
-                        resp.results[p.frame].error = Some(proto::FrameError { field: "objects".into(), reason: "the model produced a non-finite score for this scene".into() });
+                        resp.results[p.frame].error = Some(proto::FrameError {
+                            field: "objects".into(),
+                            reason: "the model produced a non-finite score for this scene".into(),
+                        });
                         continue;
                     }
                     resp.results[p.frame] = proto::FrameResult {
@@ -206,7 +281,13 @@ impl Scorer {
             }
             self.metrics.episodes_changed(&mut episodes);
         }
-        self.metrics.record_frames(&batches, pending.iter().map(|p| p.batch).zip(outcome.iter().map(|o| o.0.reward)));
+        self.metrics.record_frames(
+            &batches,
+            pending
+                .iter()
+                .map(|p| p.batch)
+                .zip(outcome.iter().map(|o| o.0.reward)),
+        );
         for (r, reason) in refused {
             self.metrics.frame_error(&reqs[r].task, reason);
         }
@@ -214,7 +295,9 @@ impl Scorer {
     }
 
     fn lock(&self) -> Result<std::sync::MutexGuard<'_, EpisodeStore>, ServiceError> {
-        self.episodes.lock().map_err(|_| ServiceError::Internal("episode store poisoned".into()))
+        self.episodes
+            .lock()
+            .map_err(|_| ServiceError::Internal("episode store poisoned".into()))
     }
 
     /// Evicts idle episodes.
@@ -229,14 +312,21 @@ impl Scorer {
     pub fn end_episodes(&self, req: &proto::EndEpisodesRequest) -> Result<u32, ServiceError> {
         self.model(&req.task)?;
         let mut e = self.lock()?;
-        let n = req.episode_ids.iter().filter(|id| e.remove(&req.task, id).is_some()).count();
+        let n = req
+            .episode_ids
+            .iter()
+            .filter(|id| e.remove(&req.task, id).is_some())
+            .count();
         self.metrics.episodes_changed(&mut e);
         Ok(n as u32)
     }
 
     /// Rebuilds episodes from their frames since reset and their last progress (after a
     /// client reconnects, e.g. to a restarted server). Per episode: None when resumed.
-    pub fn resume(&self, req: &proto::ResumeEpisodesRequest) -> Result<Vec<Option<proto::FrameError>>, ServiceError> {
+    pub fn resume(
+        &self,
+        req: &proto::ResumeEpisodesRequest,
+    ) -> Result<Vec<Option<proto::FrameError>>, ServiceError> {
         self.model(&req.task)?;
         let snapshot = self.registry.snapshot();
         let mut objects = Vec::new();
@@ -251,30 +341,58 @@ impl Scorer {
                 let field = |f: &str| format!("episodes[{k}].{f}");
                 let fail = |f: String, reason: String| Some(proto::FrameError { field: f, reason });
                 let Some(model) = snapshot.version(&req.task, &ep.version) else {
-                    return fail(field("version"), format!("{} version '{}' is not loaded", req.task, ep.version));
+                    return fail(
+                        field("version"),
+                        format!("{} version '{}' is not loaded", req.task, ep.version),
+                    );
                 };
                 if model.hash != ep.model_hash {
-                    return fail(field("model_hash"), format!("{} version {} has hash {}, not {}", req.task, ep.version, model.hash, ep.model_hash));
+                    return fail(
+                        field("model_hash"),
+                        format!(
+                            "{} version {} has hash {}, not {}",
+                            req.task, ep.version, model.hash, ep.model_hash
+                        ),
+                    );
                 }
                 if ep.episode_id.is_empty() || ep.episode_id.len() > self.limits.max_id_bytes {
-                    return fail(field("episode_id"), format!("must be 1..={} bytes", self.limits.max_id_bytes));
+                    return fail(
+                        field("episode_id"),
+                        format!("must be 1..={} bytes", self.limits.max_id_bytes),
+                    );
                 }
                 if ep.frames.is_empty() || !ep.frames[0].reset {
-                    return fail(field("frames"), "the frames since the episode's reset, the first with reset=true".into());
+                    return fail(
+                        field("frames"),
+                        "the frames since the episode's reset, the first with reset=true".into(),
+                    );
                 }
                 if ep.subtask as usize >= model.stages.len() {
-                    return fail(field("subtask"), format!("subtask {} out of range (task has {})", ep.subtask, model.stages.len()));
+                    return fail(
+                        field("subtask"),
+                        format!(
+                            "subtask {} out of range (task has {})",
+                            ep.subtask,
+                            model.stages.len()
+                        ),
+                    );
                 }
                 let mut state = EpisodeState::new(model.clone(), ep.frames[0].step, now);
                 for (j, frame) in ep.frames.iter().enumerate() {
                     objects_into(&frame.objects, &mut objects);
-                    if let Err(fe) = check_frame(&self.limits, model, &state, frame, &objects, j > 0) {
+                    if let Err(fe) =
+                        check_frame(&self.limits, model, &state, frame, &objects, j > 0)
+                    {
                         return fail(format!("episodes[{k}].frames[{j}].{}", fe.field), fe.reason);
                     }
                     state.last_step = frame.step;
                     state.activity.observe(&objects, &mut flags);
                 }
-                state.progress = Progress { subtask: ep.subtask, streak: ep.goal_streak, done: ep.task_done };
+                state.progress = Progress {
+                    subtask: ep.subtask,
+                    streak: ep.goal_streak,
+                    done: ep.task_done,
+                };
                 e.insert(&req.task, &ep.episode_id, state);
                 None
             })
@@ -296,7 +414,11 @@ impl Scorer {
                 .manifest
                 .subtasks
                 .iter()
-                .map(|st| proto::Subtask { index: st.index as u32, name: st.name.clone(), goal_threshold: st.reward.goal_threshold })
+                .map(|st| proto::Subtask {
+                    index: st.index as u32,
+                    name: st.name.clone(),
+                    goal_threshold: st.reward.goal_threshold,
+                })
                 .collect(),
             max_objects: s.max_objects as u32,
             beta: m.model.params.beta,
@@ -309,17 +431,39 @@ impl Scorer {
 
 /// A bounded label for a refused frame: its field without indices (`objects[].center[]`).
 fn error_reason(field: &str) -> &'static str {
-    const KNOWN: &[&str] = &["episode_id", "step", "subtask", "objects", "id", "class", "center", "half_extents", "orientation"];
+    const KNOWN: &[&str] = &[
+        "episode_id",
+        "step",
+        "subtask",
+        "objects",
+        "id",
+        "class",
+        "center",
+        "half_extents",
+        "orientation",
+    ];
     let last = field.rsplit('.').next().unwrap_or(field);
     let base = last.split('[').next().unwrap_or(last);
-    KNOWN.iter().find(|k| **k == base).copied().unwrap_or("other")
+    KNOWN
+        .iter()
+        .find(|k| **k == base)
+        .copied()
+        .unwrap_or("other")
 }
 
 /// Scores every pending frame with its episode's current subtask, re-scoring after
 /// advances until the assignment is consistent. Returns per pending frame: the score, the
 /// subtask it was scored with, whether it completed that subtask, and the progress after it.
-fn progress(buffers: &mut Buffers, reqs: &[&proto::ScoreRequest], batches: &[(Arc<LoadedModel>, GraphBatch)], pending: &[Pending]) -> Vec<(FrameScore, u32, bool, Progress)> {
-    let initial = |p: &Pending| p.subtask_override.unwrap_or(p.before.unwrap_or_default().subtask);
+fn progress(
+    buffers: &mut Buffers,
+    reqs: &[&proto::ScoreRequest],
+    batches: &[(Arc<LoadedModel>, GraphBatch)],
+    pending: &[Pending],
+) -> Vec<(FrameScore, u32, bool, Progress)> {
+    let initial = |p: &Pending| {
+        p.subtask_override
+            .unwrap_or(p.before.unwrap_or_default().subtask)
+    };
     let mut assign: Vec<u32> = pending.iter().map(initial).collect();
     let mut cache: HashMap<(usize, u32, usize), FrameScore> = HashMap::new();
     loop {
@@ -338,7 +482,11 @@ fn progress(buffers: &mut Buffers, reqs: &[&proto::ScoreRequest], batches: &[(Ar
             };
             if let Some(o) = p.subtask_override {
                 if o != s.subtask {
-                    s = Progress { subtask: o, streak: 0, done: false };
+                    s = Progress {
+                        subtask: o,
+                        streak: 0,
+                        done: false,
+                    };
                 }
             }
             if assign[k] != s.subtask {
@@ -346,7 +494,17 @@ fn progress(buffers: &mut Buffers, reqs: &[&proto::ScoreRequest], batches: &[(Ar
                 changed = true;
             }
             let Some(score) = cache.get(&(p.batch, s.subtask, p.row)).copied() else {
-                out.push((FrameScore { reward: 0.0, distance: 0.0, goal_prob: 0.0, goal: false }, s.subtask, false, s));
+                out.push((
+                    FrameScore {
+                        reward: 0.0,
+                        distance: 0.0,
+                        goal_prob: 0.0,
+                        goal: false,
+                    },
+                    s.subtask,
+                    false,
+                    s,
+                ));
                 continue;
             };
             let subtask = s.subtask;
@@ -417,27 +575,55 @@ fn score_missing(
 /// Checks a frame against its model and its episode's state (ids, scene, subtask, step
 /// order, the episode's object-id budget). `follows`: the frame must come after the
 /// episode's last step.
-fn check_frame(limits: &Limits, model: &LoadedModel, state: &EpisodeState, frame: &proto::Frame, objects: &[ObjectBox], follows: bool) -> Result<(), FieldError> {
+fn check_frame(
+    limits: &Limits,
+    model: &LoadedModel,
+    state: &EpisodeState,
+    frame: &proto::Frame,
+    objects: &[ObjectBox],
+    follows: bool,
+) -> Result<(), FieldError> {
     for (i, o) in objects.iter().enumerate() {
         if o.id.len() > limits.max_id_bytes {
-            return Err(FieldError::new(format!("objects[{i}].id"), format!("{} bytes, at most {}", o.id.len(), limits.max_id_bytes)));
+            return Err(FieldError::new(
+                format!("objects[{i}].id"),
+                format!("{} bytes, at most {}", o.id.len(), limits.max_id_bytes),
+            ));
         }
     }
     model.model.scene.check(objects)?;
     if let Some(sub) = frame.subtask {
         let n = model.stages.len() as u32;
         if sub >= n {
-            return Err(FieldError::new("subtask", format!("subtask {sub} out of range (task has {n})")));
+            return Err(FieldError::new(
+                "subtask",
+                format!("subtask {sub} out of range (task has {n})"),
+            ));
         }
     }
     if follows && frame.step <= state.last_step {
-        return Err(FieldError::new("step", format!("step {} does not follow step {} of episode '{}'", frame.step, state.last_step, frame.episode_id)));
+        return Err(FieldError::new(
+            "step",
+            format!(
+                "step {} does not follow step {} of episode '{}'",
+                frame.step, state.last_step, frame.episode_id
+            ),
+        ));
     }
     // Tracks are allocated per object id: an episode may not grow them without bound.
     let budget = 2 * model.model.scene.max_objects;
-    let new_ids = objects.iter().filter(|o| !o.robot && !state.activity.knows(&o.id)).count();
+    let new_ids = objects
+        .iter()
+        .filter(|o| !o.robot && !state.activity.knows(&o.id))
+        .count();
     if state.activity.tracks() + new_ids > budget {
-        return Err(FieldError::new("objects", format!("the episode would track {} distinct object ids, at most {budget}", state.activity.tracks() + new_ids)));
+        return Err(FieldError::new(
+            "objects",
+            format!(
+                "the episode would track {} distinct object ids, at most {budget}",
+                state.activity.tracks() + new_ids
+            ),
+        ));
     }
     Ok(())
 }
@@ -460,7 +646,14 @@ fn admit(
         return Err(FieldError::new("episode_id", "empty episode id"));
     }
     if frame.episode_id.len() > limits.max_id_bytes {
-        return Err(FieldError::new("episode_id", format!("{} bytes, at most {}", frame.episode_id.len(), limits.max_id_bytes)));
+        return Err(FieldError::new(
+            "episode_id",
+            format!(
+                "{} bytes, at most {}",
+                frame.episode_id.len(),
+                limits.max_id_bytes
+            ),
+        ));
     }
     let before = if frame.reset {
         let fresh = EpisodeState::new(active.clone(), frame.step, now);
@@ -488,7 +681,9 @@ fn admit(
         check_frame(limits, &state.model.clone(), state, frame, objects, true)?;
         Some(state.progress)
     };
-    let state = episodes.get_mut(task, &frame.episode_id).expect("admitted episode");
+    let state = episodes
+        .get_mut(task, &frame.episode_id)
+        .expect("admitted episode");
     state.last_step = frame.step;
     state.last_seen = now;
     state.activity.observe(objects, flags);

@@ -22,7 +22,9 @@ use super::grpc::RewardApi;
 use super::metrics::{self, Metrics};
 use super::registry::ModelRegistry;
 use super::scoring::{Limits, Scorer};
-use crate::proto::{self, admin_service_server::AdminServiceServer, reward_service_server::RewardServiceServer};
+use crate::proto::{
+    self, admin_service_server::AdminServiceServer, reward_service_server::RewardServiceServer,
+};
 
 #[derive(Debug, Clone)]
 pub struct ServeConfig {
@@ -54,12 +56,19 @@ const SERVICE_NAME: &str = "gordon.v1.RewardService";
 pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     let metrics = Arc::new(Metrics::default());
     let registry = Arc::new(ModelRegistry::new(&cfg.models_dir));
-    let scorer = Arc::new(Scorer::new(registry.clone(), cfg.limits.clone(), cfg.episodes.clone(), metrics.clone()));
+    let scorer = Arc::new(Scorer::new(
+        registry.clone(),
+        cfg.limits.clone(),
+        cfg.episodes.clone(),
+        metrics.clone(),
+    ));
     let batcher = Batcher::spawn(scorer.clone(), cfg.batcher.clone());
 
     let (health, health_service) = tonic_health::server::health_reporter();
     for name in ["", SERVICE_NAME] {
-        health.set_service_status(name, ServingStatus::NotServing).await;
+        health
+            .set_service_status(name, ServingStatus::NotServing)
+            .await;
     }
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
@@ -70,18 +79,29 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
         .max_decoding_message_size(cfg.max_message_bytes)
         .max_encoding_message_size(cfg.max_message_bytes);
 
-    let listener = TcpListener::bind(cfg.listen).await.with_context(|| format!("bind {}", cfg.listen))?;
+    let listener = TcpListener::bind(cfg.listen)
+        .await
+        .with_context(|| format!("bind {}", cfg.listen))?;
     let addr = listener.local_addr()?;
-    let metrics_listener = TcpListener::bind(cfg.metrics_listen).await.with_context(|| format!("bind metrics {}", cfg.metrics_listen))?;
+    let metrics_listener = TcpListener::bind(cfg.metrics_listen)
+        .await
+        .with_context(|| format!("bind metrics {}", cfg.metrics_listen))?;
     let admin_listener = match &cfg.admin_token {
-        Some(_) => Some(TcpListener::bind(cfg.admin_listen).await.with_context(|| format!("bind admin {}", cfg.admin_listen))?),
+        Some(_) => Some(
+            TcpListener::bind(cfg.admin_listen)
+                .await
+                .with_context(|| format!("bind admin {}", cfg.admin_listen))?,
+        ),
         None => {
             tracing::info!("no admin token configured (--admin-token-file / GORDON_ADMIN_TOKEN): admin service disabled");
             None
         }
     };
     // Lines on stdout that scripts and tests parse for the bound ports; `listening on` last.
-    println!("metrics listening on {}", metrics::local_addr(&metrics_listener));
+    println!(
+        "metrics listening on {}",
+        metrics::local_addr(&metrics_listener)
+    );
     if let Some(l) = &admin_listener {
         println!("admin listening on {}", l.local_addr()?);
     }
@@ -107,19 +127,30 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
             };
             let tasks = scorer.registry().tasks();
             if tasks.is_empty() {
-                tracing::warn!(refused = report.refused.len(), "no model loaded: health stays NOT_SERVING");
+                tracing::warn!(
+                    refused = report.refused.len(),
+                    "no model loaded: health stays NOT_SERVING"
+                );
                 return;
             }
-            tracing::info!(?tasks, loaded = report.loaded.len(), refused = report.refused.len(), "models loaded: SERVING");
+            tracing::info!(
+                ?tasks,
+                loaded = report.loaded.len(),
+                refused = report.refused.len(),
+                "models loaded: SERVING"
+            );
             for name in ["", SERVICE_NAME] {
-                health.set_service_status(name, ServingStatus::Serving).await;
+                health
+                    .set_service_status(name, ServingStatus::Serving)
+                    .await;
             }
         });
     }
     // Idle episodes are evicted by a sweeper, not on the scoring path.
     {
         let scorer = scorer.clone();
-        let every = (cfg.episodes.idle_ttl / 4).clamp(Duration::from_millis(50), Duration::from_secs(5));
+        let every =
+            (cfg.episodes.idle_ttl / 4).clamp(Duration::from_millis(50), Duration::from_secs(5));
         tokio::spawn(async move {
             let mut tick = tokio::time::interval(every);
             tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -139,26 +170,42 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
             .max_connection_age_grace(cfg.max_connection_age_grace)
     };
     let reward_server = builder()
-        .layer(tower::util::MapResponseLayer::new(super::codec::size_limit_is_resource_exhausted))
+        .layer(tower::util::MapResponseLayer::new(
+            super::codec::size_limit_is_resource_exhausted,
+        ))
         .add_service(health_service.clone())
         .add_service(reflection)
         .add_service(api)
         .serve_with_incoming_shutdown(incoming(listener), stopped(stop.clone()));
     let admin_server = admin_listener.map(|l| {
         let auth = BearerAuth::new(cfg.admin_token.as_deref().unwrap_or_default());
-        let admin = AdminServiceServer::with_interceptor(AdminApi::new(scorer.clone()), move |req| auth.check(req));
-        builder().add_service(health_service).add_service(admin).serve_with_incoming_shutdown(incoming(l), stopped(stop.clone()))
+        let admin =
+            AdminServiceServer::with_interceptor(AdminApi::new(scorer.clone()), move |req| {
+                auth.check(req)
+            });
+        builder()
+            .add_service(health_service)
+            .add_service(admin)
+            .serve_with_incoming_shutdown(incoming(l), stopped(stop.clone()))
     });
     let metrics_server = metrics::serve(metrics_listener, metrics.clone(), stopped(stop.clone()));
 
     let lifecycle = async {
         shutdown_signal().await;
-        tracing::info!(drain_delay_ms = cfg.drain_delay.as_millis() as u64, "shutting down: NOT_SERVING");
+        tracing::info!(
+            drain_delay_ms = cfg.drain_delay.as_millis() as u64,
+            "shutting down: NOT_SERVING"
+        );
         for name in ["", SERVICE_NAME] {
-            health.set_service_status(name, ServingStatus::NotServing).await;
+            health
+                .set_service_status(name, ServingStatus::NotServing)
+                .await;
         }
         tokio::time::sleep(cfg.drain_delay).await;
-        tracing::info!(grace_ms = cfg.shutdown_grace.as_millis() as u64, "no longer accepting; draining open requests and streams");
+        tracing::info!(
+            grace_ms = cfg.shutdown_grace.as_millis() as u64,
+            "no longer accepting; draining open requests and streams"
+        );
         let _ = stop_tx.send(true);
         tokio::time::sleep(cfg.shutdown_grace).await;
         tracing::info!("grace period over: ending open streams with UNAVAILABLE");
@@ -188,7 +235,9 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
 
 /// Accepted connections with TCP_NODELAY: tonic sets it only on listeners it binds itself,
 /// and Nagle + delayed ACKs add ~40 ms to small responses.
-fn incoming(listener: TcpListener) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+fn incoming(
+    listener: TcpListener,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
     use tokio_stream::StreamExt;
     TcpListenerStream::new(listener).map(|s| {
         if let Ok(s) = &s {
@@ -202,7 +251,8 @@ async fn shutdown_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .expect("SIGTERM handler");
         tokio::select! {
             _ = ctrl_c => {},
             _ = term.recv() => {},
