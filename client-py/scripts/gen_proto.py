@@ -1,7 +1,8 @@
 """Regenerates gordon_client/proto/ from ../proto (run after editing the .proto).
 
 The generated modules are committed so that ``pip install -e client-py`` needs no protoc;
-tests/test_proto_up_to_date.py fails when they drift from the .proto.
+tests/test_tooling.py::test_committed_grpc_stubs_are_up_to_date fails when they drift from
+the .proto.
 """
 
 from __future__ import annotations
