@@ -6,8 +6,18 @@ GORDON="$ROOT/target/release/gordon"
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 
 setup_rust() {
-  # One release build serves the CLI, the tests and the Python integration tests.
+  # The release binary alone (quick start, Docker, scripts).
   (cd "$ROOT" && cargo build --release --locked -p gordon)
+}
+
+setup_rust_tests() {
+  # One release build for `cargo test` and the Python integration tests. `cargo build -p
+  # gordon` alone resolves other features than `cargo test --workspace` (criterion, a
+  # dev-dependency, turns on ciborium's and regex's defaults; ciborium is under burn-pack),
+  # so building the binary first made `cargo test` compile burn a second time. This builds
+  # the test set, which includes target/release/gordon, once.
+  (cd "$ROOT" && cargo test --release --locked --workspace --no-run)
+  [ -x "$GORDON" ] || { echo "setup_rust_tests: $GORDON was not built" >&2; exit 1; }
 }
 
 setup_python() {
