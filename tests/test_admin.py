@@ -14,9 +14,9 @@ import gymnasium as gym
 import pytest
 
 from gordon_client import RewardClient
-from gordon_client.envs.scripted import demo_episode
 from gordon_client.proto import admin_pb2 as apb
 from gordon_client.proto import admin_pb2_grpc as apb_grpc
+from gordon_client.stub.scripted import demo_episode
 
 from conftest import ROOT, serve
 

@@ -11,7 +11,7 @@ import pathlib
 
 import pytest
 
-from gordon_client.envs.scripted import FAILURE_MODES
+from gordon_client.stub.scripted import FAILURE_MODES
 
 from conftest import ROOT, collect, gordon, read_episodes
 

@@ -16,9 +16,9 @@ import pytest
 
 from gordon_client import RewardClient
 from gordon_client.client import retry_after
-from gordon_client.envs.scripted import demo_episode
 from gordon_client.proto import reward_pb2 as pb
 from gordon_client.proto import reward_pb2_grpc as pb_grpc
+from gordon_client.stub.scripted import demo_episode
 
 from conftest import ROOT, Server, serve
 

@@ -12,7 +12,7 @@ pytest.importorskip("safetensors")
 
 from gordon_client import RewardClient  # noqa: E402
 from gordon_client.bench.torch_model import TorchRewardModel  # noqa: E402
-from gordon_client.envs.scripted import demo_episode  # noqa: E402
+from gordon_client.stub.scripted import demo_episode  # noqa: E402
 
 from conftest import ROOT, serve  # noqa: E402
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gordon_client import RewardClient
-from gordon_client.envs.scripted import FAILURE_MODES, ScriptedPlacer, demo_episode, failure_plan, success_plan
+from gordon_client.stub.scripted import FAILURE_MODES, ScriptedPlacer, demo_episode, failure_plan, success_plan
 from gordon_client.wrappers import LearnedReward
 
 from stats import spearman_with_time

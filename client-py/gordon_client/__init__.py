@@ -2,7 +2,7 @@
 stub environments (registered on import) and demo collection."""
 
 from .client import Backoff, Result, RewardClient, ScoreStream, wait_for_serving
-from .envs import register_envs
+from .stub import register_envs
 
 register_envs()
 

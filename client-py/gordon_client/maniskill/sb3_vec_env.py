@@ -36,7 +36,8 @@ class SB3VecEnv(VecEnv):
     def __init__(self, env: VectorEnv) -> None:
         if env.metadata.get("autoreset_mode") != AutoresetMode.SAME_STEP:
             raise ValueError("SB3VecEnv needs a vector env with autoreset_mode=SAME_STEP")
-        self.env = env
+        #: Sync/AsyncVectorEnv or a wrapper over one (get_attr, set_attr and call are theirs).
+        self.env: Any = env
         super().__init__(env.num_envs, env.single_observation_space, env.single_action_space)
         self._actions: np.ndarray | None = None
 

@@ -1,10 +1,12 @@
-"""Stub environments registered with gymnasium (on ``import gordon_client``)."""
+"""The stub arena: 2-D pick-and-place envs registered with gymnasium (on ``import
+gordon_client``), their scripted demonstrator (:mod:`.scripted`) and the stub-only CLIs
+(:mod:`.collect`: demo collection, :mod:`.worker`: episodes rewarded by the service)."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 
-from .stub import StubPlaceEnv
+from .env import StubPlaceEnv
 
 STUB_ENVS = {
     "gordon/StubPlace1-v0": {"n_blocks": 1, "max_episode_steps": 100},
@@ -19,7 +21,7 @@ def register_envs() -> None:
         if env_id not in gym.registry:
             gym.register(
                 id=env_id,
-                entry_point="gordon_client.envs.stub:StubPlaceEnv",
+                entry_point="gordon_client.stub.env:StubPlaceEnv",
                 kwargs={"n_blocks": spec["n_blocks"], "gate": spec.get("gate", False)},
                 max_episode_steps=spec["max_episode_steps"],
             )

@@ -1,6 +1,6 @@
 """Collects stub-env demonstrations in the trainer's dataset format.
 
-    python -m gordon_client.collect --env gordon/StubPlace1-v0 --episodes 20 --failures 8 --out demos/
+    python -m gordon_client.stub.collect --env gordon/StubPlace1-v0 --episodes 20 --failures 8 --out demos/
 
 writes ``OUT/demos.jsonl`` (successes) and ``OUT/failures.jsonl`` (unsuccessful
 trajectories, the trainer's validation negatives). Episode ``i`` uses seed ``seed + i``.
@@ -13,12 +13,14 @@ import collections
 import json
 import pathlib
 import sys
+from typing import cast
 
 import gymnasium as gym
 from tqdm import tqdm
 
-from .envs import STUB_ENVS, register_envs
-from .envs.scripted import demo_episode, failure_episode, failure_modes
+from . import STUB_ENVS, register_envs
+from .env import StubPlaceEnv
+from .scripted import demo_episode, failure_episode, failure_modes
 
 FAILURE_SEED_OFFSET = 1_000_000
 
@@ -33,12 +35,14 @@ def write_jsonl(path: pathlib.Path, episodes: list[list[dict]]) -> None:
 def collect(env_id: str, episodes: int, failures: int, out: pathlib.Path, seed: int = 0, progress: bool = True) -> dict:
     register_envs()
     env = gym.make(env_id)
+    base = cast(StubPlaceEnv, env.unwrapped)
     out.mkdir(parents=True, exist_ok=True)
     demos = [demo_episode(env, seed + i, f"demo-{seed + i:06d}") for i in tqdm(range(episodes), desc="demos", disable=not progress)]
-    fails, modes = [], collections.Counter()
+    fails: list[list[dict]] = []
+    modes: collections.Counter[str] = collections.Counter()
     for j in tqdm(range(failures), desc="failures", disable=not progress):
         s = seed + FAILURE_SEED_OFFSET + j
-        frames, mode = failure_episode(env, s, f"fail-{s:07d}", failure_modes(env.unwrapped)[j % len(failure_modes(env.unwrapped))])
+        frames, mode = failure_episode(env, s, f"fail-{s:07d}", failure_modes(base)[j % len(failure_modes(base))])
         fails.append(frames)
         modes[mode] += 1
     write_jsonl(out / "demos.jsonl", demos)
@@ -58,7 +62,7 @@ def collect(env_id: str, episodes: int, failures: int, out: pathlib.Path, seed: 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m gordon_client.collect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m gordon_client.stub.collect", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--env", required=True, choices=sorted(STUB_ENVS))
     p.add_argument("--episodes", type=int, required=True, help="successful demonstrations")

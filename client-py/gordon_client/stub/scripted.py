@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .stub import INSIDE, MAX_SPEED, StubPlaceEnv
+from .env import INSIDE, MAX_SPEED, StubPlaceEnv
 
 FAILURE_MODES = {
     1: ("stops_early", "wrong_place", "moves_distractor"),
@@ -235,4 +235,5 @@ class ScriptedSubpolicy:
     def __call__(self, obs) -> np.ndarray:
         if self.controller is None:
             self.start()
+        assert self.controller is not None
         return self.controller.act()

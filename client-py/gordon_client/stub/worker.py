@@ -1,6 +1,6 @@
 """A stub-env worker whose rewards come from the GORDON service.
 
-    python -m gordon_client.worker --target 127.0.0.1:50051 --env gordon/StubPlace1-v0 --task stub-place1
+    python -m gordon_client.stub.worker --target 127.0.0.1:50051 --env gordon/StubPlace1-v0 --task stub-place1
 
 Runs episodes with the scripted demonstrator (``--policy scripted``) or random actions
 through ``LearnedReward`` and prints, per step, the learned reward, the goal probability
@@ -11,19 +11,21 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
 
-from .envs import STUB_ENVS, register_envs
-from .envs.scripted import ScriptedPlacer, ScriptedSubpolicy, failure_plan, success_plan
-from .executor import SequentialExecutor
-from .wrappers import LearnedReward
+from ..executor import SequentialExecutor
+from ..wrappers import LearnedReward
+from . import STUB_ENVS, register_envs
+from .env import StubPlaceEnv
+from .scripted import ScriptedPlacer, ScriptedSubpolicy, failure_plan, success_plan
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m gordon_client.worker", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m gordon_client.stub.worker", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--target", default="127.0.0.1:50051")
     p.add_argument("--env", default="gordon/StubPlace1-v0", choices=sorted(STUB_ENVS))
@@ -46,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         seed = a.seed + ep
         obs, info = env.reset(seed=seed)
         rng = np.random.default_rng(seed)
-        base = env.unwrapped
+        base = cast(StubPlaceEnv, env.unwrapped)
         if a.policy == "scripted":
             policy = ScriptedPlacer(base, success_plan(base, rng), rng)
             act = policy.act
@@ -73,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run_executor(env: LearnedReward, a: argparse.Namespace) -> int:
-    n = env.unwrapped.n_stages
+    n = cast(StubPlaceEnv, env.unwrapped).n_stages
     for ep in range(a.episodes):
         seed = a.seed + ep
         executor = SequentialExecutor(env, [ScriptedSubpolicy(env, m, seed) for m in range(n)])

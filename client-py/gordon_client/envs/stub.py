@@ -1,0 +1,6 @@
+"""Deprecated location: re-exports :mod:`gordon_client.stub.env`."""
+
+from __future__ import annotations
+
+from ..stub.env import *  # noqa: F403
+from ..stub.env import StubPlaceEnv, _box  # noqa: F401
