@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from gordon_client import RewardClient
-from gordon_client.envs.scripted import ScriptedSubpolicy, demo_episode, failure_episode, failure_modes
 from gordon_client.executor import SequentialExecutor
-from gordon_client.wrappers import LearnedReward
+from gordon_client.stub.scripted import ScriptedSubpolicy, demo_episode, failure_episode, failure_modes
+from gordon_client.wrappers import LearnedReward, LearnedRewardVector
 
 from conftest import CONFIGS, collect, gordon, serve, train
 from stats import spearman_with_time
@@ -213,7 +213,7 @@ class ObsPlacer:
 
 def test_executor_on_a_vector_env_with_batched_policies(server3):
     venv = gym.vector.SyncVectorEnv([lambda: gym.make(PLACE3)] * 2)
-    env = LearnedReward(venv, server3.target, "stub-place3")
+    env = LearnedRewardVector(venv, server3.target, "stub-place3")
     executor = SequentialExecutor(env, [ObsPlacer(m) for m in range(3)])
     executor.reset(seed=[HELD_OUT[0], HELD_OUT[1]])
     done_at = [None, None]  # step of each sub-env's first successful termination

@@ -243,14 +243,14 @@ def test_batched_maniskill_vector_env_is_scored_per_step(stackcube):
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
     from gordon_client.maniskill.envs import ManiSkillSceneVector
-    from gordon_client.wrappers import LearnedReward
+    from gordon_client.wrappers import LearnedRewardVector
 
     raw = gym.make(ENV, num_envs=1, sim_backend="physx_cpu", obs_mode="state", control_mode="pd_joint_delta_pos", max_episode_steps=10)
     with pytest.raises(ValueError, match="auto_reset=False"):
         ManiSkillSceneVector(ManiSkillVectorEnv(raw, auto_reset=True))
     vec = ManiSkillSceneVector(ManiSkillVectorEnv(raw, auto_reset=False), "posed")
     with serve(stackcube["models"]) as s, RewardClient(s.target, resume=False) as c:
-        env = LearnedReward(vec, c, TASK)
+        env = LearnedRewardVector(vec, c, TASK)
         env.reset(seed=0)
         ended = 0
         for _ in range(25):

@@ -10,8 +10,8 @@ from gymnasium.utils.env_checker import check_env
 
 import gordon_client  # noqa: F401  (registers the envs)
 from gordon_client import RewardClient
-from gordon_client.envs.scripted import FAILURE_MODES, demo_episode, failure_episode
-from gordon_client.envs.stub import StubPlaceEnv
+from gordon_client.stub.env import StubPlaceEnv
+from gordon_client.stub.scripted import FAILURE_MODES, demo_episode, failure_episode
 from gordon_client.wrappers import LearnedReward, LearnedRewardVector
 
 
@@ -87,7 +87,8 @@ def test_vector_env_is_scored_in_one_call_per_step(server, kind):
     fns = [lambda: gym.make("gordon_client:gordon/StubPlace1-v0", max_episode_steps=15)] * 3
     venv = gym.vector.SyncVectorEnv(fns) if kind == "sync" else gym.vector.AsyncVectorEnv(fns, context="spawn")
     client = CountingClient(server.target)
-    env = LearnedReward(venv, client, "stub-place1")
+    with pytest.warns(DeprecationWarning, match="LearnedRewardVector"):
+        env = LearnedReward(venv, client, "stub-place1")  # deprecated spelling of LearnedRewardVector
     assert isinstance(env, LearnedRewardVector)
     env.reset(seed=[1, 2, 3])
     steps, ended = 20, 0  # crosses the 15-step truncation: autoreset episodes start cleanly

@@ -13,12 +13,29 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from gymnasium.vector import VectorEnv
 
-Policy = Any
+
+@runtime_checkable
+class Predictor(Protocol):
+    """A stable-baselines3-style policy (``BaseAlgorithm``, ``BasePolicy``): ``predict``
+    returns ``(action, recurrent_state)``."""
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]: ...
+
+
+#: A subpolicy: an SB3-style :class:`Predictor` or a plain ``policy(obs) -> action``. Either
+#: may have a ``start(env_index)`` method, called when it takes over.
+Policy = Predictor | Callable[[np.ndarray], np.ndarray]
 #: Called between subtasks with (env, env_index, next_subtask); may step the env (e.g. a
 #: motion-planned repositioning), stopping at once if a step ends the episode, and returns
 #: its last step's ``(obs, reward, terminated, truncated, info)`` (None when it did not step).
@@ -26,7 +43,7 @@ Reposition = Callable[[Any, int, int], Any]
 
 
 def _act(policy: Policy, obs: np.ndarray) -> np.ndarray:
-    if hasattr(policy, "predict"):
+    if isinstance(policy, Predictor):
         action, _ = policy.predict(obs, deterministic=True)
         return action
     return policy(obs)
@@ -47,8 +64,8 @@ class ExecutorStats:
 
 
 class SequentialExecutor:
-    """Drives ``env`` (a :class:`~gordon_client.wrappers.LearnedReward` env, single or
-    vector) with ``policies[m]`` while the service says the episode is in subtask ``m``."""
+    """Drives ``env`` (a :class:`~gordon_client.wrappers.LearnedReward` env, or a
+    :class:`~gordon_client.wrappers.LearnedRewardVector` vector env) with ``policies[m]`` while the service says the episode is in subtask ``m``."""
 
     def __init__(self, env: Any, policies: Sequence[Policy], *, reposition: Reposition | None = None) -> None:
         if not policies:

@@ -1,13 +1,15 @@
-"""``LearnedReward``: replaces an env's reward with the GORDON service's.
+"""Reward wrappers: replace an env's reward with the GORDON service's.
 
-Follows gymnasium's wrapper conventions. The env's own reward, the goal probability, the
-distance, the goal flag and the model version go to ``info``. A vector env is scored in
-one call per step (all its sub-envs batched).
+Follow gymnasium's wrapper conventions: :class:`LearnedReward` wraps a ``gymnasium.Env``
+(a ``gymnasium.Wrapper``) and :class:`LearnedRewardVector` a ``gymnasium.vector.VectorEnv``
+(a ``VectorWrapper``, all sub-envs scored in one call per step). The env's own reward, the
+goal probability, the distance, the goal flag and the model version go to ``info``.
 """
 
 from __future__ import annotations
 
 import uuid
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -54,10 +56,20 @@ class _ScoredByService:
 
 
 class LearnedReward(_ScoredByService, gym.Wrapper):
-    """Single-env wrapper. ``LearnedReward(vector_env, ...)`` returns a :class:`LearnedRewardVector`."""
+    """Single-env wrapper: one ``Score`` call per step.
+
+    Wrap vector envs in :class:`LearnedRewardVector`. ``LearnedReward(vector_env, ...)``
+    still returns a :class:`LearnedRewardVector` (what it always did) but is deprecated and
+    warns (``DeprecationWarning``).
+    """
 
     def __new__(cls, env: Any, *args: Any, **kwargs: Any) -> Any:
         if cls is LearnedReward and isinstance(env, VectorEnv):
+            warnings.warn(
+                "LearnedReward(vector_env, ...) is deprecated: use LearnedRewardVector(vector_env, ...)",
+                DeprecationWarning,
+                stacklevel=2,
+            )
             return LearnedRewardVector(env, *args, **kwargs)
         return super().__new__(cls)
 
@@ -166,7 +178,8 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
         infos["model_version"] = np.array([r.version for r in results], dtype=object)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
-        obs, infos = self.env.reset(seed=seed, options=options)
+        # gymnasium types VectorEnv.reset's seed as int | None; its envs take a list too.
+        obs, infos = self.env.reset(seed=seed, options=options)  # type: ignore[arg-type]
         for i in range(self.num_envs):
             self._new_episode(i)
         self._autoreset[:] = False
@@ -184,7 +197,8 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
         ended = np.logical_or(terminated, truncated)
         scenes = self._scenes(infos)
         final = infos.get("final_info", {}).get("scene") if ended.any() else None
-        frames, mine = [], []
+        frames: list[dict[str, Any]] = []
+        mine: list[int] = []
         for i in range(self.num_envs):
             self._step[i] += 1
             if ended[i]:
