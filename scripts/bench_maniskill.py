@@ -25,6 +25,7 @@ import pathlib
 import subprocess
 import sys
 import time
+from typing import Any
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GORDON = ROOT / "target" / "release" / "gordon"
@@ -89,26 +90,13 @@ def train(demos: pathlib.Path, models: pathlib.Path, task: str, *extra: str) -> 
     return json.loads(summary.read_text())
 
 
-class Server:
-    def __init__(self, models: pathlib.Path, log_path: pathlib.Path) -> None:
-        self.proc = subprocess.Popen(
-            [str(GORDON), "serve", "--models-dir", str(models), "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"],
-            stdout=subprocess.PIPE,
-            stderr=log_path.open("w"),
-            text=True,
-        )
-        for line in self.proc.stdout:
-            if line.startswith("listening on "):
-                self.target = line.split()[-1]
-                break
-        sys.path.insert(0, str(ROOT / "client-py"))
-        from gordon_client.client import wait_for_serving
+def start_server(models: pathlib.Path, log_path: pathlib.Path) -> Any:
+    """``gordon serve`` over ``models`` on an ephemeral loopback port, stderr to ``log_path``,
+    SERVING when it returns (a :class:`gordon_client.server.ServerProcess`)."""
+    sys.path.insert(0, str(ROOT / "client-py"))
+    from gordon_client.server import launch_server
 
-        wait_for_serving(self.target, timeout=120)
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        self.proc.wait(timeout=60)
+    return launch_server(GORDON, models, stderr=log_path.open("w"))
 
 
 def main() -> int:
@@ -143,7 +131,7 @@ def main() -> int:
     if "sac" not in a.skip:
         for env_id in a.rl_tasks:
             train(data[env_id][0], models, task_of(env_id))
-        server = Server(models, out / "server.log")
+        server = start_server(models, out / "server.log")
         try:
             for env_id in a.rl_tasks:
                 task = task_of(env_id)
@@ -158,7 +146,7 @@ def main() -> int:
                         run(PY, "-m", "gordon_client.maniskill.evaluate", "--env", env_id, "--policy", run_dir / "sac_final.zip",
                             "--episodes", a.eval_episodes, "--seeds", 0, 1, 2, "--max-episode-steps", 50, "--out", ev, "--no-progress")  # fmt: skip
         finally:
-            server.stop()
+            server.stop(timeout=60)
 
     if "rho" not in a.skip:
         for env_id in RHO_TASKS:
@@ -187,7 +175,7 @@ def main() -> int:
     if "long" not in a.skip:
         task = task_of(LONG) + "-subtasks"
         summary = train(data[LONG][0], models, task, "--subtasks", "auto", "--steps", str(a.long_steps))
-        server = Server(models, out / "server-long.log")
+        server = start_server(models, out / "server-long.log")
         try:
             n = int(summary.get("subtasks") or 1)
             policies = []
@@ -205,7 +193,7 @@ def main() -> int:
                     "--demos", data[LONG][0], "--episodes", a.eval_episodes, "--seeds", 0, 1, 2, "--max-episode-steps", 50,
                     "--out", ev, "--no-progress")  # fmt: skip
         finally:
-            server.stop()
+            server.stop(timeout=60)
     log(f"done in {time.perf_counter() - t0:.0f} s")
     run(PY, str(ROOT / "scripts" / "maniskill_tables.py"), out, out=out / "tables.md")
     print((out / "tables.md").read_text().split("\n--- stderr ---")[0])

@@ -7,13 +7,13 @@ import contextlib
 import json
 import os
 import pathlib
-import signal
 import subprocess
 import sys
-import threading
 from collections.abc import Iterator
 
 import pytest
+
+from gordon_client.server import ServerProcess, serve_args
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" / "gordon"))
@@ -41,7 +41,7 @@ def collect(out: pathlib.Path, env: str = "gordon/StubPlace1-v0", episodes: int 
         [
             sys.executable,
             "-m",
-            "gordon_client.collect",
+            "gordon_client.stub.collect",
             "--env",
             env,
             "--episodes",
@@ -68,7 +68,7 @@ def train(
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
-class Server:
+class Server(ServerProcess):
     """A `gordon serve` process on 127.0.0.1 with kernel-chosen ports (reward, metrics and,
     with a token, admin). Waits until health says SERVING unless ``wait_serving`` is off."""
 
@@ -82,48 +82,10 @@ class Server:
     ) -> None:
         env = dict(os.environ)
         env.pop("GORDON_ADMIN_TOKEN", None)
-        args = [str(GORDON), "serve", "--models-dir", str(models_dir), "--listen", listen, "--metrics-listen", "127.0.0.1:0"]
         if admin_token is not None:
             env["GORDON_ADMIN_TOKEN"] = admin_token
-            args += ["--admin-listen", "127.0.0.1:0"]
-        self.proc = subprocess.Popen([*args, *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-        self.stderr_lines: list[str] = []
-        self.admin_target: str | None = None
-        self.metrics_target: str | None = None
-        while True:
-            line = self.proc.stdout.readline()
-            if line.startswith("metrics listening on "):
-                self.metrics_target = line.split()[-1]
-            elif line.startswith("admin listening on "):
-                self.admin_target = line.split()[-1]
-            elif line.startswith("listening on "):
-                self.target = line.split()[-1]
-                break
-            else:
-                self.proc.kill()
-                raise RuntimeError(f"server did not start: {line!r} {self.proc.stderr.read()}")
-        self._reader = threading.Thread(target=self._drain, daemon=True)
-        self._reader.start()
-        if wait_serving:
-            try:
-                self.wait_serving()
-            except BaseException:
-                self.proc.kill()
-                self.proc.wait()
-                raise
-
-    def wait_serving(self, timeout: float = 120) -> None:
-        from gordon_client.client import wait_for_serving
-
-        wait_for_serving(self.target, timeout=timeout)
-
-    def _drain(self) -> None:
-        for line in self.proc.stderr:
-            self.stderr_lines.append(line)
-
-    @property
-    def log(self) -> str:
-        return "".join(self.stderr_lines)
+        args = serve_args(GORDON, models_dir, *extra, listen=listen, admin_listen="127.0.0.1:0" if admin_token is not None else None)
+        super().__init__(args, env=env, wait_serving=wait_serving)
 
     def metrics(self) -> str:
         import urllib.request
@@ -145,18 +107,6 @@ class Server:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1])
         raise RuntimeError("no VmRSS")
-
-    def stop(self) -> int:
-        """SIGTERM and wait: the server drains and exits 0."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._reader.join(timeout=5)
-        return self.proc.returncode
 
 
 @contextlib.contextmanager

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from ..server import ServerProcess, launch_server
+
 POOL_EPISODES = 16
 
 
@@ -44,7 +46,7 @@ def episode_pool(env_id: str, seed: int, n: int = POOL_EPISODES) -> list[list[li
     import gymnasium as gym
 
     from .. import register_envs
-    from ..envs.scripted import demo_episode
+    from ..stub.scripted import demo_episode
 
     register_envs()
     env = gym.make(env_id)
@@ -177,33 +179,6 @@ def grpc_worker(target: str, task: str) -> Callable[[int], Callable]:
     return make
 
 
-def start_server(args: list[str]) -> tuple[subprocess.Popen, str]:
-    """Starts a server that prints ``listening on HOST:PORT``; waits for health SERVING."""
-    from ..client import wait_for_serving
-
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    while True:
-        line = proc.stdout.readline()
-        if not line:
-            proc.wait()
-            raise RuntimeError(f"{args[0]} exited ({proc.returncode}) before listening")
-        if line.startswith("listening on "):
-            target = line.split()[-1]
-            break
-    threading.Thread(target=lambda: proc.stdout.read(), daemon=True).start()
-    wait_for_serving(target, timeout=120)
-    return proc, target
-
-
-def stop_server(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m gordon_client.bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -228,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     task = manifest["task"]
     pool = episode_pool(a.env, a.seed)
     log(f"{a.baseline}: {len(pool)} episodes ({sum(map(len, pool))} frames), {a.streams} streams x {a.batch} frames, {a.seconds} s")
-    proc = None
+    server: ServerProcess | None = None
     try:
         if a.baseline == "torch":
             import torch
@@ -240,21 +215,21 @@ def main(argv: list[str] | None = None) -> int:
         elif a.baseline == "torch-grpc":
             workers = max(16, a.streams + 4)
             cmd = [sys.executable, "-m", "gordon_client.bench.torch_server", "--model", str(a.model), "--workers", str(workers)]
-            proc, target = start_server(cmd)
+            server = ServerProcess(cmd, stderr=subprocess.DEVNULL)
+            target = server.target
             log(f"torch_server at {target}")
             make = grpc_worker(target, task)
         else:
             target = a.target
             if a.gordon_bin:
-                models_dir = a.model.resolve().parent.parent
-                cmd = [a.gordon_bin, "serve", "--models-dir", str(models_dir), "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0"]
-                proc, target = start_server(cmd)
+                server = launch_server(a.gordon_bin, a.model.resolve().parent.parent, stderr=subprocess.DEVNULL)
+                target = server.target
                 log(f"gordon at {target}")
             make = grpc_worker(target, task)
         summary = run_streams(a.streams, a.batch, pool, a.warmup, a.seconds, make)
     finally:
-        if proc is not None:
-            stop_server(proc)
+        if server is not None:
+            server.stop()
     out = {"baseline": a.baseline, **summary, "streams": a.streams, "batch": a.batch, "seconds": a.seconds}
     print(json.dumps(out))
     return 0 if summary["requests"] else 1

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from .envs import TASKS, make_env, task_name
+from .envs import TASKS, make_env
 from .stages import STAGE_ORDER, cumulative_stages
 
 EPISODE_SEED_STRIDE = 100_000
@@ -74,7 +74,7 @@ def summarise(env_id: str, episodes: list[dict[str, Any]], seeds: list[int]) -> 
     per_seed = []
     for s in seeds:
         eps = [e for e in episodes if e["run_seed"] == s]
-        row = {"seed": s, "episodes": len(eps), "success": float(np.mean([e["success"] for e in eps]))}
+        row: dict[str, Any] = {"seed": s, "episodes": len(eps), "success": float(np.mean([e["success"] for e in eps]))}
         row["success_once"] = float(np.mean([e["success_once"] for e in eps]))
         row["stages"] = {n: float(np.mean([e["stages"][k] for e in eps])) for k, n in enumerate(names)}
         row["env_return"] = float(np.mean([e["env_return"] for e in eps]))
@@ -114,67 +114,62 @@ def main(argv: list[str] | None = None) -> int:
     if len(a.policy) > 1 and not a.server:
         p.error("several policies are chained on the service's subtask signal: give --server")
 
-    import torch
-
-    torch.set_num_threads(1)
     from stable_baselines3 import SAC
 
-    from ..client import RewardClient, wait_for_serving
     from ..executor import SequentialExecutor
-    from ..wrappers import LearnedReward
+    from .session import worker_session
 
-    task = a.task or task_name(a.env)
     steps = a.max_episode_steps * max(len(a.policy), 1)
-    env: Any = make_env(a.env, control_mode=a.control_mode, max_episode_steps=steps)
-    client = None
-    if a.server:
-        wait_for_serving(a.server, timeout=60)
-        client = RewardClient(a.server)
-        env = LearnedReward(env, client, task, episode_prefix="eval")
-    policies = [SAC.load(path, device="cpu") for path in a.policy]
-    executor = None
-    reposition = None
-    if len(policies) > 1:
-        if a.demos is not None:
-            from .reposition import MotionPlannedReposition
-            from .starts import joint_positions, subtask_start_states
+    with worker_session(a.server, a.env, a.task) as session:
+        task, client = session.task, session.client
+        env: Any = session.wrap(make_env(a.env, control_mode=a.control_mode, max_episode_steps=steps), episode_prefix="eval")
+        try:
+            policies = [SAC.load(path, device="cpu") for path in a.policy]
+            executor = None
+            reposition = None
+            if len(policies) > 1:
+                if a.demos is not None:
+                    from .reposition import MotionPlannedReposition
+                    from .starts import joint_positions, subtask_start_states
 
-            targets = {
-                m: joint_positions(env, subtask_start_states(client, task, a.demos, m)).mean(axis=0) for m in range(1, len(policies))
+                    assert client is not None  # several policies need --server (checked above)
+                    targets = {
+                        m: joint_positions(env, subtask_start_states(client, task, a.demos, m)).mean(axis=0)
+                        for m in range(1, len(policies))
+                    }
+                    reposition = MotionPlannedReposition(targets)
+                executor = SequentialExecutor(env, policies, reposition=reposition)
+
+            def act(obs: np.ndarray) -> np.ndarray:
+                if a.random:
+                    return env.action_space.sample()
+                return policies[0].predict(obs, deterministic=True)[0]
+
+            episodes = []
+            t0 = time.perf_counter()
+            total = a.episodes * len(a.seeds)
+            with tqdm(total=total, desc=f"evaluate {a.env}", disable=a.no_progress) as bar:
+                for s in a.seeds:
+                    env.action_space.seed(s)
+                    for i in range(a.episodes):
+                        ep = run_episode(env, act, s * EPISODE_SEED_STRIDE + i, executor)
+                        ep["run_seed"] = s
+                        episodes.append(ep)
+                        bar.update(1)
+            report = {
+                "env": a.env,
+                "policies": a.policy or ["random"],
+                "trained_on": [_trained_on(pathlib.Path(x)) for x in a.policy],
+                "episodes_per_seed": a.episodes,
+                "seeds": a.seeds,
+                "wall_s": round(time.perf_counter() - t0, 1),
+                **summarise(a.env, episodes, a.seeds),
+                "repositions": reposition.log if reposition is not None else [],
             }
-            reposition = MotionPlannedReposition(targets)
-        executor = SequentialExecutor(env, policies, reposition=reposition)
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        if a.random:
-            return env.action_space.sample()
-        return policies[0].predict(obs, deterministic=True)[0]
-
-    episodes = []
-    t0 = time.perf_counter()
-    total = a.episodes * len(a.seeds)
-    with tqdm(total=total, desc=f"evaluate {a.env}", disable=a.no_progress) as bar:
-        for s in a.seeds:
-            env.action_space.seed(s)
-            for i in range(a.episodes):
-                ep = run_episode(env, act, s * EPISODE_SEED_STRIDE + i, executor)
-                ep["run_seed"] = s
-                episodes.append(ep)
-                bar.update(1)
-    report = {
-        "env": a.env,
-        "policies": a.policy or ["random"],
-        "trained_on": [_trained_on(pathlib.Path(x)) for x in a.policy],
-        "episodes_per_seed": a.episodes,
-        "seeds": a.seeds,
-        "wall_s": round(time.perf_counter() - t0, 1),
-        **summarise(a.env, episodes, a.seeds),
-        "repositions": reposition.log if reposition is not None else [],
-    }
-    env.close()
-    if client is not None:
-        report["frames_scored"] = client.frames_scored
-        client.close()
+        finally:
+            env.close()
+        if client is not None:
+            report["frames_scored"] = client.frames_scored
     text = json.dumps(report, indent=2)
     if a.out:
         a.out.write_text(text + "\n")

@@ -5,7 +5,7 @@
 
 stable-baselines3 SAC on state observations over ``--num-envs`` CPU envs in spawned
 processes (:func:`~.envs.make_vector_env`). ``--reward learned`` (the default) wraps the
-vector in :class:`~gordon_client.wrappers.LearnedReward`: each step every sub-env's scene
+vector in :class:`~gordon_client.wrappers.LearnedRewardVector`: each step every sub-env's scene
 goes to the service in one ``Score`` call and the service's reward is what SAC learns
 from. ``--reward env`` trains on the simulator's dense reward (the oracle baseline). Either
 way the env's own dense return and success are logged, per episode, to
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .envs import TASKS, make_vector_env, task_name
+from .envs import TASKS, make_vector_env
 
 
 def _episode_logger(out: pathlib.Path, n: int) -> Any:
@@ -117,81 +117,72 @@ def main(argv: list[str] | None = None) -> int:
     if a.subtask is not None and (a.demos is None or a.reward != "learned"):
         p.error("--subtask needs --demos and --reward learned")
 
-    import torch
-
-    torch.set_num_threads(1)  # two threads on two cores are ~70x slower here
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.logger import configure
 
-    from ..client import RewardClient, wait_for_serving
-    from ..sb3_vec_env import SB3VecEnv
-    from ..wrappers import LearnedReward
+    from .sb3_vec_env import SB3VecEnv
+    from .session import worker_session
 
-    task = a.task or task_name(a.env)
     a.out.mkdir(parents=True, exist_ok=True)
-    client = None
-    env_kwargs: dict[str, Any] = {"control_mode": a.control_mode, "max_episode_steps": a.max_episode_steps}
-    if a.reward == "learned":
-        wait_for_serving(a.server, timeout=60)
-        client = RewardClient(a.server)
-        if a.subtask is not None:
+    with worker_session(a.server if a.reward == "learned" else None, a.env, a.task) as session:
+        task = session.task
+        env_kwargs: dict[str, Any] = {"control_mode": a.control_mode, "max_episode_steps": a.max_episode_steps}
+        if session.client is not None and a.subtask is not None:
             from .starts import subtask_start_states
 
-            env_kwargs["start_states"] = subtask_start_states(client, task, a.demos, a.subtask)
+            env_kwargs["start_states"] = subtask_start_states(session.client, task, a.demos, a.subtask)
             env_kwargs["qpos_noise"] = a.qpos_noise
             print(f"subtask {a.subtask}: {len(env_kwargs['start_states'])} start states from {a.demos}", flush=True)
-    vec = make_vector_env(a.env, a.num_envs, **env_kwargs)
-    if client is not None:
-        vec = LearnedReward(vec, client, task, subtask=a.subtask, episode_prefix=f"sac-{a.seed}")
-    env = SB3VecEnv(vec)
-    env.seed(a.seed)
-    model = SAC(
-        "MlpPolicy",
-        env,
-        learning_rate=a.learning_rate,
-        buffer_size=a.buffer_size,
-        learning_starts=a.learning_starts,
-        batch_size=a.batch_size,
-        gamma=a.gamma,
-        train_freq=1,
-        gradient_steps=1,
-        policy_kwargs={"net_arch": a.net},
-        seed=a.seed,
-        device="cpu",
-        verbose=0,
-    )
-    model.set_logger(configure(str(a.out), ["csv", "tensorboard"]))
-    episodes = _episode_logger(a.out, a.num_envs)
-    callbacks: list[Any] = [episodes]
-    if a.checkpoint_every > 0:
-        every = max(a.checkpoint_every // a.num_envs, 1)
-        callbacks.append(CheckpointCallback(every, str(a.out / "checkpoints"), name_prefix="sac"))
-    t0 = time.perf_counter()
-    model.learn(total_timesteps=a.steps, callback=CallbackList(callbacks), progress_bar=True)
-    wall = time.perf_counter() - t0
-    model.save(a.out / "sac_final")
-    env.close()
-    eps = episodes.episodes
-    recent = eps[-20:]
-    summary = {
-        "env": a.env,
-        "task": task,
-        "reward": a.reward,
-        "subtask": a.subtask,
-        "env_steps": int(model.num_timesteps),
-        "episodes": len(eps),
-        "wall_s": round(wall, 1),
-        "env_steps_per_s": round(model.num_timesteps / wall, 1),
-        "frames_scored": client.frames_scored if client is not None else 0,
-        "recent_success": float(np.mean([e["success"] for e in recent])) if recent else 0.0,
-        "recent_env_return": float(np.mean([e["env_return"] for e in recent])) if recent else 0.0,
-        "model": str(a.out / "sac_final.zip"),
-    }
+        vec = session.wrap(make_vector_env(a.env, a.num_envs, **env_kwargs), subtask=a.subtask, episode_prefix=f"sac-{a.seed}")
+        env = SB3VecEnv(vec)
+        try:
+            env.seed(a.seed)
+            model = SAC(
+                "MlpPolicy",
+                env,
+                learning_rate=a.learning_rate,
+                buffer_size=a.buffer_size,
+                learning_starts=a.learning_starts,
+                batch_size=a.batch_size,
+                gamma=a.gamma,
+                train_freq=1,
+                gradient_steps=1,
+                policy_kwargs={"net_arch": a.net},
+                seed=a.seed,
+                device="cpu",
+                verbose=0,
+            )
+            model.set_logger(configure(str(a.out), ["csv", "tensorboard"]))
+            episodes = _episode_logger(a.out, a.num_envs)
+            callbacks: list[Any] = [episodes]
+            if a.checkpoint_every > 0:
+                every = max(a.checkpoint_every // a.num_envs, 1)
+                callbacks.append(CheckpointCallback(every, str(a.out / "checkpoints"), name_prefix="sac"))
+            t0 = time.perf_counter()
+            model.learn(total_timesteps=a.steps, callback=CallbackList(callbacks), progress_bar=True)
+            wall = time.perf_counter() - t0
+            model.save(a.out / "sac_final")
+        finally:
+            env.close()
+        eps = episodes.episodes
+        recent = eps[-20:]
+        summary = {
+            "env": a.env,
+            "task": task,
+            "reward": a.reward,
+            "subtask": a.subtask,
+            "env_steps": int(model.num_timesteps),
+            "episodes": len(eps),
+            "wall_s": round(wall, 1),
+            "env_steps_per_s": round(model.num_timesteps / wall, 1),
+            "frames_scored": session.frames_scored,
+            "recent_success": float(np.mean([e["success"] for e in recent])) if recent else 0.0,
+            "recent_env_return": float(np.mean([e["env_return"] for e in recent])) if recent else 0.0,
+            "model": str(a.out / "sac_final.zip"),
+        }
     (a.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary), flush=True)
-    if client is not None:
-        client.close()
     return 0
 
 
