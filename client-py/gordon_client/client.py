@@ -124,7 +124,7 @@ def retry_after(err: grpc.RpcError) -> float | None:
         from google.rpc import error_details_pb2
         from grpc_status import rpc_status
 
-        status = rpc_status.from_call(err)  # type: ignore[arg-type]
+        status = rpc_status.from_call(err)
     except Exception:  # noqa: BLE001 - no details is the common case
         return None
     if status is None:
@@ -302,7 +302,7 @@ class RewardClient:
                     resume_needed = False
                 return call()
             except grpc.RpcError as err:
-                code = err.code()  # type: ignore[attr-defined]
+                code = err.code()
                 if code not in _RETRY_CODES or time.monotonic() > give_up:
                     raise
                 delay = next(delays)
@@ -311,7 +311,7 @@ class RewardClient:
                 else:
                     resume_needed = True
                     self.reconnects += 1
-                    log.warning("%s: %s; reconnecting in %.2f s", self.target, err.details(), delay)  # type: ignore[attr-defined]
+                    log.warning("%s: %s; reconnecting in %.2f s", self.target, err.details(), delay)
                 time.sleep(delay)
 
     def _resume(self, task: str) -> None:

@@ -23,7 +23,7 @@ import math
 import pathlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -273,7 +273,7 @@ class TorchRewardModel:
             ),
             strict=True,
         )
-        self.net.goal_embedding.copy_(goal_state["goal_embedding"])
+        cast(torch.Tensor, self.net.goal_embedding).copy_(goal_state["goal_embedding"])
         self.net.eval()
 
     @classmethod

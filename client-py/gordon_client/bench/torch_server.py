@@ -66,6 +66,7 @@ class TorchRewardService(pb_grpc.RewardServiceServicer):
                 results[i].error.field, results[i].error.reason = field_, reason
                 continue
             key = (req.task, frame.episode_id)
+            ep: _Episode | None
             with self.lock:
                 if frame.reset:
                     ep = self.episodes[key] = _Episode(self.model.new_episode(), frame.step)

@@ -20,6 +20,7 @@ def main(argv: list[str] | None = None) -> int:
 
     env = make_env(a.env)
     obs, info = env.reset(seed=0)
+    assert env.action_space.shape is not None
     obs, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
     env.close()
     scene = info["scene"]

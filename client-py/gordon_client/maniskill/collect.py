@@ -75,7 +75,8 @@ class DemoRecorder(gym.Wrapper):
                 "success": bool(success[0]),
             }
         )
-        state = self.env.unwrapped.get_state()
+        base: Any = self.env.unwrapped
+        state = base.get_state()
         self.states.append(state.detach().cpu().numpy().reshape(-1).astype(np.float32))
 
     def reset(self, **kwargs: Any):

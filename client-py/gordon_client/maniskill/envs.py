@@ -70,7 +70,7 @@ class ManiSkillEnv(gym.Wrapper):
         self.start_states = None if start_states is None else np.asarray(start_states, dtype=np.float32)
         self.qpos_noise = qpos_noise
         self._rng = np.random.default_rng()
-        u = env.unwrapped
+        u: Any = env.unwrapped
         if int(getattr(u, "num_envs", 1)) != 1:
             raise ValueError("ManiSkillEnv wraps one env; use ManiSkillSceneVector for GPU-batched envs")
         self.observation_space = u.single_observation_space
@@ -98,13 +98,13 @@ class ManiSkillEnv(gym.Wrapper):
             if seed is not None:
                 self._rng = np.random.default_rng(seed)
             obs = self._restart(self.start_states[self._rng.integers(len(self.start_states))])
-            raw = self.env.unwrapped.get_info()
+            raw = self.base.get_info()
         return _np(obs).reshape(-1).astype(np.float32), self._info(raw, reset=True)
 
     def _restart(self, state: np.ndarray) -> Any:
         import torch
 
-        u = self.env.unwrapped
+        u = self.base
         u.set_state(torch.as_tensor(state[None]))
         if self.qpos_noise > 0:
             robot = u.agent.robot
@@ -127,15 +127,20 @@ class ManiSkillEnv(gym.Wrapper):
             info,
         )
 
+    @property
+    def base(self) -> Any:
+        """The ManiSkill3 env under the wrappers (``env.unwrapped``; untyped)."""
+        return self.env.unwrapped
+
     # The simulator state API, for demos' start states and subtask start states.
     def get_state(self) -> np.ndarray:
-        return _np(self.env.unwrapped.get_state()).reshape(-1)
+        return _np(self.base.get_state()).reshape(-1)
 
     def set_state(self, state: np.ndarray) -> np.ndarray:
         """Restores a state from :meth:`get_state`; returns the observation there."""
         import torch
 
-        u = self.env.unwrapped
+        u = self.base
         u.set_state(torch.as_tensor(np.asarray(state, dtype=np.float32)[None]))
         return _np(u.get_obs()).reshape(-1).astype(np.float32)
 
@@ -186,7 +191,7 @@ class ManiSkillSceneVector(VectorWrapper):
     same-step autoreset itself, so that an ending sub-env's final scene is read *before*
     its reset: it goes to ``infos["final_info"]`` (with the final stages, success and env
     reward) and its final observation to ``infos["final_obs"]``. That is what
-    :class:`~gordon_client.wrappers.LearnedReward` and :class:`~gordon_client.sb3_vec_env.SB3VecEnv`
+    :class:`~gordon_client.wrappers.LearnedRewardVector` and :class:`~gordon_client.maniskill.sb3_vec_env.SB3VecEnv`
     read."""
 
     def __init__(self, env: Any, scene_method: str | None = None) -> None:
@@ -195,10 +200,10 @@ class ManiSkillSceneVector(VectorWrapper):
         super().__init__(env)
         self.base = env.base_env
         self.extractor = SceneExtractor(self.base, scene_method)
-        self._metadata = {**env.metadata, "autoreset_mode": AutoresetMode.SAME_STEP}
+        self._metadata: dict[str, Any] = {**env.metadata, "autoreset_mode": AutoresetMode.SAME_STEP}
 
-    @property
-    def metadata(self) -> dict[str, Any]:
+    @property  # type: ignore[misc]  # read-only: the autoreset mode is this wrapper's
+    def metadata(self) -> dict[str, Any]:  # type: ignore[override]
         return self._metadata
 
     def _add(self, infos: dict[str, Any], just_reset: Any = False) -> dict[str, Any]:

@@ -45,7 +45,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from tqdm import tqdm
@@ -152,7 +152,7 @@ class Script:
 
         env.reset(seed=seed)
         self.env = env
-        self.u = env.unwrapped
+        self.u = cast(Any, env.unwrapped)  # ManiSkill3 env (untyped)
         self.rng = np.random.default_rng(seed)
         self.planner = PandaArmMotionPlanningSolver(
             env,
@@ -289,6 +289,13 @@ class Script:
             self.env.step(hold)
 
 
+def _named(name: str | None, what: str) -> str:
+    """A task's optional actor name, where the kind needs it (getattr refuses None alike)."""
+    if name is None:
+        raise TypeError(f"this task has no {what} actor")
+    return name
+
+
 def _table_z(s: Script, name: str) -> float:
     """The object's centre height when it rests on the table (as it started)."""
     return float(s.start[name][2])
@@ -308,7 +315,7 @@ def wrong_order(s: Script, spec: Task, i: int) -> None:
 def misplaced(s: Script, spec: Task, i: int) -> None:
     m = spec.mover
     if spec.style == "push":
-        goal = _np(s.actor(spec.goal).pose.p)
+        goal = _np(s.actor(_named(spec.goal, "goal")).pose.p)
         start = s.pos(m)
         push(s, m, start + (goal - start) * np.array([1, 1, 0]) / 3, "push a third of the way")
         return
@@ -318,10 +325,10 @@ def misplaced(s: Script, spec: Task, i: int) -> None:
     s.pick(m)
     s.shift(np.array([0, 0, spec.lift]), f"lift {m}")
     if spec.style == "air":  # PickCube: back on the table, ~10 cm from where it was, off the goal
-        goal = _np(s.actor(spec.goal).pose.p)
+        goal = _np(s.actor(_named(spec.goal, "goal")).pose.p)
         spot = s.table_spot(s.start[m], 0.10, m, away=[goal], min_away=0.08)
     else:
-        spot = s.table_spot(s.pos(spec.target), 0.10, m, away=[*s.others(m), s.start[m]], min_away=0.07)
+        spot = s.table_spot(s.pos(_named(spec.target, "target")), 0.10, m, away=[*s.others(m), s.start[m]], min_away=0.07)
     spot[2] = _table_z(s, m)
     s.place(m, spot, f"put {m} down")
 
@@ -362,7 +369,7 @@ def wrong_goal(s: Script, spec: Task, i: int) -> None:
     import sapien
 
     m = spec.mover
-    goal = _np(s.actor(spec.goal).pose.p)
+    goal = _np(s.actor(_named(spec.goal, "goal")).pose.p)
     if spec.style == "push":  # to 12 cm from the goal region's centre (radius 10 cm), off to a side
         for _ in range(16):
             a = s.rng.choice([-1.0, 1.0]) * s.rng.uniform(np.deg2rad(90), np.deg2rad(150))
@@ -487,7 +494,7 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
     elif kind == "wrong_goal":
         if any(fr["success"] or fr["stages"].get("is_obj_placed") for fr in frames):
             return "passed through the goal"
-        dist = float(np.linalg.norm(s.pos(spec.mover) - _np(s.actor(spec.goal).pose.p)))
+        dist = float(np.linalg.norm(s.pos(spec.mover) - _np(s.actor(_named(spec.goal, "goal")).pose.p)))
         if not 0.09 <= dist <= 0.15:
             return f"{spec.mover} ended {dist:.3f} m from the goal"
     return ""

@@ -76,7 +76,7 @@ def colour_name(rgb: Any) -> str:
 
 
 def _materials(rb: Any) -> list[Any]:
-    mats = []
+    mats: list[Any] = []
     for shape in rb.render_shapes:
         parts = shape.parts if hasattr(shape, "parts") else [shape]
         mats.extend(getattr(p, "material", None) for p in parts)

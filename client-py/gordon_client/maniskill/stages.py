@@ -153,10 +153,11 @@ def cumulative_stages(env_id: str, stages: list[dict[str, bool]], success: list[
     for name in order:
         firsts.append(next((t for t, s in enumerate(stages) if s.get(name, False)), None))
     firsts.append(next((t for t, s in enumerate(success) if s), None))
-    out, last = [], -1
+    out: list[bool] = []
+    last = -1
     for t in firsts:
         ok = t is not None and t >= last and (not out or out[-1])
         out.append(ok)
-        if ok:
+        if ok and t is not None:  # ok implies t is not None
             last = t
     return out
