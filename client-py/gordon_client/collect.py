@@ -1,5 +1,6 @@
-"""Deprecated location of the stub demo collector: ``python -m gordon_client.collect`` runs
-:mod:`gordon_client.stub.collect` (also the ``gordon-collect`` command)."""
+"""``python -m gordon_client.collect`` (the README's command): runs
+:mod:`gordon_client.stub.collect`, where the stub demo collector lives (also the
+``gordon-collect`` command). A re-export shim."""
 
 from __future__ import annotations
 

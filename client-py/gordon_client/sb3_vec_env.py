@@ -1,4 +1,4 @@
-"""Deprecated location: re-exports :mod:`gordon_client.maniskill.sb3_vec_env` (needs the
+"""Former location, a re-export shim of :mod:`gordon_client.maniskill.sb3_vec_env` (needs the
 ``maniskill`` extra, which installs stable-baselines3)."""
 
 from __future__ import annotations

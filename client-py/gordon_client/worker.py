@@ -1,5 +1,6 @@
-"""Deprecated location of the stub worker: ``python -m gordon_client.worker`` runs
-:mod:`gordon_client.stub.worker` (also the ``gordon-worker`` command)."""
+"""``python -m gordon_client.worker`` (the README's and the worker image's command): runs
+:mod:`gordon_client.stub.worker`, where the stub worker lives (also the ``gordon-worker``
+command). A re-export shim."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Deprecated location of the stub envs: use :mod:`gordon_client.stub`.
+"""Former location of the stub envs, now :mod:`gordon_client.stub` (a re-export shim).
 
 Kept so ``gordon_client.envs``, ``gordon_client.envs.stub`` and ``gordon_client.envs.scripted``
 imports keep working; they re-export :mod:`gordon_client.stub`, :mod:`gordon_client.stub.env`

@@ -1,4 +1,4 @@
-"""Deprecated location: re-exports :mod:`gordon_client.stub.env`."""
+"""Former location, a re-export shim: see :mod:`gordon_client.stub.env`."""
 
 from __future__ import annotations
 
