@@ -2,7 +2,18 @@
 # Sets up (release build, Python client in .venv) and runs every test: hadolint on the
 # Dockerfiles, Rust unit and integration tests, ruff, and the pytest suite over the real
 # server on loopback.
+#
+#   scripts/test.sh [--fast] [PYTEST ARGS...]
+#
+# --fast: the same set-up, lint and Rust tests, then only the unit and fast integration
+# tests of the pytest suite (-m "not slow": no ManiSkill3 simulator runs, SAC or subtask
+# trainings; see tests/conftest.py). Without it (CI) pytest runs everything.
 set -euo pipefail
+pytest_filter=()
+if [[ "${1:-}" == "--fast" ]]; then
+    shift
+    pytest_filter=(-m "not slow")
+fi
 cd "$(dirname "$0")/.."
 source scripts/lib.sh
 # The same scripts the Docker images run (docker/*.Dockerfile).
@@ -13,4 +24,4 @@ bash scripts/lint-docker.sh
 cargo test --release --locked --workspace
 "$PY" -m ruff check client-py tests
 "$PY" -m ruff format --check client-py tests
-"$PY" -m pytest tests -q -p no:cacheprovider "$@"
+"$PY" -m pytest tests -q -p no:cacheprovider "${pytest_filter[@]}" "$@"

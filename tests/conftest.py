@@ -20,6 +20,13 @@ GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" /
 CONFIGS = ROOT / "tests" / "configs"
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    # scripts/test.sh --fast runs `-m "not slow"`; CI runs everything.
+    config.addinivalue_line(
+        "markers", "slow: minutes-long: ManiSkill3 simulator runs, SAC, subtask trainings (deselected by scripts/test.sh --fast)"
+    )
+
+
 def read_episodes(path: pathlib.Path) -> dict[str, list[dict]]:
     """The episodes of a dataset JSON-lines file, by id, in order of first appearance."""
     eps: dict[str, list[dict]] = {}

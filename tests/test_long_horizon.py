@@ -18,6 +18,8 @@ from gordon_client.wrappers import LearnedReward, LearnedRewardVector
 from conftest import CONFIGS, collect, gordon, serve, train
 from stats import spearman_with_time
 
+pytestmark = pytest.mark.slow  # a subtask-discovering training (minutes) before any test
+
 PLACE3 = "gordon/StubPlace3-v0"
 GATE = "gordon/StubGatePlace2-v0"
 HELD_OUT = [70_000, 70_001, 70_002]

@@ -23,6 +23,8 @@ from gordon_client import RewardClient
 from conftest import CONFIGS, read_episodes, serve, train
 from stats import spearman_with_time
 
+pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
+
 ENV = "StackCube-v1"
 TASK = "stackcube"
 

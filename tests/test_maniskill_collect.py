@@ -12,6 +12,8 @@ import pytest
 
 pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/setup-maniskill.sh")
 
+pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
+
 PEG = "PegInsertionSide-v1"
 CUBE = "StackCube-v1"
 

@@ -13,6 +13,8 @@ pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/
 
 from conftest import read_episodes
 
+pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
+
 ENV = "StackCube-v1"
 KINDS = ["wrong_order", "lift_hold", "arm_only", "misplaced"]
 SEED = 500_000

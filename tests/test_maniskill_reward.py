@@ -17,6 +17,8 @@ pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/
 
 from conftest import ROOT, gordon, train
 
+pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
+
 ENV = "StackCube-v1"
 TASK = "stackcube"
 KINDS = ["wrong_order", "lift_hold", "arm_only"]
