@@ -8,25 +8,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::scene::validate_objects;
-
-/// One detected object: a box with a class and a robot flag. Axis-aligned unless it has an
-/// orientation; then `center` is the box's centre and `half_extents` its own half sizes,
-/// along the axes of its frame.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct ObjectBox {
-    pub id: String,
-    pub class: String,
-    #[serde(default)]
-    pub robot: bool,
-    pub center: Vec<f32>,
-    pub half_extents: Vec<f32>,
-    /// The box frame's rotation, a unit quaternion `[w, x, y, z]` (SAPIEN's order), 3D
-    /// boxes only; empty = axis-aligned. Omitted from files when empty, so files and
-    /// bundles without orientations read and write as before.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub orientation: Vec<f32>,
-}
+pub use crate::object::ObjectBox;
+use crate::object::validate_objects;
 
 /// One line of a dataset file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -67,6 +50,17 @@ pub struct Dataset {
     pub episodes: Vec<Episode>,
     /// 2 (planar) or 3 (ManiSkill3); fixed for a dataset.
     pub box_dim: usize,
+}
+
+/// A copy of `data` in which no object is a robot.
+pub fn without_robot_flags(data: &Dataset) -> Dataset {
+    let mut d = data.clone();
+    d.episodes
+        .iter_mut()
+        .flat_map(|e| &mut e.frames)
+        .flat_map(|f| &mut f.objects)
+        .for_each(|o| o.robot = false);
+    d
 }
 
 #[derive(Debug, thiserror::Error)]
