@@ -7,21 +7,20 @@
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::decay::WeightDecayConfig;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::tensor::{Tensor, TensorData};
 use rand::Rng;
 use serde::Serialize;
 
 use crate::bundle::reload_into;
 use crate::config::TrainConfig;
-use crate::dataset::{Dataset, Episode, ObjectBox};
+use crate::dataset::{without_robot_flags, Dataset, Episode, ObjectBox};
 use crate::device;
-use crate::eval::without_robot_flags;
 use crate::loss::tcc_loss;
 use crate::metrics::spearman_with_time;
 use crate::model::graphirl::graphirl_batch;
 use crate::model::{GraphInput, GraphIrlConfig, GraphIrlEncoder};
+use crate::reward::dense_reward;
 use crate::scene::{GraphBatch, SceneSpec};
 use crate::train::{goal_and_scale, l2, progress_bar, sample_batch, split, TrainError};
 
@@ -61,7 +60,7 @@ impl GraphIrlReward {
         let frames: Vec<&[ObjectBox]> = ep.frames.iter().map(|f| f.objects.as_slice()).collect();
         self.embed_frames(&frames)
             .iter()
-            .map(|z| -(self.distance_scale * l2(z, &self.goal_embedding)) as f64)
+            .map(|z| dense_reward(self.distance_scale, l2(z, &self.goal_embedding)) as f64)
             .collect()
     }
 }
@@ -102,9 +101,7 @@ pub fn train_graphirl(
         .with_hidden(cfg.encoder.hidden)
         .with_embedding(cfg.encoder.embedding);
     let mut model = model_cfg.init(&dev);
-    let mut optim = AdamConfig::new()
-        .with_weight_decay(Some(WeightDecayConfig::new(cfg.weight_decay)))
-        .init();
+    let mut optim = cfg.adam().init();
     let (b, f) = (cfg.batch_demos.min(graphs.len()), cfg.frames_per_demo);
     let bar = progress_bar("graphirl", cfg.steps, progress);
     let mut batch = GraphBatch::new(&spec);

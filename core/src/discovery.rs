@@ -10,6 +10,9 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::dataset::Episode;
+use crate::reward::{dense_reward, RewardModel};
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DiscoveryConfig {
@@ -448,6 +451,71 @@ impl Discovery {
     }
 }
 
+/// Which segmentation to run.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Method {
+    Gordon(DiscoveryConfig),
+    Uvd(UvdConfig),
+}
+
+/// Dense reward profiles `r̃ = −s‖z − z_g‖` of episodes under a model.
+pub fn profiles(
+    model: &RewardModel,
+    episodes: &[&Episode],
+) -> Vec<(String, Vec<f64>)> {
+    let scale = model.params.distance_scale as f64;
+    episodes
+        .iter()
+        .map(|e| {
+            (
+                e.id.clone(),
+                model
+                    .score_episode(e)
+                    .iter()
+                    .map(|s| dense_reward(scale, s.distance as f64))
+                    .collect(),
+            )
+        })
+        .collect()
+}
+
+/// Segments episodes into a given number of subtasks (each keeps its own strongest boundaries).
+pub fn run_with_count(
+    model: &RewardModel,
+    episodes: &[&Episode],
+    cfg: &DiscoveryConfig,
+    count: usize,
+) -> Discovery {
+    let mut d = discover_with(&profiles(model, episodes), cfg, Some(count));
+    annotate(&mut d, episodes);
+    d
+}
+
+fn annotate(d: &mut Discovery, episodes: &[&Episode]) {
+    for (seg, ep) in d.demos.iter_mut().zip(episodes) {
+        let stages: Vec<_> = ep.frames.iter().map(|f| &f.stages).collect();
+        seg.annotated = annotated_endings(&stages);
+    }
+    d.score();
+}
+
+/// Runs a method on the successful demos of a dataset with a full-task model, and scores it
+/// against the demos' stage annotations when they have them.
+pub fn run(model: &RewardModel, episodes: &[&Episode], method: &Method) -> Discovery {
+    let mut d = match method {
+        Method::Gordon(cfg) => discover(&profiles(model, episodes), cfg),
+        Method::Uvd(cfg) => {
+            let z: Vec<(String, Vec<Vec<f32>>)> = episodes
+                .iter()
+                .map(|e| (e.id.clone(), model.embed_trajectory(e)))
+                .collect();
+            discover_uvd(&z, cfg)
+        }
+    };
+    annotate(&mut d, episodes);
+    d
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -547,69 +615,4 @@ mod tests {
         let refs: Vec<_> = frames.iter().collect();
         assert_eq!(annotated_endings(&refs), Some(vec![0.25]));
     }
-}
-
-/// Which segmentation to run.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Method {
-    Gordon(DiscoveryConfig),
-    Uvd(UvdConfig),
-}
-
-/// Dense reward profiles `r̃ = −s‖z − z_g‖` of episodes under a model.
-pub fn profiles(
-    model: &crate::RewardModel,
-    episodes: &[&crate::Episode],
-) -> Vec<(String, Vec<f64>)> {
-    let scale = model.params.distance_scale as f64;
-    episodes
-        .iter()
-        .map(|e| {
-            (
-                e.id.clone(),
-                model
-                    .score_episode(e)
-                    .iter()
-                    .map(|s| -scale * s.distance as f64)
-                    .collect(),
-            )
-        })
-        .collect()
-}
-
-/// Segments episodes into a given number of subtasks (each keeps its own strongest boundaries).
-pub fn run_with_count(
-    model: &crate::RewardModel,
-    episodes: &[&crate::Episode],
-    cfg: &DiscoveryConfig,
-    count: usize,
-) -> Discovery {
-    let mut d = discover_with(&profiles(model, episodes), cfg, Some(count));
-    annotate(&mut d, episodes);
-    d
-}
-
-fn annotate(d: &mut Discovery, episodes: &[&crate::Episode]) {
-    for (seg, ep) in d.demos.iter_mut().zip(episodes) {
-        let stages: Vec<_> = ep.frames.iter().map(|f| &f.stages).collect();
-        seg.annotated = annotated_endings(&stages);
-    }
-    d.score();
-}
-
-/// Runs a method on the successful demos of a dataset with a full-task model, and scores it
-/// against the demos' stage annotations when they have them.
-pub fn run(model: &crate::RewardModel, episodes: &[&crate::Episode], method: &Method) -> Discovery {
-    let mut d = match method {
-        Method::Gordon(cfg) => discover(&profiles(model, episodes), cfg),
-        Method::Uvd(cfg) => {
-            let z: Vec<(String, Vec<Vec<f32>>)> = episodes
-                .iter()
-                .map(|e| (e.id.clone(), model.embed_trajectory(e)))
-                .collect();
-            discover_uvd(&z, cfg)
-        }
-    };
-    annotate(&mut d, episodes);
-    d
 }

@@ -15,10 +15,12 @@ use serde_json::json;
 
 use crate::baseline::train_graphirl;
 use crate::config::{SubtaskMode, TrainConfig};
+/// Moved to [`crate::dataset`] (kept here: eval callers name it so).
+pub use crate::dataset::without_robot_flags;
 use crate::dataset::{Dataset, Episode};
 use crate::metrics::discrimination;
 use crate::noise::DetectionNoise;
-use crate::reward::RewardModel;
+use crate::reward::{self, RewardModel};
 use crate::scene::SceneSpec;
 use crate::train::{train_model, TrainError, TrainReport};
 
@@ -69,17 +71,6 @@ pub enum EvalError {
     Negatives(String),
 }
 
-/// A copy of `data` in which no object is a robot.
-pub fn without_robot_flags(data: &Dataset) -> Dataset {
-    let mut d = data.clone();
-    d.episodes
-        .iter_mut()
-        .flat_map(|e| &mut e.frames)
-        .flat_map(|f| &mut f.objects)
-        .for_each(|o| o.robot = false);
-    d
-}
-
 /// Mean per-episode return of successes and failures, and their ratio ρ.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Discrimination {
@@ -126,7 +117,7 @@ pub fn dense_reward(model: &RewardModel, ep: &Episode) -> Vec<f64> {
     model
         .score_episode(ep)
         .iter()
-        .map(|x| -(s * x.distance) as f64)
+        .map(|x| reward::dense_reward(s, x.distance) as f64)
         .collect()
 }
 

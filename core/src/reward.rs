@@ -1,5 +1,7 @@
 //! The learned reward (DESIGN 2.5): `r = −s·‖φ(G) − z_g‖ + β·1[σ(c(φ(G))) ≥ τ_c]`.
 
+use std::ops::{Mul, Neg};
+
 use burn::tensor::activation::sigmoid;
 use burn::tensor::Device;
 
@@ -8,6 +10,13 @@ use crate::dataset::ObjectBox;
 use crate::fast::{self, FastClassifier, FastEncoder};
 use crate::model::{GoalClassifier, GraphEncoder, GraphInput};
 use crate::scene::{GraphBatch, SceneSpec};
+
+/// The dense reward `−s·d`: distance scale `s` times the distance `d = ‖z − z_g‖` to the
+/// goal embedding, negated. Generic so that callers keep their precision (`f32` products
+/// as served, `f64` where a profile is computed in `f64`).
+pub fn dense_reward<T: Neg<Output = T> + Mul<Output = T>>(scale: T, distance: T) -> T {
+    -scale * distance
+}
 
 /// Scoring parameters stored in the bundle.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -125,7 +134,7 @@ impl RewardModel {
                     .sum::<f32>()
                     .sqrt();
                 let goal = goal_prob >= self.params.goal_threshold;
-                let reward = -self.params.distance_scale * distance
+                let reward = dense_reward(self.params.distance_scale, distance)
                     + if goal { self.params.beta } else { 0.0 };
                 FrameScore {
                     reward,
@@ -167,8 +176,8 @@ impl RewardModel {
                 .sum::<f32>()
                 .sqrt();
             let goal = goal_prob >= self.params.goal_threshold;
-            let reward =
-                -self.params.distance_scale * distance + if goal { self.params.beta } else { 0.0 };
+            let reward = dense_reward(self.params.distance_scale, distance)
+                + if goal { self.params.beta } else { 0.0 };
             FrameScore {
                 reward,
                 distance,

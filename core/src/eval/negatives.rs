@@ -20,11 +20,10 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::dataset::{Dataset, DatasetError, Episode, Reader};
-use crate::eval::without_robot_flags;
+use crate::dataset::{without_robot_flags, Dataset, DatasetError, Episode, Reader};
 use crate::metrics::{discrimination, spearman_with_time};
 use crate::noise::DetectionNoise;
-use crate::reward::RewardModel;
+use crate::reward::{dense_reward, RewardModel};
 use crate::scene::SceneSpec;
 
 #[derive(Debug, thiserror::Error)]
@@ -166,7 +165,10 @@ pub fn model_scores(model: &RewardModel, ep: &Episode) -> EpisodeScores {
     let scores = model.score_episode(ep);
     EpisodeScores {
         id: ep.id.clone(),
-        dense: scores.iter().map(|x| -(s * x.distance) as f64).collect(),
+        dense: scores
+            .iter()
+            .map(|x| dense_reward(s, x.distance) as f64)
+            .collect(),
         goal: Some(scores.iter().map(|x| x.goal).collect()),
     }
 }
