@@ -8,13 +8,23 @@ use rand_chacha::ChaCha8Rng;
 use crate::dataset::{Episode, ObjectBox};
 use crate::noise::DetectionNoise;
 
-/// Every frame of `ep` seen through `noise`.
+/// Every frame of `ep` seen through `noise` (its RNG stream named by the episode id).
 pub fn noisy_frames(ep: &Episode, noise: &DetectionNoise) -> Vec<Vec<ObjectBox>> {
-    let mut rng = noise.episode_rng(&ep.id);
-    ep.frames
-        .iter()
+    noisy_views(ep.frames.iter().map(|f| f.objects.as_slice()), noise, &ep.id)
+}
+
+/// Frames seen through `noise`, in order, drawing from its RNG stream `stream` (see
+/// [`DetectionNoise::episode_rng`]): [`noisy_frames`] for frames that are not an episode's.
+pub fn noisy_views<'f>(
+    frames: impl IntoIterator<Item = &'f [ObjectBox]>,
+    noise: &DetectionNoise,
+    stream: &str,
+) -> Vec<Vec<ObjectBox>> {
+    let mut rng = noise.episode_rng(stream);
+    frames
+        .into_iter()
         .map(|f| {
-            let mut objects = f.objects.clone();
+            let mut objects = f.to_vec();
             noise.perturb(&mut objects, &mut rng);
             objects
         })

@@ -1,6 +1,8 @@
 //! Training configuration (`gordon train --config FILE`, JSON). Every field has the
 //! DESIGN default; a file overrides any subset.
 
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::AdamConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::activity::ActivityConfig;
@@ -103,13 +105,20 @@ impl Default for ClassifierSettings {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
     pub seed: u64,
     pub steps: usize,
     pub learning_rate: f64,
+    /// Adam's L2 weight decay (the encoder's and the goal classifier's).
     pub weight_decay: f32,
+    /// Adam's other settings (β₁, β₂, ε, AMSGrad, gradient clipping), burn's
+    /// [`AdamConfig`]; its weight decay is [`Self::weight_decay`] (left unset here). Configs
+    /// written before this field existed load with burn's defaults, which training used.
+    /// Given, it is a whole `AdamConfig` (burn's serde form needs every non-optional field).
+    #[serde(default = "default_optimizer")]
+    pub optimizer: AdamConfig,
     /// Demos per batch `B`.
     pub batch_demos: usize,
     /// Frames sampled per demo `F`.
@@ -157,6 +166,7 @@ impl Default for TrainConfig {
             steps: 2000,
             learning_rate: 1e-4,
             weight_decay: 1e-4,
+            optimizer: default_optimizer(),
             batch_demos: 4,
             frames_per_demo: 40,
             temperature: 0.1,
@@ -179,7 +189,20 @@ impl Default for TrainConfig {
     }
 }
 
+/// burn's Adam defaults: β₁ 0.9, β₂ 0.999, ε 1e-5, no AMSGrad, no clipping.
+fn default_optimizer() -> AdamConfig {
+    AdamConfig::new()
+}
+
 impl TrainConfig {
+    /// The optimizer every training stage uses: [`Self::optimizer`] with
+    /// [`Self::weight_decay`].
+    pub fn adam(&self) -> AdamConfig {
+        self.optimizer
+            .clone()
+            .with_weight_decay(Some(WeightDecayConfig::new(self.weight_decay)))
+    }
+
     pub fn from_json(text: &str) -> Result<Self, serde_json::Error> {
         serde_json::from_str(text)
     }
@@ -215,6 +238,9 @@ impl TrainConfig {
             return Err(
                 "augment: need 0 <= displace_min <= displace_max and displace_lift >= 0".into(),
             );
+        }
+        if !serde_json::to_value(&self.optimizer).is_ok_and(|v| v["weight_decay"].is_null()) {
+            return Err("optimizer.weight_decay: set the top-level weight_decay instead".into());
         }
         if self.activity.average == 0 {
             return Err("activity.average must be >= 1".into());

@@ -1,0 +1,146 @@
+//! The goal classifier on frozen embeddings (DESIGN 2.5): its examples (training segments,
+//! their noisy copies, displaced-goal negatives) and class-balanced BCE training.
+
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::tensor::activation::log_sigmoid;
+use burn::tensor::{Tensor, TensorData};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use super::{goal_frames, slice, Segment};
+use crate::augment::{displaced, manipulated, noisy_frames, Displacement};
+use crate::bundle::reload_into;
+use crate::config::{AugmentSettings, TrainConfig};
+use crate::dataset::ObjectBox;
+use crate::device;
+use crate::model::{GoalClassifier, GoalClassifierConfig};
+use crate::noise::DetectionNoise;
+use crate::reward::RewardModel;
+
+/// Embedded frames and their goal labels.
+pub(super) type Labelled = (Vec<Vec<f32>>, Vec<bool>);
+
+/// A trajectory of frames and the first frame of it that counts as a negative.
+pub(super) type Negative = (Vec<Vec<ObjectBox>>, usize);
+
+/// The augmentation's detection noise with a seed drawn from `rng`.
+pub(super) fn detection_noise(a: &AugmentSettings, rng: &mut ChaCha8Rng) -> DetectionNoise {
+    DetectionNoise {
+        center_sigma: a.center_sigma,
+        scale_sigma: a.extent_sigma,
+        seed: rng.random(),
+    }
+}
+
+/// The goal classifier's training set: each training segment (its final `q` positive),
+/// its noisy copies, and its goal frames with a manipulated object displaced (negatives).
+pub(super) fn classifier_examples(
+    probe: &RewardModel,
+    train: &[Segment],
+    train_z: &[Vec<Vec<f32>>],
+    cfg: &TrainConfig,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Labelled> {
+    let q = cfg.classifier.goal_fraction;
+    let labels =
+        |len: usize| -> Vec<bool> { (0..len).map(|i| i >= len - goal_frames(len, q)).collect() };
+    let mut out: Vec<Labelled> = train_z
+        .iter()
+        .map(|z| (z.clone(), labels(z.len())))
+        .collect();
+    let embed = |frames: &[Vec<ObjectBox>]| {
+        probe.embed_frames(&frames.iter().map(Vec::as_slice).collect::<Vec<_>>())
+    };
+    for _ in 0..cfg.augment.classifier_copies {
+        for seg in train {
+            let noise = detection_noise(&cfg.augment, rng);
+            let z = slice(embed(&noisy_frames(seg.episode, &noise)), seg);
+            out.push((z.clone(), labels(z.len())));
+        }
+    }
+    for (frames, from) in displaced_goals(train, cfg, rng) {
+        let z = embed(&frames)[from..].to_vec();
+        out.push((z.clone(), vec![false; z.len()]));
+    }
+    out
+}
+
+/// `augment.displaced_copies` displaced-goal trajectories per segment (frames up to the
+/// segment's end, and the first displaced frame): its goal frames with one manipulated
+/// object moved elsewhere.
+pub(super) fn displaced_goals(
+    segs: &[Segment],
+    cfg: &TrainConfig,
+    rng: &mut ChaCha8Rng,
+) -> Vec<Negative> {
+    let a = &cfg.augment;
+    let how = Displacement {
+        min: a.displace_min,
+        max: a.displace_max,
+        lift: a.displace_lift,
+    };
+    let mut out = Vec::new();
+    for _ in 0..a.displaced_copies {
+        for seg in segs {
+            let moved = manipulated(seg.episode, seg.start, seg.end, a.manipulated_move);
+            if moved.is_empty() {
+                continue;
+            }
+            let id = &moved[rng.random_range(0..moved.len())];
+            let from = seg.end + 1 - goal_frames(seg.len(), cfg.classifier.goal_fraction);
+            out.push((displaced(seg.episode, seg.end, from, id, how, rng), from));
+        }
+    }
+    out
+}
+
+/// Embeddings `[n, d]`, labels and class-balancing weights of the examples, flattened.
+fn balanced_set(examples: &[Labelled]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (mut xs, mut ys) = (vec![], vec![]);
+    for (z, labels) in examples {
+        for (v, goal) in z.iter().zip(labels) {
+            xs.extend_from_slice(v);
+            ys.push(if *goal { 1.0f32 } else { 0.0 });
+        }
+    }
+    let n = ys.len();
+    let n_pos = ys.iter().filter(|y| **y > 0.5).count().max(1);
+    let n_neg = (n - n_pos).max(1);
+    let (w_pos, w_neg) = (
+        n as f32 / (2.0 * n_pos as f32),
+        n as f32 / (2.0 * n_neg as f32),
+    );
+    let weights: Vec<f32> = ys
+        .iter()
+        .map(|y| if *y > 0.5 { w_pos } else { w_neg })
+        .collect();
+    (xs, ys, weights)
+}
+
+/// Class-balanced BCE on frozen embeddings.
+pub(super) fn train_classifier(
+    examples: &[Labelled],
+    cfg: &TrainConfig,
+    cls_cfg: &GoalClassifierConfig,
+    rng: &mut ChaCha8Rng,
+) -> GoalClassifier {
+    let dev = device::training();
+    dev.seed(rng.random());
+    let (xs, ys, weights) = balanced_set(examples);
+    let (n, d) = (ys.len(), cls_cfg.embedding);
+    let x = Tensor::<2>::from_data(TensorData::new(xs, [n, d]), &dev);
+    let y = Tensor::<1>::from_data(TensorData::new(ys, [n]), &dev);
+    let w = Tensor::<1>::from_data(TensorData::new(weights, [n]), &dev);
+    let mut model = cls_cfg.init(&dev);
+    let mut optim = cfg.adam().init();
+    for _ in 0..cfg.classifier.steps {
+        let logits = model.forward(x.clone());
+        let ll = y.clone() * log_sigmoid(logits.clone())
+            + y.clone().neg().add_scalar(1.0) * log_sigmoid(logits.neg());
+        let loss = (ll * w.clone()).mean().neg();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(cfg.classifier.learning_rate, model, grads);
+    }
+    reload_into(&model.valid(), cls_cfg.init(&device::inference()))
+}

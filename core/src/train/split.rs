@@ -1,0 +1,86 @@
+//! The trainer's view of a dataset: which demos train, which validate, which are failures.
+
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::TrainError;
+use crate::config::TrainConfig;
+use crate::dataset::{Dataset, Episode};
+use crate::scene::SceneSpec;
+
+/// The trainer's view of a dataset: the seeded shuffle of successful demos split into
+/// training and held-out validation demos, the failures, and the scene spec fitted on
+/// every frame (each frame checked against it).
+pub(crate) struct Split<'a> {
+    pub train: Vec<&'a Episode>,
+    pub val: Vec<&'a Episode>,
+    pub failures: Vec<&'a Episode>,
+    pub spec: SceneSpec,
+}
+
+/// Validates `cfg`, seeds the run's RNG with `cfg.seed` and splits `dataset` as the trainer
+/// does. The RNG continues into training.
+pub(crate) fn split<'a>(
+    dataset: &'a Dataset,
+    cfg: &TrainConfig,
+) -> Result<(Split<'a>, ChaCha8Rng), TrainError> {
+    cfg.validate().map_err(TrainError::Config)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut successes: Vec<&Episode> = dataset.successes().filter(|e| e.len() >= 4).collect();
+    let failures: Vec<&Episode> = dataset.failures().filter(|e| !e.is_empty()).collect();
+    successes.shuffle(&mut rng);
+    let n_val = if successes.len() >= 4 {
+        ((cfg.validation_fraction * successes.len() as f32).round() as usize)
+            .max(usize::from(cfg.validation_fraction > 0.0))
+    } else {
+        0
+    };
+    let (val, train): (Vec<&Episode>, Vec<&Episode>) =
+        (successes[..n_val].to_vec(), successes[n_val..].to_vec());
+    if train.len() < 2 {
+        return Err(TrainError::Data(format!(
+            "{} successful demos with >= 4 frames; need at least 2 for training",
+            train.len()
+        )));
+    }
+    cfg.graph
+        .validate(dataset.box_dim)
+        .map_err(TrainError::Config)?;
+    let spec = SceneSpec::fit(
+        dataset.box_dim,
+        dataset
+            .episodes
+            .iter()
+            .flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice())),
+    )
+    .with_graph(cfg.graph);
+    tracing::info!(
+        train = train.len(),
+        validation = val.len(),
+        failures = failures.len(),
+        classes = spec.classes.len(),
+        slots = spec.slots.len(),
+        nodes = spec.max_objects,
+        "training on {dataset}"
+    );
+    dataset
+        .episodes
+        .iter()
+        .flat_map(|e| &e.frames)
+        .try_for_each(|f| {
+            spec.check(&f.objects).map_err(|e| {
+                TrainError::Data(format!("episode '{}' step {}: {e}", f.episode, f.step))
+            })
+        })?;
+    Ok((
+        Split {
+            train,
+            val,
+            failures,
+            spec,
+        },
+        rng,
+    ))
+}
+
