@@ -10,6 +10,7 @@ use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Tensor, TensorData};
 use rand::Rng;
+use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::bundle::reload_into;
@@ -79,6 +80,26 @@ fn embed(encoder: &GraphIrlEncoder, batch: &GraphBatch) -> Vec<Vec<f32>> {
         .collect()
 }
 
+/// Samples one TCC batch of `b` demos × `f` frames into `batch` (cleared first); returns
+/// each frame's normalised time.
+fn sample_frames(
+    batch: &mut GraphBatch,
+    graphs: &[GraphBatch],
+    lens: &[usize],
+    (b, f): (usize, usize),
+    rng: &mut ChaCha8Rng,
+) -> Vec<f32> {
+    batch.clear();
+    let mut times = Vec::with_capacity(b * f);
+    for (demo, idx) in sample_batch(rng, lens, b, f) {
+        for &k in &idx {
+            batch.extend_from(&graphs[demo], k);
+            times.push(k as f32 / lens[demo] as f32);
+        }
+    }
+    times
+}
+
 /// Trains the baseline on the successful demos of `dataset` that our trainer trains on.
 pub fn train_graphirl(
     dataset: &Dataset,
@@ -107,14 +128,7 @@ pub fn train_graphirl(
     let mut batch = GraphBatch::new(&spec);
     let (mut losses, mut acc, mut acc_n) = (Vec::new(), 0.0f32, 0usize);
     for step in 1..=cfg.steps {
-        batch.clear();
-        let mut times = Vec::with_capacity(b * f);
-        for (demo, idx) in sample_batch(&mut rng, &lens, b, f) {
-            for &k in &idx {
-                batch.extend_from(&graphs[demo], k);
-                times.push(k as f32 / lens[demo] as f32);
-            }
-        }
+        let times = sample_frames(&mut batch, &graphs, &lens, (b, f), &mut rng);
         let z = model
             .forward(GraphInput::from_batch(&batch, &dev))
             .reshape([b, f, cfg.encoder.embedding]);

@@ -184,6 +184,114 @@ pub fn reload_into<M: ModuleSnapshot>(trained: &M, mut fresh: M) -> M {
     fresh
 }
 
+/// A manifest's own consistency (its scene already reindexed): format version, scene,
+/// encoder and classifier shapes, subtask entries. The reason, when it is not.
+fn check_manifest(manifest: &Manifest) -> Result<(), String> {
+    if manifest.format_version != FORMAT_VERSION {
+        return Err(format!(
+            "format_version {} (this build reads {FORMAT_VERSION})",
+            manifest.format_version
+        ));
+    }
+    let s = &manifest.scene;
+    if !(2..=3).contains(&s.box_dim)
+        || s.origin.len() != s.box_dim
+        || s.scale.is_nan()
+        || s.scale <= 0.0
+        || s.max_objects == 0
+    {
+        return Err(
+            "scene: box_dim must be 2 or 3 with a matching origin, scale > 0, max_objects > 0"
+                .into(),
+        );
+    }
+    if manifest.encoder.box_dim != s.box_dim
+        || manifest.encoder.num_classes != s.classes.len().max(1)
+    {
+        return Err("encoder config does not match the scene (box_dim / num_classes)".into());
+    }
+    if manifest.classifier.embedding != manifest.encoder.embedding {
+        return Err("classifier.embedding differs from encoder.embedding".into());
+    }
+    for (i, st) in manifest.subtasks.iter().enumerate() {
+        let simple = !st.dir.is_empty()
+            && st
+                .dir
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        if st.index != i || !simple {
+            return Err(format!(
+                "subtasks[{i}]: index must be {i} and dir a plain name (got {:?})",
+                st.dir
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The bytes of the bundle file `rel` (under `dir`), checked against the manifest's hash.
+fn read_verified(
+    dir: &Path,
+    manifest: &Manifest,
+    rel: &str,
+) -> Result<(PathBuf, Vec<u8>), BundleError> {
+    let expected = manifest
+        .files
+        .get(rel)
+        .ok_or_else(|| BundleError::Manifest {
+            path: dir.join(MANIFEST),
+            reason: format!("files: no entry for {rel}"),
+        })?;
+    let p = dir.join(rel);
+    let bytes = std::fs::read(&p).map_err(io(&p))?;
+    let actual = sha256_hex(&bytes);
+    if &actual != expected {
+        return Err(BundleError::Hash {
+            path: p,
+            expected: expected.clone(),
+            actual,
+        });
+    }
+    Ok((p, bytes))
+}
+
+/// One stage's model from the weight files under `dir/prefix` (both verified first).
+fn load_stage(
+    dir: &Path,
+    manifest: &Manifest,
+    prefix: &str,
+    params: &RewardParams,
+    device: &Device,
+) -> Result<RewardModel, BundleError> {
+    let (enc_path, enc_bytes) = read_verified(dir, manifest, &format!("{prefix}{ENCODER_FILE}"))?;
+    let (goal_path, goal_bytes) = read_verified(dir, manifest, &format!("{prefix}{GOAL_FILE}"))?;
+    let mut encoder = manifest.encoder.init(device);
+    load_into(&mut encoder, enc_bytes, &enc_path)?;
+    let mut head = GoalHead {
+        classifier: manifest.classifier.init(device),
+        goal_embedding: Param::from_tensor(Tensor::zeros([manifest.encoder.embedding], device)),
+    };
+    load_into(&mut head, goal_bytes, &goal_path)?;
+    let goal = head
+        .goal_embedding
+        .val()
+        .into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| BundleError::Shape {
+            path: goal_path.clone(),
+            reason: format!("goal_embedding: {e:?}"),
+        })?;
+    Ok(RewardModel::new(
+        manifest.scene.clone(),
+        manifest.activity,
+        params.clone(),
+        goal,
+        encoder,
+        head.classifier,
+        device.clone(),
+    ))
+}
+
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> BundleError + '_ {
     move |source| BundleError::Io {
         path: path.into(),
@@ -259,116 +367,19 @@ impl Bundle {
     pub fn load(dir: &Path, device: &Device) -> Result<Self, BundleError> {
         let mpath = dir.join(MANIFEST);
         let mbytes = std::fs::read(&mpath).map_err(io(&mpath))?;
-        let mut manifest: Manifest =
-            serde_json::from_slice(&mbytes).map_err(|e| BundleError::Manifest {
-                path: mpath.clone(),
-                reason: e.to_string(),
-            })?;
         let bad = |reason: String| BundleError::Manifest {
             path: mpath.clone(),
             reason,
         };
-        if manifest.format_version != FORMAT_VERSION {
-            return Err(bad(format!(
-                "format_version {} (this build reads {FORMAT_VERSION})",
-                manifest.format_version
-            )));
-        }
+        let mut manifest: Manifest =
+            serde_json::from_slice(&mbytes).map_err(|e| bad(e.to_string()))?;
         manifest.scene.reindex();
-        let s = &manifest.scene;
-        if !(2..=3).contains(&s.box_dim)
-            || s.origin.len() != s.box_dim
-            || s.scale.is_nan()
-            || s.scale <= 0.0
-            || s.max_objects == 0
-        {
-            return Err(bad(
-                "scene: box_dim must be 2 or 3 with a matching origin, scale > 0, max_objects > 0"
-                    .into(),
-            ));
-        }
-        if manifest.encoder.box_dim != s.box_dim
-            || manifest.encoder.num_classes != s.classes.len().max(1)
-        {
-            return Err(bad(
-                "encoder config does not match the scene (box_dim / num_classes)".into(),
-            ));
-        }
-        if manifest.classifier.embedding != manifest.encoder.embedding {
-            return Err(bad(
-                "classifier.embedding differs from encoder.embedding".into()
-            ));
-        }
-        for (i, st) in manifest.subtasks.iter().enumerate() {
-            let simple = !st.dir.is_empty()
-                && st
-                    .dir
-                    .chars()
-                    .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-            if st.index != i || !simple {
-                return Err(bad(format!(
-                    "subtasks[{i}]: index must be {i} and dir a plain name (got {:?})",
-                    st.dir
-                )));
-            }
-        }
-        let load_stage =
-            |prefix: &str, params: &RewardParams| -> Result<RewardModel, BundleError> {
-                let mut weights = BTreeMap::new();
-                for name in [ENCODER_FILE, GOAL_FILE] {
-                    let rel = format!("{prefix}{name}");
-                    let expected = manifest
-                        .files
-                        .get(&rel)
-                        .ok_or_else(|| bad(format!("files: no entry for {rel}")))?;
-                    let p = dir.join(&rel);
-                    let bytes = std::fs::read(&p).map_err(io(&p))?;
-                    let actual = sha256_hex(&bytes);
-                    if &actual != expected {
-                        return Err(BundleError::Hash {
-                            path: p,
-                            expected: expected.clone(),
-                            actual,
-                        });
-                    }
-                    weights.insert(name, (p, bytes));
-                }
-                let mut encoder = manifest.encoder.init(device);
-                let (p, bytes) = weights.remove(ENCODER_FILE).unwrap();
-                load_into(&mut encoder, bytes, &p)?;
-                let mut head = GoalHead {
-                    classifier: manifest.classifier.init(device),
-                    goal_embedding: Param::from_tensor(Tensor::zeros(
-                        [manifest.encoder.embedding],
-                        device,
-                    )),
-                };
-                let (p, bytes) = weights.remove(GOAL_FILE).unwrap();
-                load_into(&mut head, bytes, &p)?;
-                let goal = head
-                    .goal_embedding
-                    .val()
-                    .into_data()
-                    .try_to_vec::<f32>()
-                    .map_err(|e| BundleError::Shape {
-                        path: p.clone(),
-                        reason: format!("goal_embedding: {e:?}"),
-                    })?;
-                Ok(RewardModel::new(
-                    manifest.scene.clone(),
-                    manifest.activity,
-                    params.clone(),
-                    goal,
-                    encoder,
-                    head.classifier,
-                    device.clone(),
-                ))
-            };
-        let model = load_stage("", &manifest.reward)?;
+        check_manifest(&manifest).map_err(bad)?;
+        let model = load_stage(dir, &manifest, "", &manifest.reward, device)?;
         let subtasks = manifest
             .subtasks
             .iter()
-            .map(|s| load_stage(&format!("{}/", s.dir), &s.reward))
+            .map(|s| load_stage(dir, &manifest, &format!("{}/", s.dir), &s.reward, device))
             .collect::<Result<Vec<_>, _>>()?;
         let bundle = Self {
             dir: dir.into(),
