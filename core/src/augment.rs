@@ -10,7 +10,11 @@ use crate::noise::DetectionNoise;
 
 /// Every frame of `ep` seen through `noise` (its RNG stream named by the episode id).
 pub fn noisy_frames(ep: &Episode, noise: &DetectionNoise) -> Vec<Vec<ObjectBox>> {
-    noisy_views(ep.frames.iter().map(|f| f.objects.as_slice()), noise, &ep.id)
+    noisy_views(
+        ep.frames.iter().map(|f| f.objects.as_slice()),
+        noise,
+        &ep.id,
+    )
 }
 
 /// Frames seen through `noise`, in order, drawing from its RNG stream `stream` (see

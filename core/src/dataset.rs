@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-pub use crate::object::ObjectBox;
 use crate::object::validate_objects;
+pub use crate::object::ObjectBox;
 
 /// One line of a dataset file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

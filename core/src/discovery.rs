@@ -459,10 +459,7 @@ pub enum Method {
 }
 
 /// Dense reward profiles `r̃ = −s‖z − z_g‖` of episodes under a model.
-pub fn profiles(
-    model: &RewardModel,
-    episodes: &[&Episode],
-) -> Vec<(String, Vec<f64>)> {
+pub fn profiles(model: &RewardModel, episodes: &[&Episode]) -> Vec<(String, Vec<f64>)> {
     let scale = model.params.distance_scale as f64;
     episodes
         .iter()

@@ -15,8 +15,8 @@ use std::collections::HashMap;
 
 use serde::{Deserialize, Serialize};
 
-pub use crate::object::{clip, validate_objects, FieldError, ObjectBox, UNIT_TOLERANCE};
 use crate::geometry::{self, OrientedBox};
+pub use crate::object::{clip, validate_objects, FieldError, ObjectBox, UNIT_TOLERANCE};
 
 /// Edge features per ordered pair of [`EdgeSet::Distance`]: centre distance, surface gap.
 pub const EDGE_FEATURES: usize = 2;

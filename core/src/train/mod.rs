@@ -20,8 +20,8 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
 use crate::bundle::{
-    goal_head, BundleError, Bundle, DiscoveryRecord, GoalHead, Manifest, Progression,
-    StageWeights, SubtaskManifest, FORMAT_VERSION,
+    goal_head, Bundle, BundleError, DiscoveryRecord, GoalHead, Manifest, Progression, StageWeights,
+    SubtaskManifest, FORMAT_VERSION,
 };
 use crate::config::{SubtaskMode, TrainConfig};
 use crate::dataset::{Dataset, Episode};
@@ -319,7 +319,11 @@ fn fit_subtasks(
         &split.train,
         &Method::Gordon(cfg.discovery.clone()),
     );
-    let uvd = discovery::run(&full_model, &split.train, &Method::Uvd(UvdConfig::default()));
+    let uvd = discovery::run(
+        &full_model,
+        &split.train,
+        &Method::Uvd(UvdConfig::default()),
+    );
     let m = result.subtasks;
     tracing::info!(subtasks = m, quality = ?result.quality, uvd_subtasks = uvd.subtasks, uvd_quality = ?uvd.quality, "discovered subtasks");
     let fits = if m >= 2 {
@@ -409,7 +413,9 @@ struct TrainedRun<'r, 'a> {
 }
 
 fn manifest(run: TrainedRun) -> Manifest {
-    let TrainedRun { split, cfg, full, .. } = run;
+    let TrainedRun {
+        split, cfg, full, ..
+    } = run;
     let report = &full.report;
     let subtasks: Vec<SubtaskManifest> = run
         .subtasks
@@ -457,8 +463,10 @@ fn weights(f: &Fitted) -> StageWeights<'_> {
 
 /// Writes the run's bundle under `out`; returns its version directory.
 fn write_bundle(out: &Path, run: TrainedRun) -> Result<PathBuf, TrainError> {
-    let (full, stages): (_, Vec<StageWeights>) =
-        (weights(run.full), run.subtasks.iter().map(weights).collect());
+    let (full, stages): (_, Vec<StageWeights>) = (
+        weights(run.full),
+        run.subtasks.iter().map(weights).collect(),
+    );
     Ok(Bundle::write(out, manifest(run), full, &stages)?)
 }
 

@@ -83,4 +83,3 @@ pub(crate) fn split<'a>(
         rng,
     ))
 }
-
