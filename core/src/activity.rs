@@ -271,7 +271,7 @@ mod tests {
             // A direct transcription of eq. 3 with smoothing and persistence.
             let (mut run_len, mut active, mut expect) = (0, false, vec![]);
             for t in 0..xs.len() {
-                let r = if t < k { 0 } else { t - k };
+                let r = t.saturating_sub(k);
                 let moved = t > 0 && (xs[t] - xs[r]).abs() / 2f32.sqrt() > tau;
                 run_len = if moved { run_len + 1 } else { 0 };
                 active |= run_len >= m;

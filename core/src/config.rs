@@ -263,4 +263,38 @@ mod tests {
         assert!(matches!(c.tcc, TccVariant::RegressionMseVar { .. }));
         assert!(TrainConfig::from_json(r#"{"stepz": 1}"#).is_err());
     }
+
+    /// Configs written before `optimizer` existed (the shipped models' manifests, the
+    /// test configs) load with burn's Adam defaults, which is what training used then.
+    #[test]
+    fn configs_without_optimizer_load_with_the_adam_defaults() {
+        let json = |c: &AdamConfig| serde_json::to_value(c).unwrap();
+        let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+        let manifest: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(format!("{root}/models/stub-place1/1/manifest.json")).unwrap(),
+        )
+        .unwrap();
+        let old = manifest["training"]["config"].clone();
+        assert!(old.get("optimizer").is_none());
+        let smoke =
+            std::fs::read_to_string(format!("{root}/tests/configs/maniskill-smoke.json")).unwrap();
+        for c in [
+            serde_json::from_value::<TrainConfig>(old).unwrap(),
+            TrainConfig::from_json(&smoke).unwrap(),
+            TrainConfig::from_json("{}").unwrap(),
+        ] {
+            assert_eq!(json(&c.optimizer), json(&AdamConfig::new()));
+            let built =
+                AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(c.weight_decay)));
+            assert_eq!(json(&c.adam()), json(&built));
+            assert!(c.validate().is_ok());
+        }
+        // Given, it round-trips; its weight decay belongs at the top level.
+        let mut c = TrainConfig::default();
+        c.optimizer = AdamConfig::new().with_beta_2(0.99);
+        let back = TrainConfig::from_json(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(json(&back.optimizer), json(&c.optimizer));
+        c.optimizer = AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(0.1)));
+        assert!(c.validate().is_err());
+    }
 }

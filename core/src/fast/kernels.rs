@@ -307,25 +307,27 @@ unsafe fn ukr_portable<const MR: usize, const FMA: bool>(
     ncols: usize,
     act: Act,
 ) {
-    let bias = &*(bias as *const [f32; NR]);
-    let mut acc = [*bias; MR];
-    for kk in 0..k {
-        let bv = &*(b.add(kk * NR) as *const [f32; NR]);
+    unsafe {
+        let bias = &*(bias as *const [f32; NR]);
+        let mut acc = [*bias; MR];
+        for kk in 0..k {
+            let bv = &*(b.add(kk * NR) as *const [f32; NR]);
+            for (i, row) in acc.iter_mut().enumerate() {
+                let av = *a.add(i * lda + kk);
+                for j in 0..NR {
+                    row[j] = madd::<FMA>(av, bv[j], row[j]);
+                }
+            }
+        }
         for (i, row) in acc.iter_mut().enumerate() {
-            let av = *a.add(i * lda + kk);
-            for j in 0..NR {
-                row[j] = madd::<FMA>(av, bv[j], row[j]);
+            if !res.is_null() {
+                for (j, v) in row.iter_mut().enumerate().take(ncols) {
+                    *v += *res.add(i * ldr + j);
+                }
             }
-        }
-    }
-    for (i, row) in acc.iter_mut().enumerate() {
-        if !res.is_null() {
-            for (j, v) in row.iter_mut().enumerate().take(ncols) {
-                *v += *res.add(i * ldr + j);
+            for (j, v) in row.iter().enumerate().take(ncols) {
+                *c.add(i * ldc + j) = activate::<FMA>(*v, act);
             }
-        }
-        for (j, v) in row.iter().enumerate().take(ncols) {
-            *c.add(i * ldc + j) = activate::<FMA>(*v, act);
         }
     }
 }
@@ -437,43 +439,45 @@ mod avx512 {
         ncols: usize,
         act: Act,
     ) {
-        let mut c0 = [_mm512_load_ps(bias); MR];
-        let mut c1 = [_mm512_load_ps(bias.add(16)); MR];
-        let mut ap = a;
-        let mut bp = b;
-        for _ in 0..k {
-            let b0 = _mm512_load_ps(bp);
-            let b1 = _mm512_load_ps(bp.add(16));
+        unsafe {
+            let mut c0 = [_mm512_load_ps(bias); MR];
+            let mut c1 = [_mm512_load_ps(bias.add(16)); MR];
+            let mut ap = a;
+            let mut bp = b;
+            for _ in 0..k {
+                let b0 = _mm512_load_ps(bp);
+                let b1 = _mm512_load_ps(bp.add(16));
+                for i in 0..MR {
+                    let av = _mm512_set1_ps(*ap.add(i * lda));
+                    c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
+                    c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
+                }
+                ap = ap.add(1);
+                bp = bp.add(NR);
+            }
+            let m0: __mmask16 = if ncols >= 16 {
+                0xffff
+            } else {
+                ((1u32 << ncols) - 1) as u16
+            };
+            let m1: __mmask16 = if ncols >= 32 {
+                0xffff
+            } else if ncols > 16 {
+                ((1u32 << (ncols - 16)) - 1) as u16
+            } else {
+                0
+            };
             for i in 0..MR {
-                let av = _mm512_set1_ps(*ap.add(i * lda));
-                c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
-                c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
+                let (mut v0, mut v1) = (c0[i], c1[i]);
+                if !res.is_null() {
+                    let r = res.add(i * ldr);
+                    v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, r));
+                    v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, r.add(16)));
+                }
+                let o = c.add(i * ldc);
+                _mm512_mask_storeu_ps(o, m0, activate(v0, act));
+                _mm512_mask_storeu_ps(o.add(16), m1, activate(v1, act));
             }
-            ap = ap.add(1);
-            bp = bp.add(NR);
-        }
-        let m0: __mmask16 = if ncols >= 16 {
-            0xffff
-        } else {
-            ((1u32 << ncols) - 1) as u16
-        };
-        let m1: __mmask16 = if ncols >= 32 {
-            0xffff
-        } else if ncols > 16 {
-            ((1u32 << (ncols - 16)) - 1) as u16
-        } else {
-            0
-        };
-        for i in 0..MR {
-            let (mut v0, mut v1) = (c0[i], c1[i]);
-            if !res.is_null() {
-                let r = res.add(i * ldr);
-                v0 = _mm512_add_ps(v0, _mm512_maskz_loadu_ps(m0, r));
-                v1 = _mm512_add_ps(v1, _mm512_maskz_loadu_ps(m1, r.add(16)));
-            }
-            let o = c.add(i * ldc);
-            _mm512_mask_storeu_ps(o, m0, activate(v0, act));
-            _mm512_mask_storeu_ps(o.add(16), m1, activate(v1, act));
         }
     }
 
@@ -481,25 +485,26 @@ mod avx512 {
     /// The CPU supports AVX-512F.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn gemm(g: &Gemm, c: &mut [f32], ldc: usize) {
-        g.check(c, ldc);
-        let (k, n) = (g.w.k, g.w.n);
-        let (res, ldr) = g
-            .res
-            .map_or((std::ptr::null(), 0), |(r, l)| (r.as_ptr(), l));
-        let mut i = 0;
-        while i < g.m {
-            let mr = MR_AVX512.min(g.m - i);
-            for p in 0..g.w.panels() {
-                let ncols = NR.min(n - p * NR);
-                let a = g.a.as_ptr().add(i * g.lda);
-                let r = if res.is_null() {
-                    res
-                } else {
-                    res.add(i * ldr + p * NR)
-                };
-                let cc = c.as_mut_ptr().add(i * ldc + p * NR);
-                let (b, bias) = (g.w.panel(p), g.w.bias_panel(p));
-                macro_rules! call {
+        unsafe {
+            g.check(c, ldc);
+            let (k, n) = (g.w.k, g.w.n);
+            let (res, ldr) = g
+                .res
+                .map_or((std::ptr::null(), 0), |(r, l)| (r.as_ptr(), l));
+            let mut i = 0;
+            while i < g.m {
+                let mr = MR_AVX512.min(g.m - i);
+                for p in 0..g.w.panels() {
+                    let ncols = NR.min(n - p * NR);
+                    let a = g.a.as_ptr().add(i * g.lda);
+                    let r = if res.is_null() {
+                        res
+                    } else {
+                        res.add(i * ldr + p * NR)
+                    };
+                    let cc = c.as_mut_ptr().add(i * ldc + p * NR);
+                    let (b, bias) = (g.w.panel(p), g.w.bias_panel(p));
+                    macro_rules! call {
                     ($($n:literal)*) => {
                         match mr {
                             $($n => ukr::<$n>(k, a, g.lda, b, bias, r, ldr, cc, ldc, ncols, g.act),)*
@@ -507,9 +512,10 @@ mod avx512 {
                         }
                     };
                 }
-                call!(12 11 10 9 8 7 6 5 4 3 2 1);
+                    call!(12 11 10 9 8 7 6 5 4 3 2 1);
+                }
+                i += mr;
             }
-            i += mr;
         }
     }
 }
@@ -563,11 +569,11 @@ macro_rules! portable_kernel {
             }
             #[inline(always)]
             unsafe fn vload(p: *const f32) -> Self::V {
-                std::ptr::read_unaligned(p as *const [f32; 16])
+                unsafe { std::ptr::read_unaligned(p as *const [f32; 16]) }
             }
             #[inline(always)]
             unsafe fn vstore(p: *mut f32, v: Self::V) {
-                std::ptr::write_unaligned(p as *mut [f32; 16], v)
+                unsafe { std::ptr::write_unaligned(p as *mut [f32; 16], v) }
             }
             #[inline(always)]
             unsafe fn vadd(a: Self::V, b: Self::V) -> Self::V {
@@ -639,12 +645,12 @@ mod avx512_kernel {
         #[inline]
         #[target_feature(enable = "avx512f")]
         unsafe fn vload(p: *const f32) -> __m512 {
-            _mm512_loadu_ps(p)
+            unsafe { _mm512_loadu_ps(p) }
         }
         #[inline]
         #[target_feature(enable = "avx512f")]
         unsafe fn vstore(p: *mut f32, v: __m512) {
-            _mm512_storeu_ps(p, v)
+            unsafe { _mm512_storeu_ps(p, v) }
         }
         #[inline]
         #[target_feature(enable = "avx512f")]
