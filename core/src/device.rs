@@ -2,7 +2,7 @@
 use burn::tensor::Device;
 
 /// Inference device: ndarray, no autodiff.
-// ndarray is the CPU backend measured to work here (DEVELOPERS.md); burn 0.22 marks it deprecated.
+// ndarray is the CPU backend measured here (BENCHMARKS.md; the root Cargo.toml explains why not cubecl `cpu`); burn 0.22 marks it deprecated.
 #[allow(deprecated)]
 pub fn inference() -> Device {
     Device::ndarray()
