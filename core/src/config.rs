@@ -1,6 +1,8 @@
 //! Training configuration (`gordon train --config FILE`, JSON). Every field has the
 //! DESIGN default; a file overrides any subset.
 
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::AdamConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::activity::ActivityConfig;
@@ -103,13 +105,20 @@ impl Default for ClassifierSettings {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
     pub seed: u64,
     pub steps: usize,
     pub learning_rate: f64,
+    /// Adam's L2 weight decay (the encoder's and the goal classifier's).
     pub weight_decay: f32,
+    /// Adam's other settings (β₁, β₂, ε, AMSGrad, gradient clipping), burn's
+    /// [`AdamConfig`]; its weight decay is [`Self::weight_decay`] (left unset here). Configs
+    /// written before this field existed load with burn's defaults, which training used.
+    /// Given, it is a whole `AdamConfig` (burn's serde form needs every non-optional field).
+    #[serde(default = "default_optimizer")]
+    pub optimizer: AdamConfig,
     /// Demos per batch `B`.
     pub batch_demos: usize,
     /// Frames sampled per demo `F`.
@@ -157,6 +166,7 @@ impl Default for TrainConfig {
             steps: 2000,
             learning_rate: 1e-4,
             weight_decay: 1e-4,
+            optimizer: default_optimizer(),
             batch_demos: 4,
             frames_per_demo: 40,
             temperature: 0.1,
@@ -179,7 +189,20 @@ impl Default for TrainConfig {
     }
 }
 
+/// burn's Adam defaults: β₁ 0.9, β₂ 0.999, ε 1e-5, no AMSGrad, no clipping.
+fn default_optimizer() -> AdamConfig {
+    AdamConfig::new()
+}
+
 impl TrainConfig {
+    /// The optimizer every training stage uses: [`Self::optimizer`] with
+    /// [`Self::weight_decay`].
+    pub fn adam(&self) -> AdamConfig {
+        self.optimizer
+            .clone()
+            .with_weight_decay(Some(WeightDecayConfig::new(self.weight_decay)))
+    }
+
     pub fn from_json(text: &str) -> Result<Self, serde_json::Error> {
         serde_json::from_str(text)
     }
@@ -216,6 +239,9 @@ impl TrainConfig {
                 "augment: need 0 <= displace_min <= displace_max and displace_lift >= 0".into(),
             );
         }
+        if !serde_json::to_value(&self.optimizer).is_ok_and(|v| v["weight_decay"].is_null()) {
+            return Err("optimizer.weight_decay: set the top-level weight_decay instead".into());
+        }
         if self.activity.average == 0 {
             return Err("activity.average must be >= 1".into());
         }
@@ -236,5 +262,39 @@ mod tests {
         assert_eq!(c.lambda_rec, 0.5);
         assert!(matches!(c.tcc, TccVariant::RegressionMseVar { .. }));
         assert!(TrainConfig::from_json(r#"{"stepz": 1}"#).is_err());
+    }
+
+    /// Configs written before `optimizer` existed (the shipped models' manifests, the
+    /// test configs) load with burn's Adam defaults, which is what training used then.
+    #[test]
+    fn configs_without_optimizer_load_with_the_adam_defaults() {
+        let json = |c: &AdamConfig| serde_json::to_value(c).unwrap();
+        let root = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+        let manifest: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(format!("{root}/models/stub-place1/1/manifest.json")).unwrap(),
+        )
+        .unwrap();
+        let old = manifest["training"]["config"].clone();
+        assert!(old.get("optimizer").is_none());
+        let smoke =
+            std::fs::read_to_string(format!("{root}/tests/configs/maniskill-smoke.json")).unwrap();
+        for c in [
+            serde_json::from_value::<TrainConfig>(old).unwrap(),
+            TrainConfig::from_json(&smoke).unwrap(),
+            TrainConfig::from_json("{}").unwrap(),
+        ] {
+            assert_eq!(json(&c.optimizer), json(&AdamConfig::new()));
+            let built =
+                AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(c.weight_decay)));
+            assert_eq!(json(&c.adam()), json(&built));
+            assert!(c.validate().is_ok());
+        }
+        // Given, it round-trips; its weight decay belongs at the top level.
+        let mut c = TrainConfig::default();
+        c.optimizer = AdamConfig::new().with_beta_2(0.99);
+        let back = TrainConfig::from_json(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(json(&back.optimizer), json(&c.optimizer));
+        c.optimizer = AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(0.1)));
+        assert!(c.validate().is_err());
     }
 }
