@@ -19,6 +19,7 @@ pub mod loss;
 pub mod metrics;
 pub mod model;
 pub mod noise;
+pub mod progression;
 pub mod reward;
 pub mod scene;
 pub mod train;
