@@ -8,6 +8,7 @@ use criterion::{criterion_group, criterion_main, BatchSize, BenchmarkId, Criteri
 use gordon::proto;
 use gordon::service::episodes::EpisodeLimits;
 use gordon::service::metrics::Metrics;
+use gordon::service::request::ScoreJob;
 use gordon::service::scoring::Limits;
 use gordon::service::{ModelRegistry, Scorer};
 use prost::Message;
@@ -66,7 +67,7 @@ fn scoring(c: &mut Criterion) {
                 },
                 |bytes| {
                     let req = proto::ScoreRequest::decode(bytes.as_slice()).expect("decode");
-                    let resp = scorer.score(&req).expect("scored");
+                    let resp = scorer.score(&ScoreJob::from(req)).expect("scored");
                     assert!(
                         resp.results[0].error.is_none(),
                         "{:?}",

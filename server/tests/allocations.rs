@@ -10,6 +10,7 @@ use std::sync::Arc;
 use gordon::proto;
 use gordon::service::episodes::EpisodeLimits;
 use gordon::service::metrics::Metrics;
+use gordon::service::request::ScoreJob;
 use gordon::service::scoring::Limits;
 use gordon::service::{ModelRegistry, Scorer};
 
@@ -69,8 +70,10 @@ fn request(episodes: usize, step: u64) -> proto::ScoreRequest {
 }
 
 fn allocations(scorer: &Scorer, req: &proto::ScoreRequest) -> usize {
+    // The decoded request is the caller's; converting it at the edge is counted.
+    let req = req.clone();
     let before = ALLOCS.load(Ordering::Relaxed);
-    let resp = scorer.score(req).expect("scored");
+    let resp = scorer.score(&ScoreJob::from(req)).expect("scored");
     let n = ALLOCS.load(Ordering::Relaxed) - before;
     assert!(resp.results.iter().all(|r| r.error.is_none()));
     drop(resp);

@@ -8,6 +8,7 @@ use gordon::proto;
 use gordon::service::episodes::{EpisodeLimits, EpisodeState, EpisodeStore, Eviction};
 use gordon::service::metrics::Metrics;
 use gordon::service::registry::RegistryError;
+use gordon::service::request::ScoreJob;
 use gordon::service::scoring::Limits;
 use gordon::service::{ModelRegistry, Scorer};
 
@@ -236,11 +237,14 @@ fn a_batch_of_requests_scores_exactly_like_one_request_at_a_time() {
         .collect();
     let one_by_one: Vec<_> = {
         let s = make();
-        reqs.iter().map(|r| s.score(r).unwrap()).collect()
+        reqs.iter()
+            .map(|r| s.score(&ScoreJob::from(r.clone())).unwrap())
+            .collect()
     };
     let batched: Vec<_> = {
         let s = make();
-        let refs: Vec<&proto::ScoreRequest> = reqs.iter().collect();
+        let jobs: Vec<ScoreJob> = reqs.iter().cloned().map(ScoreJob::from).collect();
+        let refs: Vec<&ScoreJob> = jobs.iter().collect();
         s.score_batch(&refs)
             .into_iter()
             .map(Result::unwrap)
@@ -258,6 +262,7 @@ fn a_batch_of_requests_scores_exactly_like_one_request_at_a_time() {
         sequence: 9,
         frames: scene_frames("z", 1),
     };
-    let out = s.score_batch(&[&reqs[0], &bad, &reqs[3]]);
+    let [a, bad, b] = [reqs[0].clone(), bad, reqs[3].clone()].map(ScoreJob::from);
+    let out = s.score_batch(&[&a, &bad, &b]);
     assert!(out[0].is_ok() && out[1].is_err() && out[2].is_ok());
 }

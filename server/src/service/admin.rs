@@ -1,8 +1,7 @@
-//! tonic handlers for `gordon.v1.AdminService` and its bearer-token check.
+//! tonic handlers for `gordon.v1.AdminService` (its bearer-token check is a layer:
+//! [`super::auth`]).
 use std::sync::Arc;
 
-use sha2::{Digest, Sha256};
-use subtle::ConstantTimeEq;
 use tonic::{Request, Response, Status};
 
 use super::error::ServiceError;
@@ -150,35 +149,5 @@ impl AdminService for AdminApi {
             .map(|m| self.status(m, &counts))
             .collect();
         Ok(Response::new(proto::ListModelsResponse { models }))
-    }
-}
-
-/// Checks `authorization: Bearer <token>` in constant time (digests are compared, so the
-/// token's length does not leak either).
-#[derive(Clone)]
-pub struct BearerAuth {
-    digest: [u8; 32],
-}
-
-impl BearerAuth {
-    pub fn new(token: &str) -> Self {
-        Self {
-            digest: Sha256::digest(token.as_bytes()).into(),
-        }
-    }
-
-    pub fn check(&self, req: Request<()>) -> Result<Request<()>, Status> {
-        let Some(value) = req.metadata().get("authorization") else {
-            return Err(Status::unauthenticated(
-                "admin: missing 'authorization: Bearer <token>' metadata",
-            ));
-        };
-        let given = value.as_bytes().strip_prefix(b"Bearer ").unwrap_or(b"");
-        let digest: [u8; 32] = Sha256::digest(given).into();
-        if bool::from(digest.ct_eq(&self.digest)) && !given.is_empty() {
-            Ok(req)
-        } else {
-            Err(Status::unauthenticated("admin: invalid bearer token"))
-        }
     }
 }

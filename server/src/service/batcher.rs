@@ -11,6 +11,7 @@ use tokio::sync::{mpsc, oneshot, OwnedSemaphorePermit, Semaphore};
 use tokio::time::Instant;
 
 use super::error::ServiceError;
+use super::request::ScoreJob;
 use super::scoring::Scorer;
 use crate::proto;
 
@@ -41,7 +42,7 @@ impl Default for BatcherConfig {
 }
 
 struct Job {
-    req: proto::ScoreRequest,
+    req: ScoreJob,
     reply: oneshot::Sender<Result<proto::ScoreResponse, ServiceError>>,
     permit: OwnedSemaphorePermit,
 }
@@ -75,12 +76,9 @@ impl Batcher {
     }
 
     /// Queues a request and waits for its response.
-    pub async fn submit(
-        &self,
-        req: proto::ScoreRequest,
-    ) -> Result<proto::ScoreResponse, ServiceError> {
+    pub async fn submit(&self, req: ScoreJob) -> Result<proto::ScoreResponse, ServiceError> {
         self.scorer.check(&req)?;
-        let n = req.frames.len();
+        let n = req.len();
         let permit = self
             .permits
             .clone()
@@ -130,59 +128,88 @@ async fn run(
                 None => return,
             },
         };
-        let mut frames = first.req.frames.len();
-        let mut jobs = vec![first];
-        let deadline = Instant::now() + cfg.max_delay;
-        while frames < cfg.max_batch_frames {
-            let next = match rx.try_recv() {
-                Ok(j) => Some(j),
-                Err(mpsc::error::TryRecvError::Disconnected) => None,
-                Err(mpsc::error::TryRecvError::Empty) if cfg.max_delay.is_zero() => None,
-                Err(mpsc::error::TryRecvError::Empty) => {
-                    tokio::time::timeout_at(deadline, rx.recv())
-                        .await
-                        .ok()
-                        .flatten()
-                }
-            };
-            let Some(j) = next else { break };
-            if frames + j.req.frames.len() > cfg.max_batch_frames {
-                carry = Some(j);
-                break;
-            }
-            frames += j.req.frames.len();
-            jobs.push(j);
-        }
-        let (s, permits, max_queue) = (scorer.clone(), permits.clone(), cfg.max_queue_frames);
-        tokio::spawn(async move {
-            let scorer = s.clone();
-            let scored = tokio::task::spawn_blocking(move || {
-                let reqs: Vec<&proto::ScoreRequest> = jobs.iter().map(|j| &j.req).collect();
-                let out = s.score_batch(&reqs);
-                (jobs, out)
-            })
-            .await;
-            drop(worker);
-            let metrics = scorer.metrics();
-            match scored {
-                Ok((jobs, out)) => {
-                    metrics.batch_frames.observe(frames as f64);
-                    metrics.batch_requests.observe(jobs.len() as f64);
-                    for (job, res) in jobs.into_iter().zip(out) {
-                        drop(job.permit);
-                        // A caller that went away does not stop the others.
-                        let _ = job.reply.send(res);
-                    }
-                }
-                Err(e) => {
-                    // The jobs (and their reply senders) were lost with the panicking
-                    // task: their callers get INTERNAL; the batcher goes on.
-                    tracing::error!(error = %e, "scoring batch panicked");
-                }
-            }
-            metrics
-                .queue_frames
-                .set((max_queue - permits.available_permits()) as i64);
-        });
+        let (jobs, frames) = gather(first, &mut rx, &mut carry, &cfg).await;
+        let permits = permits.clone();
+        tokio::spawn(score(
+            scorer.clone(),
+            jobs,
+            frames,
+            worker,
+            permits,
+            cfg.max_queue_frames,
+        ));
     }
+}
+
+/// The batch that starts with `first`: the requests queued behind it (waiting at most
+/// `max_delay` for more) up to `max_batch_frames` frames; the first that does not fit is
+/// left in `carry`. Returns the jobs and their frames.
+async fn gather(
+    first: Job,
+    rx: &mut mpsc::UnboundedReceiver<Job>,
+    carry: &mut Option<Job>,
+    cfg: &BatcherConfig,
+) -> (Vec<Job>, usize) {
+    let mut frames = first.req.len();
+    let mut jobs = vec![first];
+    let deadline = Instant::now() + cfg.max_delay;
+    while frames < cfg.max_batch_frames {
+        let next = match rx.try_recv() {
+            Ok(j) => Some(j),
+            Err(mpsc::error::TryRecvError::Disconnected) => None,
+            Err(mpsc::error::TryRecvError::Empty) if cfg.max_delay.is_zero() => None,
+            Err(mpsc::error::TryRecvError::Empty) => tokio::time::timeout_at(deadline, rx.recv())
+                .await
+                .ok()
+                .flatten(),
+        };
+        let Some(j) = next else { break };
+        if frames + j.req.len() > cfg.max_batch_frames {
+            *carry = Some(j);
+            break;
+        }
+        frames += j.req.len();
+        jobs.push(j);
+    }
+    (jobs, frames)
+}
+
+/// Scores a batch on a blocking thread, then answers its callers and frees its queue
+/// frames and its worker.
+async fn score(
+    scorer: Arc<Scorer>,
+    jobs: Vec<Job>,
+    frames: usize,
+    worker: OwnedSemaphorePermit,
+    permits: Arc<Semaphore>,
+    max_queue: usize,
+) {
+    let s = scorer.clone();
+    let scored = tokio::task::spawn_blocking(move || {
+        let reqs: Vec<&ScoreJob> = jobs.iter().map(|j| &j.req).collect();
+        let out = s.score_batch(&reqs);
+        (jobs, out)
+    })
+    .await;
+    drop(worker);
+    let metrics = scorer.metrics();
+    match scored {
+        Ok((jobs, out)) => {
+            metrics.batch_frames.observe(frames as f64);
+            metrics.batch_requests.observe(jobs.len() as f64);
+            for (job, res) in jobs.into_iter().zip(out) {
+                drop(job.permit);
+                // A caller that went away does not stop the others.
+                let _ = job.reply.send(res);
+            }
+        }
+        Err(e) => {
+            // The jobs (and their reply senders) were lost with the panicking
+            // task: their callers get INTERNAL; the batcher goes on.
+            tracing::error!(error = %e, "scoring batch panicked");
+        }
+    }
+    metrics
+        .queue_frames
+        .set((max_queue - permits.available_permits()) as i64);
 }

@@ -53,15 +53,8 @@ pub fn episode_bytes(model: &LoadedModel) -> usize {
     768 + 2 * model.model.scene.max_objects * per_object
 }
 
-/// Where an episode is in its task's subtasks.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct Progress {
-    pub subtask: u32,
-    /// Consecutive frames the current subtask's classifier fired.
-    pub streak: u32,
-    /// The last subtask completed.
-    pub done: bool,
-}
+/// Where an episode is in its task's subtasks (the rule is core's).
+pub use gordon_core::progression::Progress;
 
 #[derive(Debug, Clone)]
 pub struct EpisodeLimits {

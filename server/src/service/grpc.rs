@@ -10,6 +10,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::batcher::Batcher;
 use super::error::ServiceError;
+use super::request::{ResumeJob, ScoreJob};
 use super::scoring::Scorer;
 use crate::proto::{self, reward_service_server::RewardService};
 
@@ -32,7 +33,8 @@ impl RewardApi {
     }
 }
 
-/// Records a request's outcome and latency.
+/// Records one message of a stream as a request (the unary methods are recorded by
+/// [`super::telemetry`]; a stream's messages are visible only here).
 fn observe<T>(scorer: &Scorer, method: &'static str, started: Instant, res: &Result<T, Status>) {
     let code = res.as_ref().map_or_else(|s| s.code(), |_| tonic::Code::Ok);
     scorer
@@ -57,13 +59,11 @@ impl RewardService for RewardApi {
         &self,
         request: Request<proto::ScoreRequest>,
     ) -> Result<Response<proto::ScoreResponse>, Status> {
-        let started = Instant::now();
         let res = self
             .batcher
-            .submit(request.into_inner())
+            .submit(ScoreJob::new(request.into_inner(), self.scorer().limits()))
             .await
             .map_err(Status::from);
-        observe(self.scorer(), "Score", started, &res);
         res.map(Response::new)
     }
 
@@ -92,7 +92,10 @@ impl RewardService for RewardApi {
                 let Some(item) = item else { break };
                 let started = Instant::now();
                 let out = match item {
-                    Ok(req) => batcher.submit(req).await.map_err(Status::from),
+                    Ok(req) => {
+                        let job = ScoreJob::new(req, batcher.scorer().limits());
+                        batcher.submit(job).await.map_err(Status::from)
+                    }
                     Err(status)
                         if status.code() == tonic::Code::OutOfRange
                             && super::codec::is_size_limit(status.message()) =>
@@ -115,12 +118,10 @@ impl RewardService for RewardApi {
         &self,
         request: Request<proto::DescribeTaskRequest>,
     ) -> Result<Response<proto::DescribeTaskResponse>, Status> {
-        let started = Instant::now();
         let res = self
             .scorer()
             .describe(&request.into_inner().task)
             .map_err(Status::from);
-        observe(self.scorer(), "DescribeTask", started, &res);
         res.map(Response::new)
     }
 
@@ -128,13 +129,11 @@ impl RewardService for RewardApi {
         &self,
         request: Request<proto::EndEpisodesRequest>,
     ) -> Result<Response<proto::EndEpisodesResponse>, Status> {
-        let started = Instant::now();
         let scorer = self.scorer().clone();
         let req = request.into_inner();
-        let res = blocking(move || scorer.end_episodes(&req))
+        let res = blocking(move || scorer.end_episodes(&req.task, &req.episode_ids))
             .await
             .map(|ended| proto::EndEpisodesResponse { ended });
-        observe(self.scorer(), "EndEpisodes", started, &res);
         res.map(Response::new)
     }
 
@@ -142,16 +141,14 @@ impl RewardService for RewardApi {
         &self,
         request: Request<proto::ResumeEpisodesRequest>,
     ) -> Result<Response<proto::ResumeEpisodesResponse>, Status> {
-        let started = Instant::now();
         let scorer = self.scorer().clone();
-        let req = request.into_inner();
+        let req = ResumeJob::from(request.into_inner());
         let res =
             blocking(move || scorer.resume(&req))
                 .await
                 .map(|errs| proto::ResumeEpisodesResponse {
                     errors: errs.into_iter().map(Option::unwrap_or_default).collect(),
                 });
-        observe(self.scorer(), "ResumeEpisodes", started, &res);
         res.map(Response::new)
     }
 }

@@ -6,7 +6,6 @@ use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
 
 use anyhow::Context;
-use gordon_core::GraphBatch;
 use prometheus_client::encoding::EncodeLabelSet;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
@@ -81,107 +80,104 @@ fn reward() -> Histogram {
 
 impl Default for Metrics {
     fn default() -> Self {
-        let mut registry = Registry::with_prefix("gordon");
-        let requests = Family::<RequestLabels, Counter>::default();
-        registry.register(
-            "requests",
-            "gRPC requests by method and status code",
-            requests.clone(),
-        );
-        let request_seconds =
-            HistogramFamily::<MethodLabels>::new_with_constructor(latency as fn() -> Histogram);
-        registry.register(
-            "request_duration_seconds",
-            "Request latency, queueing included",
-            request_seconds.clone(),
-        );
-        let frames = Family::<ModelLabels, Counter>::default();
-        registry.register(
-            "frames_scored",
-            "Frames scored by task and model version",
-            frames.clone(),
-        );
-        let frame_errors = Family::<ErrorLabels, Counter>::default();
-        registry.register(
-            "frame_errors",
-            "Frames refused, by task and offending field",
-            frame_errors.clone(),
-        );
-        let rewards =
-            HistogramFamily::<ModelLabels>::new_with_constructor(reward as fn() -> Histogram);
-        registry.register(
-            "reward",
-            "Rewards returned, by task and model version",
-            rewards.clone(),
-        );
-        let batch_frames = Histogram::new(exponential_buckets(1.0, 2.0, 14));
-        registry.register(
-            "batch_frames",
-            "Frames per batch (of the merged requests, refused frames included)",
-            batch_frames.clone(),
-        );
-        let batch_requests = Histogram::new(exponential_buckets(1.0, 2.0, 10));
-        registry.register(
-            "batch_requests",
-            "Requests merged into one batch",
-            batch_requests.clone(),
-        );
-        let queue_frames = Gauge::default();
-        registry.register(
-            "queue_frames",
-            "Frames queued or being scored",
-            queue_frames.clone(),
-        );
-        let live_episodes = Gauge::default();
-        registry.register(
-            "live_episodes",
-            "Episodes held by the server",
-            live_episodes.clone(),
-        );
-        let episode_bytes = Gauge::default();
-        registry.register(
-            "episode_bytes",
-            "Bytes charged for live episodes",
-            episode_bytes.clone(),
-        );
-        let evictions = Family::<ReasonLabels, Counter>::default();
-        registry.register(
-            "episode_evictions",
-            "Episodes evicted, by reason (idle, capacity)",
-            evictions.clone(),
-        );
-        let swaps = Family::<SwapLabels, Counter>::default();
-        registry.register(
-            "model_changes",
-            "Admin model changes (load, activate, rollback, unload)",
-            swaps.clone(),
-        );
-        let overloaded = Counter::default();
-        registry.register(
-            "overloaded",
-            "Requests refused with RESOURCE_EXHAUSTED (queue full)",
-            overloaded.clone(),
-        );
-        Self {
-            registry,
-            requests,
-            request_seconds,
-            frames,
-            frame_errors,
-            rewards,
-            batch_frames,
-            batch_requests,
-            queue_frames,
-            live_episodes,
-            episode_bytes,
-            evictions,
-            swaps,
-            overloaded,
-        }
+        let mut m = Self {
+            registry: Registry::with_prefix("gordon"),
+            requests: Family::default(),
+            request_seconds: HistogramFamily::new_with_constructor(latency as fn() -> Histogram),
+            frames: Family::default(),
+            frame_errors: Family::default(),
+            rewards: HistogramFamily::new_with_constructor(reward as fn() -> Histogram),
+            batch_frames: Histogram::new(exponential_buckets(1.0, 2.0, 14)),
+            batch_requests: Histogram::new(exponential_buckets(1.0, 2.0, 10)),
+            queue_frames: Gauge::default(),
+            live_episodes: Gauge::default(),
+            episode_bytes: Gauge::default(),
+            evictions: Family::default(),
+            swaps: Family::default(),
+            overloaded: Counter::default(),
+        };
+        m.register_scoring();
+        m.register_state();
+        m
     }
 }
 
 impl Metrics {
+    /// Requests, frames and batches (registered in this order).
+    fn register_scoring(&mut self) {
+        let r = &mut self.registry;
+        r.register(
+            "requests",
+            "gRPC requests by method and status code",
+            self.requests.clone(),
+        );
+        r.register(
+            "request_duration_seconds",
+            "Request latency, queueing included",
+            self.request_seconds.clone(),
+        );
+        r.register(
+            "frames_scored",
+            "Frames scored by task and model version",
+            self.frames.clone(),
+        );
+        r.register(
+            "frame_errors",
+            "Frames refused, by task and offending field",
+            self.frame_errors.clone(),
+        );
+        r.register(
+            "reward",
+            "Rewards returned, by task and model version",
+            self.rewards.clone(),
+        );
+        r.register(
+            "batch_frames",
+            "Frames per batch (of the merged requests, refused frames included)",
+            self.batch_frames.clone(),
+        );
+        r.register(
+            "batch_requests",
+            "Requests merged into one batch",
+            self.batch_requests.clone(),
+        );
+    }
+
+    /// The queue, episodes, model changes and refusals.
+    fn register_state(&mut self) {
+        let r = &mut self.registry;
+        r.register(
+            "queue_frames",
+            "Frames queued or being scored",
+            self.queue_frames.clone(),
+        );
+        r.register(
+            "live_episodes",
+            "Episodes held by the server",
+            self.live_episodes.clone(),
+        );
+        r.register(
+            "episode_bytes",
+            "Bytes charged for live episodes",
+            self.episode_bytes.clone(),
+        );
+        r.register(
+            "episode_evictions",
+            "Episodes evicted, by reason (idle, capacity)",
+            self.evictions.clone(),
+        );
+        r.register(
+            "model_changes",
+            "Admin model changes (load, activate, rollback, unload)",
+            self.swaps.clone(),
+        );
+        r.register(
+            "overloaded",
+            "Requests refused with RESOURCE_EXHAUSTED (queue full)",
+            self.overloaded.clone(),
+        );
+    }
+
     pub fn request(&self, method: &'static str, code: tonic::Code, seconds: f64) {
         self.requests
             .get_or_create(&RequestLabels {
@@ -195,17 +191,17 @@ impl Metrics {
     }
 
     /// Counts scored frames and their rewards, once per model per batch.
-    pub fn record_frames(
+    pub fn record_frames<M: AsRef<LoadedModel>>(
         &self,
-        batches: &[(Arc<LoadedModel>, GraphBatch)],
+        batches: &[M],
         rewards: impl Iterator<Item = (usize, f32)>,
     ) {
         let mut per: Vec<Option<(Counter, Histogram)>> = vec![None; batches.len()];
         for (b, r) in rewards {
             let (c, h) = per[b].get_or_insert_with(|| {
                 let l = ModelLabels {
-                    task: batches[b].0.task.clone(),
-                    version: batches[b].0.version.clone(),
+                    task: batches[b].as_ref().task.clone(),
+                    version: batches[b].as_ref().version.clone(),
                 };
                 (
                     self.frames.get_or_create(&l).clone(),

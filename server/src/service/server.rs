@@ -2,6 +2,7 @@
 //! (+ health, reflection), AdminService on its own token-protected address and metrics on
 //! a third; on SIGINT/SIGTERM report NOT_SERVING, stop accepting, let open streams run for
 //! a grace period, then end them with UNAVAILABLE and exit.
+use std::future::Future;
 use std::io::Write;
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -13,15 +14,19 @@ use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic::transport::Server;
+use tonic_health::server::HealthReporter;
 use tonic_health::ServingStatus;
+use tower::Layer;
 
-use super::admin::{AdminApi, BearerAuth};
+use super::admin::AdminApi;
+use super::auth::BearerAuth;
 use super::batcher::{Batcher, BatcherConfig};
 use super::episodes::EpisodeLimits;
 use super::grpc::RewardApi;
 use super::metrics::{self, Metrics};
 use super::registry::ModelRegistry;
 use super::scoring::{Limits, Scorer};
+use super::telemetry::TelemetryLayer;
 use crate::proto::{
     self, admin_service_server::AdminServiceServer, reward_service_server::RewardServiceServer,
 };
@@ -52,6 +57,9 @@ pub struct ServeConfig {
 }
 
 const SERVICE_NAME: &str = "gordon.v1.RewardService";
+/// RewardService's unary methods, recorded by the telemetry layer (`ScoreStream` records
+/// each of its messages in its handler).
+const UNARY_METHODS: &[&str] = &["Score", "DescribeTask", "EndEpisodes", "ResumeEpisodes"];
 
 pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     let metrics = Arc::new(Metrics::default());
@@ -65,11 +73,7 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     let batcher = Batcher::spawn(scorer.clone(), cfg.batcher.clone());
 
     let (health, health_service) = tonic_health::server::health_reporter();
-    for name in ["", SERVICE_NAME] {
-        health
-            .set_service_status(name, ServingStatus::NotServing)
-            .await;
-    }
+    set_status(&health, ServingStatus::NotServing).await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .build_v1()
@@ -78,35 +82,13 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     let api = RewardServiceServer::new(RewardApi::new(batcher, close_streams))
         .max_decoding_message_size(cfg.max_message_bytes)
         .max_encoding_message_size(cfg.max_message_bytes);
+    let api = TelemetryLayer::new(metrics.clone(), UNARY_METHODS).layer(api);
 
-    let listener = TcpListener::bind(cfg.listen)
-        .await
-        .with_context(|| format!("bind {}", cfg.listen))?;
-    let addr = listener.local_addr()?;
-    let metrics_listener = TcpListener::bind(cfg.metrics_listen)
-        .await
-        .with_context(|| format!("bind metrics {}", cfg.metrics_listen))?;
-    let admin_listener = match &cfg.admin_token {
-        Some(_) => Some(
-            TcpListener::bind(cfg.admin_listen)
-                .await
-                .with_context(|| format!("bind admin {}", cfg.admin_listen))?,
-        ),
-        None => {
-            tracing::info!("no admin token configured (--admin-token-file / GORDON_ADMIN_TOKEN): admin service disabled");
-            None
-        }
-    };
-    // Lines on stdout that scripts and tests parse for the bound ports; `listening on` last.
-    println!(
-        "metrics listening on {}",
-        metrics::local_addr(&metrics_listener)
-    );
-    if let Some(l) = &admin_listener {
-        println!("admin listening on {}", l.local_addr()?);
-    }
-    println!("listening on {addr}");
-    std::io::stdout().flush().ok();
+    let Listeners {
+        reward: listener,
+        metrics: metrics_listener,
+        admin: admin_listener,
+    } = Listeners::bind(&cfg).await?;
 
     // stop: the servers stop accepting and drain.
     let (stop_tx, stop) = watch::channel(false);
@@ -115,52 +97,9 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     };
 
     // Models load while health already answers (NOT_SERVING).
-    {
-        let (registry, health, scorer) = (registry.clone(), health.clone(), scorer.clone());
-        tokio::spawn(async move {
-            let report = match tokio::task::spawn_blocking(move || registry.load_root()).await {
-                Ok(r) => r,
-                Err(e) => {
-                    tracing::error!(error = %e, "loading models panicked");
-                    return;
-                }
-            };
-            let tasks = scorer.registry().tasks();
-            if tasks.is_empty() {
-                tracing::warn!(
-                    refused = report.refused.len(),
-                    "no model loaded: health stays NOT_SERVING"
-                );
-                return;
-            }
-            tracing::info!(
-                ?tasks,
-                loaded = report.loaded.len(),
-                refused = report.refused.len(),
-                "models loaded: SERVING"
-            );
-            for name in ["", SERVICE_NAME] {
-                health
-                    .set_service_status(name, ServingStatus::Serving)
-                    .await;
-            }
-        });
-    }
+    spawn_loader(registry.clone(), health.clone(), scorer.clone());
     // Idle episodes are evicted by a sweeper, not on the scoring path.
-    {
-        let scorer = scorer.clone();
-        let every =
-            (cfg.episodes.idle_ttl / 4).clamp(Duration::from_millis(50), Duration::from_secs(5));
-        tokio::spawn(async move {
-            let mut tick = tokio::time::interval(every);
-            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-            loop {
-                tick.tick().await;
-                let s = scorer.clone();
-                let _ = tokio::task::spawn_blocking(move || s.sweep()).await;
-            }
-        });
-    }
+    spawn_sweeper(scorer.clone(), cfg.episodes.idle_ttl);
 
     let builder = || {
         Server::builder()
@@ -179,10 +118,8 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
         .serve_with_incoming_shutdown(incoming(listener), stopped(stop.clone()));
     let admin_server = admin_listener.map(|l| {
         let auth = BearerAuth::new(cfg.admin_token.as_deref().unwrap_or_default());
-        let admin =
-            AdminServiceServer::with_interceptor(AdminApi::new(scorer.clone()), move |req| {
-                auth.check(req)
-            });
+        // Health on the admin address stays open; only AdminService needs the token.
+        let admin = auth.layer(AdminServiceServer::new(AdminApi::new(scorer.clone())));
         builder()
             .add_service(health_service)
             .add_service(admin)
@@ -190,47 +127,154 @@ pub async fn run(cfg: ServeConfig) -> anyhow::Result<()> {
     });
     let metrics_server = metrics::serve(metrics_listener, metrics.clone(), stopped(stop.clone()));
 
-    let lifecycle = async {
-        shutdown_signal().await;
-        tracing::info!(
-            drain_delay_ms = cfg.drain_delay.as_millis() as u64,
-            "shutting down: NOT_SERVING"
-        );
-        for name in ["", SERVICE_NAME] {
-            health
-                .set_service_status(name, ServingStatus::NotServing)
-                .await;
-        }
-        tokio::time::sleep(cfg.drain_delay).await;
-        tracing::info!(
-            grace_ms = cfg.shutdown_grace.as_millis() as u64,
-            "no longer accepting; draining open requests and streams"
-        );
-        let _ = stop_tx.send(true);
-        tokio::time::sleep(cfg.shutdown_grace).await;
-        tracing::info!("grace period over: ending open streams with UNAVAILABLE");
-        let _ = close_streams_tx.send(true);
-        // Whatever still holds a connection after this is cut.
-        tokio::time::sleep(Duration::from_secs(5)).await;
-    };
-    let servers = async {
-        let admin = async {
-            match admin_server {
-                Some(s) => s.await.context("admin server"),
-                None => Ok(()),
-            }
-        };
-        let (r, a, m) = tokio::join!(reward_server, admin, metrics_server);
-        r.context("gRPC server")?;
-        a?;
-        m
-    };
+    let lifecycle = lifecycle(&cfg, &health, stop_tx, close_streams_tx);
+    let servers = join(reward_server, admin_server, metrics_server);
     tokio::select! {
         res = servers => res?,
         _ = lifecycle => tracing::warn!("connections still open after the grace period; exiting"),
     }
     tracing::info!(live_episodes = scorer.live_episodes(), "stopped");
     Ok(())
+}
+
+/// Runs the servers to their end: the first error, or all stopped.
+async fn join(
+    reward: impl Future<Output = Result<(), tonic::transport::Error>>,
+    admin: Option<impl Future<Output = Result<(), tonic::transport::Error>>>,
+    metrics: impl Future<Output = anyhow::Result<()>>,
+) -> anyhow::Result<()> {
+    let admin = async {
+        match admin {
+            Some(s) => s.await.context("admin server"),
+            None => Ok(()),
+        }
+    };
+    let (r, a, m) = tokio::join!(reward, admin, metrics);
+    r.context("gRPC server")?;
+    a?;
+    m
+}
+
+/// Both health names (the server's and RewardService's) report `status`.
+async fn set_status(health: &HealthReporter, status: ServingStatus) {
+    for name in ["", SERVICE_NAME] {
+        health.set_service_status(name, status).await;
+    }
+}
+
+/// The three listeners, bound before anything is served; prints the lines that scripts
+/// and tests parse for the bound ports, `listening on` last.
+struct Listeners {
+    reward: TcpListener,
+    metrics: TcpListener,
+    /// Only with an admin token.
+    admin: Option<TcpListener>,
+}
+
+impl Listeners {
+    async fn bind(cfg: &ServeConfig) -> anyhow::Result<Self> {
+        let listener = TcpListener::bind(cfg.listen)
+            .await
+            .with_context(|| format!("bind {}", cfg.listen))?;
+        let addr = listener.local_addr()?;
+        let metrics_listener = TcpListener::bind(cfg.metrics_listen)
+            .await
+            .with_context(|| format!("bind metrics {}", cfg.metrics_listen))?;
+        let admin_listener = match &cfg.admin_token {
+            Some(_) => Some(
+                TcpListener::bind(cfg.admin_listen)
+                    .await
+                    .with_context(|| format!("bind admin {}", cfg.admin_listen))?,
+            ),
+            None => {
+                tracing::info!("no admin token configured (--admin-token-file / GORDON_ADMIN_TOKEN): admin service disabled");
+                None
+            }
+        };
+        println!(
+            "metrics listening on {}",
+            metrics::local_addr(&metrics_listener)
+        );
+        if let Some(l) = &admin_listener {
+            println!("admin listening on {}", l.local_addr()?);
+        }
+        println!("listening on {addr}");
+        std::io::stdout().flush().ok();
+        Ok(Self {
+            reward: listener,
+            metrics: metrics_listener,
+            admin: admin_listener,
+        })
+    }
+}
+
+/// Loads the models off the reactor; health turns SERVING once a task is loaded.
+fn spawn_loader(registry: Arc<ModelRegistry>, health: HealthReporter, scorer: Arc<Scorer>) {
+    tokio::spawn(async move {
+        let report = match tokio::task::spawn_blocking(move || registry.load_root()).await {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::error!(error = %e, "loading models panicked");
+                return;
+            }
+        };
+        let tasks = scorer.registry().tasks();
+        if tasks.is_empty() {
+            tracing::warn!(
+                refused = report.refused.len(),
+                "no model loaded: health stays NOT_SERVING"
+            );
+            return;
+        }
+        tracing::info!(
+            ?tasks,
+            loaded = report.loaded.len(),
+            refused = report.refused.len(),
+            "models loaded: SERVING"
+        );
+        set_status(&health, ServingStatus::Serving).await;
+    });
+}
+
+/// Evicts idle episodes every quarter of the idle TTL (50 ms to 5 s).
+fn spawn_sweeper(scorer: Arc<Scorer>, idle_ttl: Duration) {
+    let every = (idle_ttl / 4).clamp(Duration::from_millis(50), Duration::from_secs(5));
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(every);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tick.tick().await;
+            let s = scorer.clone();
+            let _ = tokio::task::spawn_blocking(move || s.sweep()).await;
+        }
+    });
+}
+
+/// On SIGINT/SIGTERM: NOT_SERVING, stop accepting after the drain delay, end open streams
+/// after the grace period; returns 5 s after that.
+async fn lifecycle(
+    cfg: &ServeConfig,
+    health: &HealthReporter,
+    stop_tx: watch::Sender<bool>,
+    close_streams_tx: watch::Sender<bool>,
+) {
+    shutdown_signal().await;
+    tracing::info!(
+        drain_delay_ms = cfg.drain_delay.as_millis() as u64,
+        "shutting down: NOT_SERVING"
+    );
+    set_status(&health, ServingStatus::NotServing).await;
+    tokio::time::sleep(cfg.drain_delay).await;
+    tracing::info!(
+        grace_ms = cfg.shutdown_grace.as_millis() as u64,
+        "no longer accepting; draining open requests and streams"
+    );
+    let _ = stop_tx.send(true);
+    tokio::time::sleep(cfg.shutdown_grace).await;
+    tracing::info!("grace period over: ending open streams with UNAVAILABLE");
+    let _ = close_streams_tx.send(true);
+    // Whatever still holds a connection after this is cut.
+    tokio::time::sleep(Duration::from_secs(5)).await;
 }
 
 /// Accepted connections with TCP_NODELAY: tonic sets it only on listeners it binds itself,
