@@ -263,7 +263,7 @@ async fn lifecycle(
         drain_delay_ms = cfg.drain_delay.as_millis() as u64,
         "shutting down: NOT_SERVING"
     );
-    set_status(&health, ServingStatus::NotServing).await;
+    set_status(health, ServingStatus::NotServing).await;
     tokio::time::sleep(cfg.drain_delay).await;
     tracing::info!(
         grace_ms = cfg.shutdown_grace.as_millis() as u64,
