@@ -20,6 +20,7 @@ pub mod metrics;
 pub mod model;
 pub mod noise;
 pub mod object;
+pub mod progression;
 pub mod reward;
 pub mod scene;
 pub mod train;
