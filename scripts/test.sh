@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up (release build, Python client in .venv) and runs every test: hadolint on the
-# Dockerfiles, Rust unit and integration tests, ruff, and the pytest suite over the real
-# server on loopback.
+# Dockerfiles, rustfmt and clippy, Rust unit and integration tests, ruff and mypy, and the
+# pytest suite over the real server on loopback.
 #
 #   scripts/test.sh [--fast] [PYTEST ARGS...]
 #
@@ -16,12 +16,16 @@ if [[ "${1:-}" == "--fast" ]]; then
 fi
 cd "$(dirname "$0")/.."
 source scripts/lib.sh
-# The same scripts the Docker images run (docker/*.Dockerfile).
-bash scripts/build-server.sh
+# One release build of the workspace's test set, target/release/gordon included (lib.sh).
+setup_rust_tests
 # The Python client with the ManiSkill3 extra and the Vulkan driver SAPIEN needs.
 bash scripts/setup-maniskill.sh
 bash scripts/lint-docker.sh
+cargo fmt --all --check
+# --release: clippy reuses the release build's build scripts and proc macros (~40 s).
+cargo clippy --release --locked --workspace --all-targets -- -D warnings
 cargo test --release --locked --workspace
 "$PY" -m ruff check client-py tests
 "$PY" -m ruff format --check client-py tests
+"$PY" -m mypy --config-file client-py/pyproject.toml client-py/gordon_client
 "$PY" -m pytest tests -q -p no:cacheprovider "${pytest_filter[@]}" "$@"

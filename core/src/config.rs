@@ -290,8 +290,10 @@ mod tests {
             assert!(c.validate().is_ok());
         }
         // Given, it round-trips; its weight decay belongs at the top level.
-        let mut c = TrainConfig::default();
-        c.optimizer = AdamConfig::new().with_beta_2(0.99);
+        let mut c = TrainConfig {
+            optimizer: AdamConfig::new().with_beta_2(0.99),
+            ..TrainConfig::default()
+        };
         let back = TrainConfig::from_json(&serde_json::to_string(&c).unwrap()).unwrap();
         assert_eq!(json(&back.optimizer), json(&c.optimizer));
         c.optimizer = AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(0.1)));
