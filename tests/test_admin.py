@@ -93,6 +93,15 @@ def test_admin_refusals(root, tmp_path):
         with pytest.raises(grpc.RpcError) as e:
             stub.LoadModel(apb.LoadModelRequest(path="stub-place1/3", activate=True), metadata=md, timeout=30)
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "bundle refused" in e.value.details()
+        # A copy of version 1 under another version's directory is not a second "version 1".
+        alias = make_version(root, "4")
+        manifest = json.loads((alias / "manifest.json").read_text())
+        manifest["version"] = "1"
+        (alias / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        with pytest.raises(grpc.RpcError) as e:
+            stub.LoadModel(apb.LoadModelRequest(path="stub-place1/4", activate=True), metadata=md, timeout=30)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value
+        assert "manifest says version '1' but the directory is '4'" in e.value.details()
         listed = stub.ListModels(apb.ListModelsRequest(), metadata=md, timeout=5).models
         assert [(m.version, m.active) for m in listed] == [("1", True)]
         # Refusals of what would break serving.

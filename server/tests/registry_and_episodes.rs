@@ -116,6 +116,54 @@ fn versions_activate_roll_back_and_unload() {
     assert!(Arc::ptr_eq(&reg.active("stub-place1").unwrap(), &v1));
 }
 
+/// Rewrites the manifest of `<root>/<dir>/<sub>` to claim `version`.
+fn claim_version(root: &Path, dir: &str, sub: &str, version: &str) {
+    let path = root.join(dir).join(sub).join("manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["version"] = serde_json::Value::String(version.into());
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+}
+
+#[test]
+fn a_bundle_claiming_another_directory_or_a_loaded_version_is_refused() {
+    // stub-place1/2 holds a copy of version 1: at start and through LoadModel alike.
+    let dir = root("claims");
+    copy_version(&dir, "2");
+    claim_version(&dir, "stub-place1", "2", "1");
+    let reg = ModelRegistry::new(&dir);
+    let report = reg.load_root();
+    assert_eq!(report.loaded, vec![("stub-place1".into(), "1".into())]);
+    assert_eq!(report.refused.len(), 1, "{:?}", report.refused);
+    assert!(report.refused[0]
+        .1
+        .contains("manifest says version '1' but the directory is '2'"));
+    let err = reg.load("stub-place1/2", true).unwrap_err();
+    assert!(matches!(err, RegistryError::Invalid(_)), "{err}");
+    assert_eq!(reg.snapshot().tasks["stub-place1"].versions.len(), 1);
+    assert_eq!(reg.active("stub-place1").unwrap().path, "stub-place1/1");
+
+    // Another task's directory holding stub-place1 version 1 (its layout is otherwise
+    // right): the second claim of a loaded version is refused, the first keeps serving.
+    let dir = root("claims-alias");
+    let alias = dir.join("alias/1");
+    std::fs::create_dir_all(&alias).unwrap();
+    for e in std::fs::read_dir(dir.join("stub-place1/1")).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), alias.join(e.file_name())).unwrap();
+    }
+    let reg = ModelRegistry::new(&dir);
+    let report = reg.load_root();
+    assert_eq!(report.loaded.len(), 1, "{:?}", report.loaded);
+    assert_eq!(report.refused.len(), 1, "{:?}", report.refused);
+    assert!(
+        report.refused[0].1.contains("already loaded from"),
+        "{:?}",
+        report.refused
+    );
+    assert_eq!(reg.snapshot().tasks["stub-place1"].versions.len(), 1);
+}
+
 #[test]
 fn episode_store_evicts_lru_and_idle_and_remembers_why() {
     let reg = ModelRegistry::new(&bundled());

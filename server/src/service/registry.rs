@@ -230,8 +230,18 @@ impl ModelRegistry {
             for dir in dirs {
                 match self.load_bundle(&dir, self.relative(&dir)) {
                     Ok(m) => {
-                        report.loaded.push((m.task.clone(), m.version.clone()));
                         let t = snap.tasks.entry(m.task.clone()).or_default();
+                        if let Some(cur) = t.versions.get(&m.version) {
+                            // Only possible when a task directory holds another task's bundle.
+                            let e = RegistryError::Conflict(format!(
+                                "{} version {} is already loaded from {} (hash {}); refused the second bundle claiming it (hash {})",
+                                m.task, m.version, cur.path, cur.hash, m.hash
+                            ));
+                            tracing::error!(dir = %dir.display(), error = %e, "refused bundle");
+                            report.refused.push((dir, e.to_string()));
+                            continue;
+                        }
+                        report.loaded.push((m.task.clone(), m.version.clone()));
                         let replace = t
                             .active()
                             .is_none_or(|cur| version_key(&m.version) > version_key(&cur.version));
@@ -272,6 +282,17 @@ impl ModelRegistry {
             .parent()
             .and_then(|p| p.file_name())
             .map(|n| n.to_string_lossy().into_owned());
+        // `<task>/<version>/` is the layout: a copy of version 1 under `T/2` would
+        // otherwise serve silently as a second "version 1".
+        let dir_version = dir.file_name().map(|n| n.to_string_lossy().into_owned());
+        if dir_version.as_deref() != Some(b.manifest.version.as_str()) {
+            return Err(RegistryError::Invalid(format!(
+                "{}: its manifest says version '{}' but the directory is '{}'; a bundle lives in <task>/<version>/",
+                dir.display(),
+                b.manifest.version,
+                dir_version.unwrap_or_default()
+            )));
+        }
         if dir_task.as_deref() != Some(b.manifest.task.as_str()) {
             tracing::warn!(dir = %dir.display(), task = %b.manifest.task, "bundle's task differs from its directory name; serving it under its manifest task");
         }
