@@ -71,7 +71,8 @@ def collect(out: pathlib.Path, env: str = "gordon/StubPlace1-v0", episodes: int 
 def train(
     demos: pathlib.Path, out: pathlib.Path, task: str = "stub-place1", config: pathlib.Path = CONFIGS / "small.json", *extra: str
 ) -> dict:
-    res = gordon("train", "--demos", str(demos), "--task", task, "--out", str(out), "--config", str(config), *extra)
+    # Bounded, with room for a loaded machine: the subtask trainings take minutes.
+    res = gordon("train", "--demos", str(demos), "--task", task, "--out", str(out), "--config", str(config), *extra, timeout=1200)
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 

@@ -45,6 +45,38 @@ pub struct Displacement {
     /// the demo (where it rested) and `lift` above its goal height, so the displaced object
     /// may sit on the table beside its target or hang in the air.
     pub lift: f32,
+    /// Measure `[min, max]` from the nearest other object (see [`ring_offset`]) instead of
+    /// from where the object ended: the displaced object ends that much *further* from its
+    /// target than the demo left it, in a uniform direction around the target.
+    pub away: bool,
+}
+
+/// Horizontal shift that puts `o` at `r + dist` from the nearest other non-robot object's
+/// centre (`r`: its distance now), at `angle` around it; boxes more than 10× wider than `o`
+/// (a table holds everything) are no neighbours. `None` when there is no neighbour.
+///
+/// Why: where the target is a region (PushCube's 10 cm disc, the cube left 9 cm from its
+/// centre), a step of `dist` from the goal in a uniform direction may land inside the
+/// region, a success labelled as a negative; measured from the target it never does.
+pub fn ring_offset(
+    objects: &[ObjectBox],
+    o: &ObjectBox,
+    angle: f32,
+    dist: f32,
+) -> Option<[f32; 2]> {
+    let width = |b: &ObjectBox| b.half_extents[0].max(b.half_extents[1]);
+    let from = |b: &ObjectBox| [o.center[0] - b.center[0], o.center[1] - b.center[1]];
+    let norm = |v: [f32; 2]| v[0].hypot(v[1]);
+    let (near, off) = objects
+        .iter()
+        .filter(|b| !b.robot && b.id != o.id && width(b) <= 10.0 * width(o))
+        .map(|b| (b, from(b)))
+        .min_by(|a, b| norm(a.1).total_cmp(&norm(b.1)))?;
+    let r = norm(off) + dist;
+    Some([
+        near.center[0] + r * angle.cos() - o.center[0],
+        near.center[1] + r * angle.sin() - o.center[1],
+    ])
 }
 
 /// Non-robot objects of `ep` between `start` and `end` that moved by more than `min_move`:
@@ -82,6 +114,13 @@ pub fn displaced(
 ) -> Vec<Vec<ObjectBox>> {
     let angle = rng.random::<f32>() * std::f32::consts::TAU;
     let dist = how.min + (how.max - how.min) * rng.random::<f32>();
+    let goal = &ep.frames[end].objects;
+    let shift = goal
+        .iter()
+        .find(|o| o.id == id)
+        .filter(|_| how.away)
+        .and_then(|o| ring_offset(goal, o, angle, dist))
+        .unwrap_or([dist * angle.cos(), dist * angle.sin()]);
     let heights: Vec<f32> = ep.frames[..=end]
         .iter()
         .flat_map(|f| {
@@ -91,11 +130,11 @@ pub fn displaced(
                 .filter_map(|o| o.center.get(2).copied())
         })
         .collect();
-    let (lowest, goal) = (
+    let (lowest, goal_height) = (
         heights.iter().copied().fold(f32::INFINITY, f32::min),
         heights.last().copied().unwrap_or(0.0),
     );
-    let height = lowest + rng.random::<f32>() * (goal + how.lift - lowest);
+    let height = lowest + rng.random::<f32>() * (goal_height + how.lift - lowest);
     ep.frames[..=end]
         .iter()
         .enumerate()
@@ -103,8 +142,8 @@ pub fn displaced(
             let mut objects = f.objects.clone();
             if t >= from {
                 for o in objects.iter_mut().filter(|o| o.id == id) {
-                    o.center[0] += dist * angle.cos();
-                    o.center[1] += dist * angle.sin();
+                    o.center[0] += shift[0];
+                    o.center[1] += shift[1];
                     if let Some(z) = o.center.get_mut(2) {
                         *z = height;
                     }
@@ -181,6 +220,7 @@ mod tests {
             min: 0.05,
             max: 0.15,
             lift: 0.1,
+            away: false,
         };
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let out = displaced(&ep, 3, 2, "a", how, &mut rng);
@@ -201,5 +241,35 @@ mod tests {
             "one offset for every displaced frame"
         );
         assert_eq!(out[3][1], ep.frames[3].objects[1], "other objects stay");
+    }
+
+    #[test]
+    fn away_displacement_ends_further_from_the_nearest_neighbour_than_the_demo() {
+        // a ends at x = 0.5, b sits at x = 1.0 (0.5 away): displaced, a ends 0.55..0.65
+        // from b in whatever direction was drawn, never closer than the demo left it.
+        let ep = episode(&[0.0, 0.2, 0.5, 0.5]);
+        let goal = &ep.frames[3].objects;
+        let how = Displacement {
+            min: 0.05,
+            max: 0.15,
+            lift: 0.0,
+            away: true,
+        };
+        let mut angles = Vec::new();
+        for seed in 0..20 {
+            let out = displaced(&ep, 3, 3, "a", how, &mut ChaCha8Rng::seed_from_u64(seed));
+            let (a, b) = (&out[3][0].center, &goal[1].center);
+            let r = (a[0] - b[0]).hypot(a[1] - b[1]);
+            assert!((0.55 - 1e-5..=0.65 + 1e-5).contains(&r), "{a:?}: {r}");
+            angles.push((a[1] - b[1]).atan2(a[0] - b[0]));
+        }
+        assert!(angles.iter().any(|t| t.abs() < 1.0) && angles.iter().any(|t| t.abs() > 2.0));
+        // A box more than 10× wider (a table) is not a neighbour: no ring.
+        let mut table = goal[1].clone();
+        table.half_extents = vec![2.0; 3];
+        assert_eq!(
+            ring_offset(&[goal[0].clone(), table], &goal[0], 0.0, 0.1),
+            None
+        );
     }
 }

@@ -74,6 +74,22 @@ pub struct AugmentSettings {
     pub displace_max: f32,
     pub displace_lift: f32,
     pub manipulated_move: f32,
+    /// Measure the displacement from the nearest other object (boxes more than 10× wider
+    /// than the object, the table, left out): the displaced object ends `displace_min..max`
+    /// further from it than the demo left it (`augment::ring_offset`). Off: from where the
+    /// object ended, in a uniform direction; on region targets (PushCube's disc) that step
+    /// may land inside the region, a success labelled as a negative.
+    pub displace_away: bool,
+    /// Displaced goal frames per encoder step whose embeddings are pushed away from their
+    /// own goal frame's (0: off, the paper's objective). TCC alone learns what changes
+    /// over a demo; where the object only moves in a few frames (PushCube's push) the
+    /// embedding then encodes *that* it moved, not where it is relative to the target.
+    pub encoder_displaced: usize,
+    /// The displaced frame must be at least `encoder_margin` × the segment's start-to-goal
+    /// embedding distance from its goal frame (hinge; the start distance is not trained).
+    pub encoder_margin: f32,
+    /// Weight of that term in the encoder loss.
+    pub encoder_weight: f32,
 }
 
 impl Default for AugmentSettings {
@@ -88,6 +104,10 @@ impl Default for AugmentSettings {
             displace_max: 0.15,
             displace_lift: 0.1,
             manipulated_move: 0.02,
+            displace_away: false,
+            encoder_displaced: 0,
+            encoder_margin: 0.5,
+            encoder_weight: 1.0,
         }
     }
 }
@@ -238,6 +258,9 @@ impl TrainConfig {
             return Err(
                 "augment: need 0 <= displace_min <= displace_max and displace_lift >= 0".into(),
             );
+        }
+        if !(a.encoder_margin >= 0.0 && a.encoder_weight >= 0.0) {
+            return Err("augment: encoder_margin and encoder_weight must be >= 0".into());
         }
         if !serde_json::to_value(&self.optimizer).is_ok_and(|v| v["weight_decay"].is_null()) {
             return Err("optimizer.weight_decay: set the top-level weight_decay instead".into());

@@ -59,37 +59,41 @@ pub(super) fn classifier_examples(
             out.push((z.clone(), labels(z.len())));
         }
     }
-    for (frames, from) in displaced_goals(train, cfg, rng) {
+    for (_, (frames, from)) in displaced_goals(train, cfg, rng) {
         let z = embed(&frames)[from..].to_vec();
         out.push((z.clone(), vec![false; z.len()]));
     }
     out
 }
 
-/// `augment.displaced_copies` displaced-goal trajectories per segment (frames up to the
-/// segment's end, and the first displaced frame): its goal frames with one manipulated
-/// object moved elsewhere.
+/// `augment.displaced_copies` displaced-goal trajectories per segment (the segment's index,
+/// its frames up to the segment's end, and the first displaced frame): its goal frames
+/// with one manipulated object moved elsewhere.
 pub(super) fn displaced_goals(
     segs: &[Segment],
     cfg: &TrainConfig,
     rng: &mut ChaCha8Rng,
-) -> Vec<Negative> {
+) -> Vec<(usize, Negative)> {
     let a = &cfg.augment;
     let how = Displacement {
         min: a.displace_min,
         max: a.displace_max,
         lift: a.displace_lift,
+        away: a.displace_away,
     };
     let mut out = Vec::new();
     for _ in 0..a.displaced_copies {
-        for seg in segs {
+        for (k, seg) in segs.iter().enumerate() {
             let moved = manipulated(seg.episode, seg.start, seg.end, a.manipulated_move);
             if moved.is_empty() {
                 continue;
             }
             let id = &moved[rng.random_range(0..moved.len())];
             let from = seg.end + 1 - goal_frames(seg.len(), cfg.classifier.goal_fraction);
-            out.push((displaced(seg.episode, seg.end, from, id, how, rng), from));
+            out.push((
+                k,
+                (displaced(seg.episode, seg.end, from, id, how, rng), from),
+            ));
         }
     }
     out

@@ -12,7 +12,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use super::classifier::detection_noise;
+use super::classifier::{detection_noise, displaced_goals};
 use super::{Segment, Stage};
 use crate::activity::EpisodeActivity;
 use crate::augment::noisy_frames;
@@ -54,6 +54,9 @@ pub struct LossLog {
     pub centroid: f32,
     pub giou: f32,
     pub cls: f32,
+    /// The displaced-goal term (`augment.encoder_displaced`), when on; not in `loss`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub displaced: Option<f32>,
 }
 
 /// The trained encoder (on the inference device, the bytes the bundle will hold) and what
@@ -270,6 +273,72 @@ impl<'s, 'a> Sampler<'s, 'a> {
     }
 }
 
+/// Goal frames of the training segments, displaced copies of them (one manipulated object
+/// moved elsewhere, `augment::displaced`) and the segments' first frames, row for row.
+struct DisplacedGoals {
+    goals: GraphBatch,
+    displaced: GraphBatch,
+    starts: GraphBatch,
+}
+
+impl DisplacedGoals {
+    /// `None` when the term is off (then no RNG draw) or no segment moved an object.
+    fn new(stage: &Stage, sampler: &Sampler, rng: &mut ChaCha8Rng) -> Option<Self> {
+        let (spec, cfg) = (stage.spec, stage.cfg);
+        if cfg.augment.encoder_displaced == 0 {
+            return None;
+        }
+        let mut pool = Self {
+            goals: training_batch(spec, cfg),
+            displaced: training_batch(spec, cfg),
+            starts: training_batch(spec, cfg),
+        };
+        for (k, (frames, _)) in displaced_goals(stage.train, cfg, rng) {
+            let (p, seg) = &sampler.prepared[k];
+            let views: Vec<&[ObjectBox]> = frames.iter().map(Vec::as_slice).collect();
+            pool.displaced
+                .extend_from(&trajectory_graphs(&views, spec, cfg), seg.end);
+            pool.goals.extend_from(&p.graphs, seg.end);
+            pool.starts.extend_from(&p.graphs, seg.start);
+        }
+        (pool.goals.len > 0).then_some(pool)
+    }
+
+    /// Hinge on embedding distances: a displaced goal at least `margin` × the start's
+    /// distance from its goal frame (the start distance is a unit, not trained).
+    fn loss(
+        &self,
+        model: &Pretrainer,
+        cfg: &TrainConfig,
+        batch: &mut GraphBatch,
+        rng: &mut ChaCha8Rng,
+        dev: &Device,
+    ) -> Tensor<1> {
+        let k = cfg.augment.encoder_displaced;
+        let picks: Vec<usize> = (0..k)
+            .map(|_| rng.random_range(0..self.goals.len))
+            .collect();
+        batch.clear();
+        for rows in [&self.goals, &self.displaced, &self.starts] {
+            for &i in &picks {
+                batch.extend_from(rows, i);
+            }
+        }
+        let z = model
+            .encoder
+            .forward(GraphInput::from_batch(batch, dev))
+            .embedding;
+        let [goal, moved, start]: [Tensor<2>; 3] = z.chunk(3, 0).try_into().expect("3 chunks");
+        let dist = |a: Tensor<2>, b: Tensor<2>| {
+            (a - b).powf_scalar(2.0).sum_dim(1).add_scalar(1e-12).sqrt()
+        };
+        let unit = dist(start, goal.clone()).detach();
+        (unit.mul_scalar(cfg.augment.encoder_margin) - dist(moved, goal))
+            .clamp_min(0.0)
+            .mean()
+    }
+}
+
 /// Number of loss terms a step reports: total, TCC, reconstruction and its four parts.
 const LOSS_TERMS: usize = 7;
 
@@ -311,13 +380,17 @@ fn step_loss(
 #[derive(Default)]
 struct LossMeans {
     sum: [f32; LOSS_TERMS],
+    displaced: Option<f32>,
     n: usize,
 }
 
 impl LossMeans {
-    fn add(&mut self, scalars: &[f32]) {
+    fn add(&mut self, scalars: &[f32], displaced: Option<f32>) {
         for (a, v) in self.sum.iter_mut().zip(scalars) {
             *a += v;
+        }
+        if let Some(d) = displaced {
+            *self.displaced.get_or_insert(0.0) += d;
         }
         self.n += 1;
     }
@@ -334,6 +407,7 @@ impl LossMeans {
             centroid: m(4),
             giou: m(5),
             cls: m(6),
+            displaced: self.displaced.map(|d| d / self.n as f32),
         };
         *self = Self::default();
         log
@@ -351,6 +425,7 @@ fn report_losses(label: &str, log: &LossLog, bar: &ProgressBar) {
         centroid = log.centroid,
         giou = log.giou,
         cls = log.cls,
+        displaced = log.displaced,
         "train"
     );
     bar.set_message(format!(
@@ -359,8 +434,8 @@ fn report_losses(label: &str, log: &LossLog, bar: &ProgressBar) {
     ));
 }
 
-/// Trains the encoder (TCC + reconstruction) on the stage's segments for `stage.steps`
-/// steps. Activity always runs over the whole episode, as on the server.
+/// Trains the encoder (TCC + reconstruction, plus the displaced-goal hinge when
+/// `augment.encoder_displaced` > 0) on the stage's segments for `stage.steps` steps. Activity always runs over the whole episode, as on the server.
 pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncoder {
     let started = Instant::now();
     let (spec, cfg) = (stage.spec, stage.cfg);
@@ -372,13 +447,25 @@ pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncod
     let bar = progress_bar(stage.label, stage.steps, stage.progress);
     let (mut losses, mut means) = (Vec::new(), LossMeans::default());
     let mut batch = training_batch(spec, cfg);
+    let (pool, mut extra) = (
+        DisplacedGoals::new(stage, &sampler, rng),
+        training_batch(spec, cfg),
+    );
     for step in 1..=stage.steps {
         let targets = sampler.sample(stage, &mut batch, rng);
         let shape = (sampler.b, sampler.f);
         let (loss, scalars) = step_loss(&model, &batch, targets, stage, shape, &dev);
+        let hinge = pool
+            .as_ref()
+            .map(|p| p.loss(&model, cfg, &mut extra, rng, &dev));
+        let displaced = hinge.as_ref().map(|d| d.clone().into_scalar());
+        let loss = match hinge {
+            Some(d) => loss + d.mul_scalar(cfg.augment.encoder_weight),
+            None => loss,
+        };
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(cfg.learning_rate, model, grads);
-        means.add(&scalars);
+        means.add(&scalars, displaced);
         if step % cfg.log_every.max(1) == 0 || step == stage.steps {
             let log = means.take(step);
             report_losses(stage.label, &log, &bar);

@@ -63,7 +63,11 @@ pub(super) fn threshold_bounds(
         .iter()
         .map(|e| (e.frames.iter().map(|f| f.objects.clone()).collect(), 0))
         .collect();
-    negatives.extend(displaced_goals(held_out, cfg, rng));
+    negatives.extend(
+        displaced_goals(held_out, cfg, rng)
+            .into_iter()
+            .map(|(_, n)| n),
+    );
     let noisy: Vec<Negative> = if cfg.augment.classifier_copies == 0 {
         vec![]
     } else {
