@@ -9,7 +9,8 @@ Per task, each stage resumable (skipped when its output exists):
    200000…;
 3. negatives a learning policy would produce (``gordon_client.maniskill.negatives``, every
    kind that applies to the task), 8 per kind, seeds 500000…;
-4. ``gordon train`` with ``models/maniskill.train.json`` → ``models/<task>/<version>/``;
+4. ``gordon train`` with ``models/maniskill.train.json`` (PushCube-v1:
+   ``models/maniskill-region.train.json``) → ``models/<task>/<version>/``;
 5. ``gordon eval --model … --negatives …`` (ours, robot included, GraphIRL-style; clean and
    with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``.
 
@@ -30,6 +31,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" / "gordon"))
 PY = sys.executable
 CONFIG = ROOT / "models" / "maniskill.train.json"
+# Where the target is a region (PushCube's 10 cm disc), the displaced-goal encoder term;
+# on StackCube it flattens the reward's rise over the demo (BENCHMARKS), so it is per task.
+TASK_CONFIGS = {"PushCube-v1": ROOT / "models" / "maniskill-region.train.json"}
 TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
 KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal"
 TRAIN_SEED, FRESH_SEED, NEGATIVE_SEED = 0, 200_000, 500_000
@@ -66,18 +70,18 @@ def bundle(task: str) -> pathlib.Path | None:
     return versions[-1] if versions else None
 
 
-def train(task: str, demos: pathlib.Path) -> pathlib.Path:
+def train(task: str, demos: pathlib.Path, config: pathlib.Path) -> pathlib.Path:
     if bundle(task) is None:
-        run(GORDON, "train", "--demos", demos, "--task", task, "--out", ROOT / "models" / task, "--config", CONFIG)
+        run(GORDON, "train", "--demos", demos, "--task", task, "--out", ROOT / "models" / task, "--config", config)
     found = bundle(task)
     assert found is not None
     return found
 
 
-def evaluate(model: pathlib.Path, demos: pathlib.Path, fresh: pathlib.Path, negs: pathlib.Path) -> dict:
+def evaluate(model: pathlib.Path, demos: pathlib.Path, fresh: pathlib.Path, negs: pathlib.Path, config: pathlib.Path) -> dict:
     report = model / "eval.json"
     if not report.exists():
-        args = ["eval", "--model", model, "--demos", demos, "--val", fresh, "--negatives", negs, "--config", CONFIG, "--out", report]
+        args = ["eval", "--model", model, "--demos", demos, "--val", fresh, "--negatives", negs, "--config", config, "--out", report]
         run(GORDON, *args, capture=model / "eval.txt")
     return json.loads(report.read_text())
 
@@ -98,8 +102,9 @@ def main() -> int:
         demos = collect(env_id, work / "train", 25, 10, TRAIN_SEED)
         fresh = collect(env_id, work / "fresh", 10, 10, FRESH_SEED)
         negs = negatives(env_id, work / "negatives", a.negatives)
-        model = train(task, demos)
-        evaluate(model, demos, fresh, negs)
+        config = TASK_CONFIGS.get(env_id, CONFIG)
+        model = train(task, demos, config)
+        evaluate(model, demos, fresh, negs, config)
         log(f"{env_id}: {model.relative_to(ROOT)} in {time.perf_counter() - t0:.0f} s")
     return 0
 
