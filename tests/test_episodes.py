@@ -71,6 +71,7 @@ def test_explicit_end(scene):
         assert "unknown episode 'q'" in c.score(TASK, [f(scene, "q", 1)])[0].error
 
 
+@pytest.mark.slow  # 100k streams: a memory soak, ~90 s
 def test_100k_short_episodes_return_memory_to_baseline(scene):
     """Churn: 100k episodes (90 % ended by their frame, 10 % abandoned and evicted by the
     episode limit or the TTL) in 1000-frame requests; memory after ≈ memory before."""

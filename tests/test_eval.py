@@ -90,6 +90,7 @@ def reports(data) -> tuple[dict, dict, str]:
     return a, b, stdout
 
 
+@pytest.mark.slow  # two 3-variant `gordon eval` trainings (the `reports` fixture)
 def test_report_has_every_variant_with_finite_rho(reports):
     a, _, stdout = reports
     assert a["val_successes"] == 8 and a["val_failures"] == 8
@@ -112,6 +113,7 @@ def test_report_has_every_variant_with_finite_rho(reports):
     assert ours["noise"]["returns"] != ours["clean"]["returns"]
 
 
+@pytest.mark.slow  # two 3-variant `gordon eval` trainings (the `reports` fixture)
 def test_report_is_reproducible(reports):
     a, b, _ = reports
     for name in VARIANTS:
@@ -122,6 +124,7 @@ def test_report_is_reproducible(reports):
     assert a == b, "everything but the timings is bit-for-bit identical"
 
 
+@pytest.mark.slow  # two 3-variant `gordon eval` trainings (the `reports` fixture)
 def test_given_bundle_and_noise_seed(data, reports, tmp_path):
     res = gordon(
         "train",
@@ -158,6 +161,7 @@ def in_unit(x) -> bool:
     return isinstance(x, float | int) and math.isfinite(x) and 0.0 <= x <= 1.0
 
 
+@pytest.mark.slow  # two 3-variant `gordon eval` trainings (the `reports` fixture)
 def test_negatives_by_kind(reports):
     a, _, stdout = reports
     neg = a["negatives"]
