@@ -40,11 +40,8 @@ SERVER_LOG="$(mktemp -t gordon-bench-server.XXXXXX.log)"
 coproc SERVER { exec "$BIN" serve --models-dir "$(dirname "$(dirname "$MODEL")")" --listen 127.0.0.1:0 --metrics-listen 127.0.0.1:0 2>"$SERVER_LOG"; }
 GPID=$SERVER_PID
 trap 'kill "$GPID" 2>/dev/null || true; wait "$GPID" 2>/dev/null || true' EXIT
-TARGET=""
-while read -r line <&"${SERVER[0]}"; do
-  case "$line" in "listening on "*) TARGET="${line##* }"; break ;; esac
-done
-[ -n "$TARGET" ] || { echo "gordon did not start:" >&2; cat "$SERVER_LOG" >&2; exit 1; }
+server_target "${SERVER[0]}" || { echo "gordon did not start:" >&2; cat "$SERVER_LOG" >&2; exit 1; }
+TARGET="$SERVER_TARGET"
 "$PY" -c "from gordon_client.client import wait_for_serving; wait_for_serving('$TARGET', timeout=120)"
 echo "gordon serving at $TARGET; results in $OUT ($(nproc) cores)" >&2
 

@@ -19,10 +19,8 @@ cargo bench --locked -p gordon --bench scoring -- --warm-up-time 1 --measurement
 
 coproc SERVER { exec "$GORDON" serve --listen 127.0.0.1:0 --metrics-listen 127.0.0.1:0 2>"$OUT/server.log"; }
 trap 'kill "$SERVER_PID" 2>/dev/null || true' EXIT
-TARGET=""
-while read -r line <&"${SERVER[0]}"; do
-  case "$line" in "listening on "*) TARGET="${line#listening on }"; break ;; esac
-done
+server_target "${SERVER[0]}" || { echo "gordon did not start:" >&2; cat "$OUT/server.log" >&2; exit 1; }
+TARGET="$SERVER_TARGET"
 "$PY" -c "from gordon_client.client import wait_for_serving; wait_for_serving('$TARGET')"
 : >"$OUT/load.jsonl"
 for setting in ${LOAD_SETTINGS:-1x1 1x32 2x256 8x1 8x32 8x256 32x32}; do

@@ -27,3 +27,20 @@ setup_python() {
   fi
   "$PY" -m pip install --quiet -e "$ROOT/client-py[dev]"
 }
+
+server_target() {
+  # Reads `gordon serve`'s stdout (file descriptor $1, e.g. a coproc's) until the reward
+  # service's `listening on HOST:PORT`, the last of its address lines, and sets
+  # SERVER_TARGET; the other address lines (`metrics listening on …`) go to stderr. The
+  # shell's one reader of those lines, as gordon_client.server is Python's. Fails after
+  # ${2:-60} s without it.
+  local line
+  SERVER_TARGET=""
+  while read -r -t "${2:-60}" line <&"$1"; do
+    case "$line" in
+      "listening on "*) SERVER_TARGET="${line#listening on }"; return 0 ;;
+      *" listening on "*) echo "gordon serve: $line" >&2 ;;
+    esac
+  done
+  return 1
+}

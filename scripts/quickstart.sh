@@ -11,17 +11,10 @@ setup_python
 log="$(mktemp -t gordon-serve.XXXXXX)"
 coproc SERVER { exec "$GORDON" serve --models-dir models --listen 127.0.0.1:0 --metrics-listen 127.0.0.1:0 2>"$log"; }
 trap 'kill -TERM "$SERVER_PID" 2>/dev/null || true; wait "$SERVER_PID" 2>/dev/null || true' EXIT
-# stdout: `metrics listening on A`, then (last) `listening on A`.
-target=""
-while read -r -t 60 line <&"${SERVER[0]}"; do
-  case "$line" in
-    "metrics listening on "*) echo "metrics: http://${line#metrics listening on }/metrics" ;;
-    "listening on "*) target="${line#listening on }"; break ;;
-  esac
-done
-if [ -z "$target" ]; then
+if ! server_target "${SERVER[0]}"; then
   echo "gordon serve did not start:" >&2; cat "$log" >&2; exit 1
 fi
+target="$SERVER_TARGET"
 "$PY" -c "from gordon_client import wait_for_serving; wait_for_serving('$target', timeout=120)"
 echo "gordon serve: $target (log: $log)"
 "$PY" -m gordon_client.worker --target "$target" --env gordon/StubPlace1-v0 --task stub-place1 --episodes "${EPISODES:-2}" --policy scripted
