@@ -18,6 +18,15 @@ pub fn dense_reward<T: Neg<Output = T> + Mul<Output = T>>(scale: T, distance: T)
     -scale * distance
 }
 
+/// Euclidean distance (embedding to goal embedding).
+pub fn l2(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f32>()
+        .sqrt()
+}
+
 /// Scoring parameters stored in the bundle.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RewardParams {
@@ -109,6 +118,20 @@ impl RewardModel {
         flat.chunks(d).map(|c| c.to_vec()).collect()
     }
 
+    /// One frame's score from its embedding and goal probability (both scoring paths).
+    fn frame_score(&self, z: &[f32], goal_prob: f32) -> FrameScore {
+        let distance = l2(z, &self.goal_embedding);
+        let goal = goal_prob >= self.params.goal_threshold;
+        let reward = dense_reward(self.params.distance_scale, distance)
+            + if goal { self.params.beta } else { 0.0 };
+        FrameScore {
+            reward,
+            distance,
+            goal_prob,
+            goal,
+        }
+    }
+
     /// Scores a batch in one forward pass.
     pub fn score(&self, batch: &GraphBatch) -> Vec<FrameScore> {
         if batch.len == 0 {
@@ -126,23 +149,7 @@ impl RewardModel {
         let flat = z.into_data().try_to_vec::<f32>().expect("f32 embeddings");
         flat.chunks(d)
             .zip(probs)
-            .map(|(z, goal_prob)| {
-                let distance = z
-                    .iter()
-                    .zip(&self.goal_embedding)
-                    .map(|(a, b)| (a - b) * (a - b))
-                    .sum::<f32>()
-                    .sqrt();
-                let goal = goal_prob >= self.params.goal_threshold;
-                let reward = dense_reward(self.params.distance_scale, distance)
-                    + if goal { self.params.beta } else { 0.0 };
-                FrameScore {
-                    reward,
-                    distance,
-                    goal_prob,
-                    goal,
-                }
-            })
+            .map(|(z, goal_prob)| self.frame_score(z, goal_prob))
             .collect()
     }
 
@@ -168,23 +175,11 @@ impl RewardModel {
         self.fast_encoder.embed(batch, scratch, &mut z);
         self.fast_classifier
             .probs(&z, batch.len, scratch, &mut probs);
-        out.extend(z.chunks(d).zip(&probs).map(|(z, &goal_prob)| {
-            let distance = z
-                .iter()
-                .zip(&self.goal_embedding)
-                .map(|(a, b)| (a - b) * (a - b))
-                .sum::<f32>()
-                .sqrt();
-            let goal = goal_prob >= self.params.goal_threshold;
-            let reward = dense_reward(self.params.distance_scale, distance)
-                + if goal { self.params.beta } else { 0.0 };
-            FrameScore {
-                reward,
-                distance,
-                goal_prob,
-                goal,
-            }
-        }));
+        out.extend(
+            z.chunks(d)
+                .zip(&probs)
+                .map(|(z, &goal_prob)| self.frame_score(z, goal_prob)),
+        );
         scratch.z = z;
         scratch.probs = probs;
     }

@@ -2,7 +2,7 @@
 //! encoder's embeddings of the training segments.
 
 use super::{slice, Fitted, Segment};
-use crate::reward::RewardModel;
+use crate::reward::{l2, RewardModel};
 
 /// `s = 1 / mean_k ‖z_k¹ − z_g‖` with `z_g` the mean final embedding (DESIGN 2.5), from
 /// each training sequence's embeddings. Returns `(z_g, s)`.
@@ -16,15 +16,6 @@ pub fn goal_and_scale(train_z: &[Vec<Vec<f32>>]) -> (Vec<f32>, f32) {
     }
     let start_dist = train_z.iter().map(|z| l2(&z[0], &goal)).sum::<f32>() / train_z.len() as f32;
     (goal, 1.0 / start_dist.max(1e-6))
-}
-
-/// Euclidean distance.
-pub fn l2(a: &[f32], b: &[f32]) -> f32 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y) * (x - y))
-        .sum::<f32>()
-        .sqrt()
 }
 
 /// Each segment's frame embeddings (activity over its whole episode).

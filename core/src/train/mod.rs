@@ -31,8 +31,9 @@ use crate::model::{GoalClassifier, GoalClassifierConfig, GraphEncoder};
 use crate::reward::{RewardModel, RewardParams};
 use crate::scene::SceneSpec;
 
+pub use crate::reward::l2;
 pub(crate) use encoder::{progress_bar, sample_batch};
-pub use goal::{goal_and_scale, l2};
+pub use goal::goal_and_scale;
 pub(crate) use split::{split, Split};
 pub use validate::{LossLog, TrainReport};
 

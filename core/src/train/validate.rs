@@ -6,9 +6,9 @@ use std::time::Instant;
 use serde::Serialize;
 
 use super::encoder::TrainedEncoder;
-use super::goal::l2;
 use super::{goal_frames, slice, Segment, Stage};
 use crate::metrics::{discrimination, precision_recall, spearman_with_time, PrecisionRecall};
+use crate::reward::l2;
 use crate::reward::{dense_reward, FrameScore, RewardModel};
 
 pub use super::encoder::LossLog;
