@@ -7,6 +7,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::dataset::{Episode, ObjectBox};
 use crate::noise::DetectionNoise;
+use crate::reward::l2;
 
 /// Every frame of `ep` seen through `noise` (its RNG stream named by the episode id).
 pub fn noisy_frames(ep: &Episode, noise: &DetectionNoise) -> Vec<Vec<ObjectBox>> {
@@ -88,15 +89,10 @@ pub fn manipulated(ep: &Episode, start: usize, end: usize, min_move: f32) -> Vec
         .iter()
         .filter(|o| !o.robot)
         .filter(|o| {
-            first.iter().find(|f| f.id == o.id).is_some_and(|f| {
-                let d2: f32 = f
-                    .center
-                    .iter()
-                    .zip(&o.center)
-                    .map(|(a, b)| (a - b) * (a - b))
-                    .sum();
-                d2.sqrt() > min_move
-            })
+            first
+                .iter()
+                .find(|f| f.id == o.id)
+                .is_some_and(|f| l2(&f.center, &o.center) > min_move)
         })
         .map(|o| o.id.clone())
         .collect()

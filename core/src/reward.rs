@@ -18,7 +18,7 @@ pub fn dense_reward<T: Neg<Output = T> + Mul<Output = T>>(scale: T, distance: T)
     -scale * distance
 }
 
-/// Euclidean distance (embedding to goal embedding).
+/// Euclidean distance.
 pub fn l2(a: &[f32], b: &[f32]) -> f32 {
     a.iter()
         .zip(b)

@@ -274,11 +274,13 @@ impl<'s, 'a> Sampler<'s, 'a> {
 }
 
 /// Goal frames of the training segments, displaced copies of them (one manipulated object
-/// moved elsewhere, `augment::displaced`) and the segments' first frames, row for row.
+/// moved elsewhere, `augment::displaced`) and the segments' first frames, row for row;
+/// `batch` holds each step's picks.
 struct DisplacedGoals {
     goals: GraphBatch,
     displaced: GraphBatch,
     starts: GraphBatch,
+    batch: GraphBatch,
 }
 
 impl DisplacedGoals {
@@ -292,6 +294,7 @@ impl DisplacedGoals {
             goals: training_batch(spec, cfg),
             displaced: training_batch(spec, cfg),
             starts: training_batch(spec, cfg),
+            batch: training_batch(spec, cfg),
         };
         for (k, (frames, _)) in displaced_goals(stage.train, cfg, rng) {
             let (p, seg) = &sampler.prepared[k];
@@ -307,10 +310,9 @@ impl DisplacedGoals {
     /// Hinge on embedding distances: a displaced goal at least `margin` × the start's
     /// distance from its goal frame (the start distance is a unit, not trained).
     fn loss(
-        &self,
+        &mut self,
         model: &Pretrainer,
         cfg: &TrainConfig,
-        batch: &mut GraphBatch,
         rng: &mut ChaCha8Rng,
         dev: &Device,
     ) -> Tensor<1> {
@@ -318,15 +320,15 @@ impl DisplacedGoals {
         let picks: Vec<usize> = (0..k)
             .map(|_| rng.random_range(0..self.goals.len))
             .collect();
-        batch.clear();
+        self.batch.clear();
         for rows in [&self.goals, &self.displaced, &self.starts] {
             for &i in &picks {
-                batch.extend_from(rows, i);
+                self.batch.extend_from(rows, i);
             }
         }
         let z = model
             .encoder
-            .forward(GraphInput::from_batch(batch, dev))
+            .forward(GraphInput::from_batch(&self.batch, dev))
             .embedding;
         let [goal, moved, start]: [Tensor<2>; 3] = z.chunk(3, 0).try_into().expect("3 chunks");
         let dist = |a: Tensor<2>, b: Tensor<2>| {
@@ -447,17 +449,12 @@ pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncod
     let bar = progress_bar(stage.label, stage.steps, stage.progress);
     let (mut losses, mut means) = (Vec::new(), LossMeans::default());
     let mut batch = training_batch(spec, cfg);
-    let (pool, mut extra) = (
-        DisplacedGoals::new(stage, &sampler, rng),
-        training_batch(spec, cfg),
-    );
+    let mut pool = DisplacedGoals::new(stage, &sampler, rng);
     for step in 1..=stage.steps {
         let targets = sampler.sample(stage, &mut batch, rng);
         let shape = (sampler.b, sampler.f);
         let (loss, scalars) = step_loss(&model, &batch, targets, stage, shape, &dev);
-        let hinge = pool
-            .as_ref()
-            .map(|p| p.loss(&model, cfg, &mut extra, rng, &dev));
+        let hinge = pool.as_mut().map(|p| p.loss(&model, cfg, rng, &dev));
         let displaced = hinge.as_ref().map(|d| d.clone().into_scalar());
         let loss = match hinge {
             Some(d) => loss + d.mul_scalar(cfg.augment.encoder_weight),
