@@ -270,6 +270,48 @@ def test_batched_maniskill_vector_env_is_scored_per_step(stackcube):
     vec.close()
 
 
+def test_vector_workers_send_encoded_frames_that_score_like_the_dicts(stackcube):
+    """Two spawned ManiSkill3 envs under LearnedRewardVector (same-step autoreset, 10-step
+    episodes): the requests are FrameEncoder batches built from ``scene_boxes``, and
+    every reward equals what the server gives the same frames sent as dicts, counted."""
+    from gordon_client.maniskill.envs import make_vector_env
+    from gordon_client.wrappers import LearnedRewardVector
+
+    vec = make_vector_env(ENV, 2, max_episode_steps=10)
+    with serve(stackcube["models"]) as s, RewardClient(s.target) as c:
+        env = LearnedRewardVector(vec, c, TASK, episode_prefix="fast")
+        _, infos = env.reset(seed=[5, 6])
+        assert len(env._encoders) == 1, "the reset was not sent as an encoded batch"
+        # Per sub-env: the episodes' (scene, reset, end, reward) frames, as scored.
+        episodes: list[list[list]] = [[[(infos["scene"][i], True, False, infos["learned_reward"][i])]] for i in range(2)]
+        rng = np.random.default_rng(0)
+        for _ in range(24):
+            _, reward, term, trunc, infos = env.step(rng.uniform(-1, 1, (2, 8)).astype(np.float32))
+            for i in range(2):
+                if term[i] or trunc[i]:
+                    episodes[i][-1].append((infos["final_info"]["scene"][i], False, True, reward[i]))
+                    episodes[i].append([(infos["scene"][i], True, False, None)])
+                else:
+                    episodes[i][-1].append((infos["scene"][i], False, False, reward[i]))
+        frames_sent = c.frames_scored
+        assert frames_sent == 2 + 24 * 2 + sum(len(e) - 1 for e in episodes)
+        assert s.metric(rf'gordon_frames_scored_total\{{task="{TASK}",version="1"\}}') == frames_sent
+        with RewardClient(s.target, resume=False) as ref:
+            checked = 0
+            for i, eps in enumerate(episodes):
+                for k, frames in enumerate(eps):
+                    wire = [
+                        {"episode": f"dict-{i}-{k}", "step": t, "objects": sc, "reset": r, "end": e}
+                        for t, (sc, r, e, _) in enumerate(frames)
+                    ]
+                    for (_, _, _, got), want in zip(frames, ref.score(TASK, wire), strict=True):
+                        if got is not None:
+                            assert np.float32(got) == np.float32(want.reward)
+                            checked += 1
+        assert checked >= 50 and sum(len(e) for e in episodes) >= 4
+    vec.close()
+
+
 SUBTASKS = "stackcube-subtasks"
 
 

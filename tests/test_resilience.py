@@ -16,8 +16,10 @@ import pytest
 
 from gordon_client import RewardClient
 from gordon_client.client import retry_after
+from gordon_client.frames import FrameEncoder
 from gordon_client.proto import reward_pb2 as pb
 from gordon_client.proto import reward_pb2_grpc as pb_grpc
+from gordon_client.scene import SceneLayout
 from gordon_client.stub.scripted import demo_episode
 
 from conftest import ROOT, Server, serve
@@ -42,6 +44,15 @@ def metric(text: str, name: str) -> float:
     return float(m.group(1))
 
 
+def wire(frame: dict, *, encoded: bool):
+    """One frame as dicts, or as a FrameEncoder batch of its boxes."""
+    if not encoded:
+        return [frame]
+    layout = SceneLayout.of(frame["objects"])
+    c, h, q = layout.arrays(frame["objects"])
+    return FrameEncoder(layout).batch([frame["episode"]], [frame["step"]], c[None], h[None], q[None], resets=[frame["reset"]])
+
+
 @pytest.fixture(scope="module")
 def place3_demos():
     env = gym.make("gordon/StubPlace3-v0")
@@ -52,7 +63,8 @@ def test_kill_9_and_restart_resumes_with_the_same_rewards(place3_demos):
     """4 workers stream StubPlace3 demos frame by frame (subtask progression included);
     mid-episode the server is killed with SIGKILL and restarted on the same port. The
     workers reconnect, resume their episodes, and every result equals an uninterrupted
-    run's."""
+    run's. Two of the workers send FrameEncoder batches (their resume log holds the
+    encoded bytes, parsed only for the resume)."""
     port = free_port()
     listen = f"127.0.0.1:{port}"
     server = Server(MODELS, listen=listen)
@@ -76,7 +88,7 @@ def test_kill_9_and_restart_resumes_with_the_same_rewards(place3_demos):
                         if i == kill_at:
                             reached.wait(timeout=60)
                             resumed.wait(timeout=60)
-                        r = stream.score([dict(f, episode=f"w{k}", reset=i == 0)])[0]
+                        r = stream.score(wire(dict(f, episode=f"w{k}", reset=i == 0), encoded=k % 2 == 1))[0]
                         got[k].append(as_tuple(r))
                     reconnects[k] = client.reconnects
             except BaseException as e:  # noqa: BLE001 - reported below

@@ -19,10 +19,14 @@ from typing import Any
 
 import grpc
 
+from .frames import EncodedFrames
 from .proto import reward_pb2 as pb
 from .proto import reward_pb2_grpc as pb_grpc
 
 log = logging.getLogger(__name__)
+
+_SCORE = "/gordon.v1.RewardService/Score"
+_SCORE_STREAM = "/gordon.v1.RewardService/ScoreStream"
 
 # gRPC's own retry machinery (exponential backoff) for the idempotent unary calls.
 _SERVICE_CONFIG = json.dumps(
@@ -98,6 +102,60 @@ def frame_to_proto(frame: Mapping[str, Any]) -> pb.Frame:
     return msg
 
 
+Frames = Iterable[Mapping[str, Any]] | EncodedFrames
+
+
+@dataclass(frozen=True, slots=True)
+class _Pending:
+    """A logged frame of an encoded batch: its message is parsed only for a resume."""
+
+    episode_id: str
+    reset: bool
+    end: bool
+    batch: EncodedFrames
+    index: int
+
+    def message(self) -> pb.Frame:
+        return self.batch.message(self.index)
+
+
+LoggedFrame = pb.Frame | _Pending
+
+
+def _message(f: LoggedFrame) -> pb.Frame:
+    return f.message() if isinstance(f, _Pending) else f
+
+
+@dataclass(frozen=True, slots=True)
+class _EncodedRequest:
+    """A ``ScoreRequest`` already serialised (``data``), from a ``FrameEncoder`` batch."""
+
+    sequence: int
+    data: bytes
+    batch: EncodedFrames
+
+    @property
+    def frames(self) -> list[_Pending]:
+        b = self.batch
+        return [_Pending(b.episodes[k], b.resets[k], b.ends[k], b, k) for k in range(b.count)]
+
+
+ScoreRequestLike = pb.ScoreRequest | _EncodedRequest
+
+
+def score_request(task: str, sequence: int, frames: Frames) -> ScoreRequestLike:
+    """The wire request for frame dicts (one protobuf object per box), or for frames a
+    ``FrameEncoder`` serialised in one go (sent as they are)."""
+    if isinstance(frames, EncodedFrames):
+        head = pb.ScoreRequest(task=task, sequence=sequence).SerializeToString()
+        return _EncodedRequest(sequence, head + frames.payload, frames)
+    return pb.ScoreRequest(task=task, sequence=sequence, frames=[frame_to_proto(f) for f in frames])
+
+
+def _serialize(req: ScoreRequestLike) -> bytes:
+    return req.data if isinstance(req, _EncodedRequest) else req.SerializeToString()
+
+
 @dataclass(frozen=True, slots=True)
 class Backoff:
     """Exponential backoff with jitter for reconnects and overload retries."""
@@ -141,7 +199,7 @@ def retry_after(err: grpc.RpcError) -> float | None:
 class _EpisodeLog:
     """What the client needs to rebuild an episode on a server that lost it."""
 
-    frames: list[pb.Frame]
+    frames: list[LoggedFrame]
     version: str = ""
     model_hash: str = ""
     subtask: int = 0
@@ -158,7 +216,7 @@ class _Episodes:
         self._logs: dict[tuple[str, str], _EpisodeLog] = {}
         self._lock = threading.Lock()
 
-    def record(self, task: str, frames: Sequence[pb.Frame], results: Sequence[pb.FrameResult]) -> None:
+    def record(self, task: str, frames: Sequence[LoggedFrame], results: Sequence[pb.FrameResult]) -> None:
         with self._lock:
             for f, r in zip(frames, results, strict=True):
                 if r.HasField("error"):
@@ -176,7 +234,7 @@ class _Episodes:
                     # approximately. Keep the newest frames and mark the oldest as the reset.
                     del ep.frames[0]
                     first = pb.Frame()
-                    first.CopyFrom(ep.frames[0])
+                    first.CopyFrom(_message(ep.frames[0]))
                     first.reset = True
                     ep.frames[0] = first
                 ep.version, ep.model_hash = r.version, r.model_hash
@@ -261,25 +319,31 @@ class RewardClient:
         ]
         self._channel = grpc.insecure_channel(target, options=opts)
         self._stub = pb_grpc.RewardServiceStub(self._channel)
+        # Score and ScoreStream take requests serialised here: encoded batches go as they are.
+        self._score = self._channel.unary_unary(_SCORE, request_serializer=_serialize, response_deserializer=pb.ScoreResponse.FromString)
+        self._score_stream = self._channel.stream_stream(
+            _SCORE_STREAM, request_serializer=_serialize, response_deserializer=pb.ScoreResponse.FromString
+        )
         self._seq = itertools.count()
         self._episodes = _Episodes(max_resume_frames)
         if wait_ready:
             grpc.channel_ready_future(self._channel).result(timeout=wait_ready)
 
     # --- scoring ---------------------------------------------------------------------
-    def score(self, task: str, frames: Iterable[Mapping[str, Any]], *, timeout: float | None = None) -> list[Result]:
+    def score(self, task: str, frames: Frames, *, timeout: float | None = None) -> list[Result]:
         """Scores frames in one batched call; frames of one episode are scored in order.
+        ``frames``: dataset-format dicts, or a ``FrameEncoder`` batch (vector envs).
 
         A refused frame comes back with ``error`` set; a malformed request raises
         ``grpc.RpcError`` (INVALID_ARGUMENT, NOT_FOUND for an unknown task).
         """
-        req = pb.ScoreRequest(task=task, sequence=next(self._seq), frames=[frame_to_proto(f) for f in frames])
+        req = score_request(task, next(self._seq), frames)
         t = timeout if timeout is not None else self.timeout
-        resp = self._resilient(task, lambda: self._stub.Score(req, timeout=t, wait_for_ready=True))
+        resp = self._resilient(task, lambda: self._score(req, timeout=t, wait_for_ready=True))
         self._record(task, req, resp)
         return [Result.from_proto(r) for r in resp.results]
 
-    def _record(self, task: str, req: pb.ScoreRequest, resp: pb.ScoreResponse) -> None:
+    def _record(self, task: str, req: ScoreRequestLike, resp: pb.ScoreResponse) -> None:
         self.frames_scored += len(resp.results)
         self.score_calls += 1
         if self.resume:
@@ -329,7 +393,7 @@ class RewardClient:
                         episode_id=e,
                         version=lg.version,
                         model_hash=lg.model_hash,
-                        frames=lg.frames,
+                        frames=[_message(f) for f in lg.frames],
                         subtask=lg.subtask,
                         goal_streak=lg.goal_streak,
                         task_done=lg.task_done,
@@ -401,16 +465,16 @@ class ScoreStream:
     def _open(self) -> None:
         self._requests: queue.Queue[Any] = queue.Queue()
         requests = self._requests
-        self._call = self._client._stub.ScoreStream(self._iter(requests), timeout=self._timeout, wait_for_ready=True)
+        self._call = self._client._score_stream(self._iter(requests), timeout=self._timeout, wait_for_ready=True)
         self._responses: Iterator[pb.ScoreResponse] = iter(self._call)
         self._broken = False
 
     @staticmethod
-    def _iter(requests: queue.Queue[Any]) -> Iterator[pb.ScoreRequest]:
+    def _iter(requests: queue.Queue[Any]) -> Iterator[ScoreRequestLike]:
         while (item := requests.get()) is not _END:
             yield item
 
-    def _roundtrip(self, req: pb.ScoreRequest) -> pb.ScoreResponse:
+    def _roundtrip(self, req: ScoreRequestLike) -> pb.ScoreResponse:
         if self._broken:
             self._call.cancel()
             self._open()
@@ -425,8 +489,8 @@ class ScoreStream:
             raise RuntimeError(f"stream out of order: sent {req.sequence}, got {resp.sequence}")
         return resp
 
-    def score(self, frames: Iterable[Mapping[str, Any]]) -> list[Result]:
-        req = pb.ScoreRequest(task=self.task, sequence=next(self._seq), frames=[frame_to_proto(f) for f in frames])
+    def score(self, frames: Frames) -> list[Result]:
+        req = score_request(self.task, next(self._seq), frames)
         resp = self._client._resilient(self.task, lambda: self._roundtrip(req))
         self._client._record(self.task, req, resp)
         return [Result.from_proto(r) for r in resp.results]

@@ -11,14 +11,16 @@ from __future__ import annotations
 import uuid
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
-from .client import Result, RewardClient
-from .scene import SceneObjects, info_scene
+from .client import Frames, Result, RewardClient
+from .frames import EncodedFrames, FrameEncoder
+from .scene import SceneLayout, SceneObjects, info_scene
 
 
 class FrameRefused(RuntimeError):
@@ -29,6 +31,19 @@ def _check(res: Result) -> Result:
     if res.error is not None:
         raise FrameRefused(res.error)
     return res
+
+
+@dataclass(frozen=True, slots=True)
+class _Row:
+    """One frame of a vector step's request: whose, and where its scene is."""
+
+    episode: str
+    step: int
+    env: int
+    source: dict[str, Any]
+    reset: bool
+    end: bool
+    subtask: int | None
 
 
 class _ScoredByService:
@@ -150,21 +165,74 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
         self._step = np.zeros(n, dtype=np.int64)
         self._autoreset = np.zeros(n, dtype=bool)
         self._same_step = env.metadata.get("autoreset_mode") == AutoresetMode.SAME_STEP
+        #: Frame encoders by scene layout key (``scene_boxes["layout"]``).
+        self._encoders: dict[int, FrameEncoder] = {}
 
     def _new_episode(self, i: int) -> None:
         self._episode[i] = self._new_episode_id()
         self._step[i] = 0
 
-    def _scenes(self, infos: dict[str, Any]) -> list[SceneObjects]:
-        scenes = infos.get("scene")
-        if scenes is None:
-            raise KeyError("vector infos have no 'scene': pass scene_fn= or use envs that publish it")
-        return [self.scene_fn({"scene": scenes[i]}) for i in range(self.num_envs)]
+    def _row(self, i: int, source: dict[str, Any], *, reset: bool, end: bool) -> _Row:
+        """Sub-env ``i``'s frame now (its current episode and step), from ``source``: the
+        step's infos, or ``final_info`` for an ending sub-env's last frame."""
+        subtask = self.start_subtask if reset else None
+        return _Row(self._episode[i], int(self._step[i]), i, source, reset, end, subtask)
 
-    def _score_all(self, infos: dict[str, Any], resets: np.ndarray, ends: np.ndarray) -> list[Result]:
-        scenes = self._scenes(infos)
-        frames = [self._frame(i, scenes[i], reset=bool(resets[i]), end=bool(ends[i])) for i in range(self.num_envs)]
+    def _score_rows(self, rows: list[_Row]) -> list[Result]:
+        encoded = self._encoded(rows)
+        frames: Frames = encoded if encoded is not None else [self._frame(r) for r in rows]
         return [_check(r) for r in self.client.score(self.task, frames)]
+
+    def _frame(self, r: _Row) -> dict[str, Any]:
+        scenes = r.source.get("scene")
+        if scenes is None or scenes[r.env] is None:
+            raise KeyError(
+                "vector infos have no 'scene' (or final_info['scene'] for an ended sub-env): pass scene_fn= or use envs that publish it"
+            )
+        frame = {"episode": r.episode, "step": r.step, "objects": self.scene_fn({"scene": scenes[r.env]}), "reset": r.reset, "end": r.end}
+        if r.subtask is not None:
+            frame["subtask"] = r.subtask
+        return frame
+
+    def _encoded(self, rows: list[_Row]) -> EncodedFrames | None:
+        """The rows as one encoded batch when every one has ``scene_boxes`` in one layout
+        (ManiSkillEnv publishes them), else None (the dict path)."""
+        if self.scene_fn is not info_scene:
+            return None
+        boxes: list[Any] = [r.source.get("scene_boxes") for r in rows]
+        if any(b is None for b in boxes):
+            return None
+        keys = {int(b["layout"][r.env]) for b, r in zip(boxes, rows, strict=True)}
+        if len(keys) != 1:
+            return None
+        enc = self._encoder_for(keys.pop(), rows[0])
+        if enc is None:
+            return None
+        if all(r.source is rows[0].source for r in rows) and [r.env for r in rows] == list(range(self.num_envs)):
+            arrays = [boxes[0][k] for k in ("center", "half_extents", "orientation")]
+        else:
+            arrays = [np.stack([b[k][r.env] for b, r in zip(boxes, rows, strict=True)]) for k in ("center", "half_extents", "orientation")]
+        return enc.batch(
+            [r.episode for r in rows],
+            [r.step for r in rows],
+            *arrays,
+            resets=[r.reset for r in rows],
+            ends=[r.end for r in rows],
+            subtasks=[r.subtask for r in rows],
+        )
+
+    def _encoder_for(self, key: int, row: _Row) -> FrameEncoder | None:
+        """The encoder of layout ``key``, made from the row's scene the first time."""
+        enc = self._encoders.get(key)
+        if enc is None:
+            scenes = row.source.get("scene")
+            if scenes is None or scenes[row.env] is None:
+                return None
+            layout = SceneLayout.of(scenes[row.env])
+            if layout.key != key:
+                raise ValueError(f"scene_boxes layout {key} does not match its scene's objects ({layout.key})")
+            enc = self._encoders[key] = FrameEncoder(layout)
+        return enc
 
     @staticmethod
     def _annotate(infos: dict[str, Any], results: list[Result]) -> None:
@@ -183,35 +251,24 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
         for i in range(self.num_envs):
             self._new_episode(i)
         self._autoreset[:] = False
-        n = self.num_envs
-        self._annotate(infos, self._score_all(infos, np.ones(n, dtype=bool), np.zeros(n, dtype=bool)))
+        self._annotate(infos, self._score_rows([self._row(i, infos, reset=True, end=False) for i in range(self.num_envs)]))
         return obs, infos
-
-    def _frame(self, i: int, objects: SceneObjects, *, reset: bool, end: bool) -> dict[str, Any]:
-        frame = {"episode": self._episode[i], "step": int(self._step[i]), "objects": objects, "reset": reset, "end": end}
-        if reset and self.start_subtask is not None:
-            frame["subtask"] = self.start_subtask
-        return frame
 
     def _step_same_step(self, obs, env_rewards, terminated, truncated, infos):
         ended = np.logical_or(terminated, truncated)
-        scenes = self._scenes(infos)
-        final = infos.get("final_info", {}).get("scene") if ended.any() else None
-        frames: list[dict[str, Any]] = []
+        final = infos.get("final_info", {}) if ended.any() else {}
+        rows: list[_Row] = []
         mine: list[int] = []
         for i in range(self.num_envs):
             self._step[i] += 1
+            mine.append(len(rows))
             if ended[i]:
-                if final is None or final[i] is None:
-                    raise KeyError("same-step autoreset infos have no final_info['scene'] for an ended sub-env")
-                mine.append(len(frames))
-                frames.append(self._frame(i, self.scene_fn({"scene": final[i]}), reset=False, end=True))
+                rows.append(self._row(i, final, reset=False, end=True))
                 self._new_episode(i)
-                frames.append(self._frame(i, scenes[i], reset=True, end=False))
+                rows.append(self._row(i, infos, reset=True, end=False))
             else:
-                mine.append(len(frames))
-                frames.append(self._frame(i, scenes[i], reset=False, end=False))
-        results = [_check(r) for r in self.client.score(self.task, frames)]
+                rows.append(self._row(i, infos, reset=False, end=False))
+        results = self._score_rows(rows)
         step_results = [results[k] for k in mine]
         infos["env_reward"] = np.asarray(env_rewards)
         self._annotate(infos, step_results)
@@ -229,7 +286,7 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
             else:
                 self._step[i] += 1
         ends = np.logical_or(terminated, truncated) & ~resets
-        results = self._score_all(infos, resets, ends)
+        results = self._score_rows([self._row(i, infos, reset=bool(resets[i]), end=bool(ends[i])) for i in range(self.num_envs)])
         rewards = np.array([0.0 if resets[i] else r.reward for i, r in enumerate(results)], dtype=np.float32)
         infos["env_reward"] = np.asarray(env_rewards)
         self._annotate(infos, results)

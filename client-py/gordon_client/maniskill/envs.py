@@ -82,8 +82,12 @@ class ManiSkillEnv(gym.Wrapper):
         not taken from the reset's info, whose contacts are the last episode's)."""
         self.extractor = current_extractor(self.extractor)
         stages, success = stage_predicates(self.env, raw if "success" in raw else None, just_reset=reset)
+        boxes = self.extractor.extract_boxes()[0]
         info = {
-            "scene": self.extractor.extract()[0],
+            "scene": boxes.objects(),
+            # The same boxes as arrays: a vector env stacks them, and LearnedRewardVector
+            # builds its requests from them without a protobuf object per box.
+            "scene_boxes": boxes.arrays(),
             "stages": stages[0],
             "success": bool(success[0]),
             "elapsed_steps": int(_np(raw.get("elapsed_steps", 0)).reshape(-1)[0]),

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-SceneObjects = list[dict[str, Any]]
+from ..scene import SceneBoxes, SceneLayout, SceneObjects
 
 #: Actors that are not objects of the task.
 EXCLUDED_ACTORS = frozenset({"ground"})
@@ -222,6 +222,7 @@ class SceneExtractor:
             raise ValueError("method 'tight' reads per-entity poses, which the GPU sim does not sync; use 'posed'")
         self.num_envs = int(getattr(self.env, "num_envs", 1))
         self.bodies = self._bodies()
+        self._layouts: dict[tuple[tuple[str, ...], tuple[bool, ...]], SceneLayout] = {}
 
     def _bodies(self) -> list[Body]:
         bodies: list[Body] = []
@@ -310,23 +311,32 @@ class SceneExtractor:
                     per_env[body.scene_idx[k]][body.id] = (raw[k, :3] + r @ c, np.abs(r) @ h, None)
         return per_env
 
-    def extract(self) -> list[SceneObjects]:
-        """Per sub-env: the objects in the dataset format, in a fixed order."""
+    def extract_boxes(self) -> list[SceneBoxes]:
+        """Per sub-env: the objects' layout and boxes as arrays, in a fixed order (centres
+        and half extents rounded to 1 µm, half extents at least 1e-6)."""
         kinds = {b.id: b for b in self.bodies}
         scenes = []
         for boxes in self.posed_boxes():
-            objs = []
-            for bid, (c, h, q) in boxes.items():
-                b = kinds[bid]
-                obj = {
-                    "id": bid,
-                    "class": b.cls,
-                    "robot": b.robot,
-                    "center": [round(float(v), 6) for v in c],
-                    "half_extents": [round(max(float(v), 1e-6), 6) for v in h],
-                }
-                if q is not None:
-                    obj["orientation"] = [round(float(v), 6) for v in q]
-                objs.append(obj)
-            scenes.append(objs)
+            ids = tuple(boxes)
+            oriented = tuple(boxes[i][2] is not None for i in ids)
+            layout = self._layouts.get((ids, oriented))
+            if layout is None:
+                layout = SceneLayout(ids, tuple(kinds[i].cls for i in ids), tuple(kinds[i].robot for i in ids), oriented, 3)
+                self._layouts[(ids, oriented)] = layout
+            quats = np.zeros((len(ids), 4))
+            for k, i in enumerate(ids):
+                if oriented[k]:
+                    quats[k] = boxes[i][2]
+            scenes.append(
+                SceneBoxes(
+                    layout,
+                    np.round(np.array([boxes[i][0] for i in ids], dtype=np.float64), 6),
+                    np.round(np.maximum(np.array([boxes[i][1] for i in ids], dtype=np.float64), 1e-6), 6),
+                    np.round(quats, 6),
+                )
+            )
         return scenes
+
+    def extract(self) -> list[SceneObjects]:
+        """Per sub-env: the objects in the dataset format, in a fixed order."""
+        return [b.objects() for b in self.extract_boxes()]
