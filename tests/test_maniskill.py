@@ -20,7 +20,7 @@ pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/
 
 from gordon_client import RewardClient
 
-from conftest import CONFIGS, read_episodes, serve, train
+from conftest import CONFIGS, ROOT, read_episodes, serve, train
 from stats import spearman_with_time
 
 pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
@@ -169,7 +169,8 @@ def test_sac_rewards_come_from_the_server_and_reward_rises_on_held_out_demos(sta
         for ep in episodes:
             assert float(ep["train_return"]) < 0 < float(ep["env_return"])
         assert (run / "sac_final.zip").is_file() and (run / "progress.csv").is_file()
-        assert list((run / "checkpoints").glob("sac_*_steps.zip")) and list(run.glob("events.out.tfevents.*"))
+        assert json.loads((run / "checkpoint" / "meta.json").read_text())["env_steps"] == 200
+        assert list(run.glob("events.out.tfevents.*"))
 
         # The learned reward rises along held-out motion-planned demos.
         with RewardClient(s.target, resume=False) as c:
@@ -310,6 +311,54 @@ def test_vector_workers_send_encoded_frames_that_score_like_the_dicts(stackcube)
                             checked += 1
         assert checked >= 50 and sum(len(e) for e in episodes) >= 4
     vec.close()
+
+
+def test_sac_run_killed_mid_way_resumes_from_its_checkpoint(tmp_path):
+    """An env-reward SAC run (2 envs, 400 steps, checkpoints every 100) is killed with
+    SIGKILL after its step-200 checkpoint; the same command resumes it: it ends at 400
+    steps, episodes.csv starts with the episodes logged by step 200 (as they were), the
+    evaluations go on, and the checkpoint and final policy load."""
+    import os
+    import signal
+    import time
+
+    from stable_baselines3 import SAC
+
+    run = tmp_path / "sac"
+    cmd = [
+        sys.executable, "-m", "gordon_client.maniskill.train_sac", "--env", "PushCube-v1", "--reward", "env",
+        "--steps", "400", "--num-envs", "2", "--learning-starts", "50", "--batch-size", "32", "--net", "32", "32",
+        "--max-episode-steps", "20", "--checkpoint-every", "100", "--eval-every", "200", "--eval-episodes", "2",
+        "--eval-seeds", "100", "--no-progress", "--out", str(run),
+    ]  # fmt: skip
+    first = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    meta = run / "checkpoint" / "meta.json"
+    deadline = time.monotonic() + 300
+    while not (meta.is_file() and json.loads(meta.read_text())["env_steps"] >= 200):
+        assert first.poll() is None, first.stdout.read().decode()[-3000:]
+        assert time.monotonic() < deadline, "no step-200 checkpoint"
+        time.sleep(0.2)
+    os.killpg(first.pid, signal.SIGKILL)
+    first.wait(timeout=30)
+    at = json.loads(meta.read_text())["env_steps"]
+    assert 200 <= at < 400
+    before = (run / "episodes.csv").read_text().splitlines()
+    kept = [r for r in before[1:] if int(r.split(",")[1]) <= at]
+    assert len(kept) >= 10  # 20-step episodes, 2 envs
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    assert summary["resumed_at"] == at and summary["env_steps"] == 400
+    after = (run / "episodes.csv").read_text().splitlines()
+    assert after[: 1 + len(kept)] == before[:1] + kept, "the logged prefix changed"
+    assert len(after) > 1 + len(kept) and int(after[-1].split(",")[1]) <= 400
+    assert [int(x) for x in after[-1].split(",")[:1]] == [len(after) - 2]  # episode ids go on
+    evals = (run / "evals.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in evals[1:]] == [200, 400]
+    assert summary["eval"]["episodes"] == 2 and 0.0 <= summary["eval"]["success"] <= 1.0
+    assert (run / f"progress.{at}.csv").is_file()
+    assert SAC.load(run / "checkpoint" / "sac.zip", device="cpu").num_timesteps >= at
+    assert SAC.load(run / "sac_final.zip", device="cpu").num_timesteps == 400
 
 
 SUBTASKS = "stackcube-subtasks"

@@ -10,7 +10,15 @@ goes to the service in one ``Score`` call and the service's reward is what SAC l
 from. ``--reward env`` trains on the simulator's dense reward (the oracle baseline). Either
 way the env's own dense return and success are logged, per episode, to
 ``OUT/episodes.csv``, and SB3's progress to ``OUT/progress.csv`` and TensorBoard
-(events in ``OUT``); checkpoints go to ``OUT/checkpoints``; ``OUT/summary.json`` has the totals.
+(events in ``OUT``); ``OUT/summary.json`` has the totals. With ``--eval-every N`` the
+deterministic policy is evaluated every N env steps (``--eval-episodes`` per
+``--eval-seeds`` seed, seeds apart from training's) into ``OUT/evals.csv`` and TensorBoard.
+
+Resumable: every ``--checkpoint-every`` env steps the policy and replay buffer go to
+``OUT/checkpoint`` (swapped in atomically). The same command on the same ``OUT`` resumes
+from there (``--no-resume`` starts over); see :mod:`.checkpoint` for what is kept. The
+progress bar shows env steps/s, the latest evaluation success and the training reward
+per step (the served reward's with ``--reward learned``).
 
 Long-horizon tasks with subtask bundles: ``--subtask M --demos DIR`` trains subpolicy M
 from the demos' simulator states at the discovered end of subtask M − 1 (robot joints
@@ -21,7 +29,6 @@ perturbed), rewarded by subtask M's model; compose the subpolicies with
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import pathlib
 import sys
@@ -31,62 +38,6 @@ from typing import Any
 import numpy as np
 
 from .envs import TASKS, make_vector_env
-
-
-def _episode_logger(out: pathlib.Path, n: int) -> Any:
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class EpisodeLogger(BaseCallback):
-        """Per episode: the training return, the env's dense return, success (at the end
-        and ever), length. Written to episodes.csv and SB3's logger."""
-
-        def __init__(self) -> None:
-            super().__init__()
-            self.train_ret = np.zeros(n)
-            self.env_ret = np.zeros(n)
-            self.length = np.zeros(n, dtype=np.int64)
-            self.ever = np.zeros(n, dtype=bool)
-            self.episodes: list[dict[str, Any]] = []
-            self._f = (out / "episodes.csv").open("w", newline="")
-            self._w = csv.writer(self._f)
-            self._w.writerow(["episode", "env_steps", "length", "train_return", "env_return", "success", "success_once"])
-
-        def _on_step(self) -> bool:
-            rewards = self.locals["rewards"]
-            dones = self.locals["dones"]
-            for i, info in enumerate(self.locals["infos"]):
-                last = info.get("final_info", info) if dones[i] else info
-                self.train_ret[i] += float(rewards[i])
-                self.env_ret[i] += float(last.get("env_reward", 0.0))
-                self.length[i] += 1
-                self.ever[i] |= bool(last.get("success", False))
-                if dones[i]:
-                    ep = {
-                        "episode": len(self.episodes),
-                        "env_steps": int(self.num_timesteps),
-                        "length": int(self.length[i]),
-                        "train_return": round(float(self.train_ret[i]), 5),
-                        "env_return": round(float(self.env_ret[i]), 5),
-                        "success": bool(last.get("success", False)),
-                        "success_once": bool(self.ever[i]),
-                    }
-                    self.episodes.append(ep)
-                    self._w.writerow(ep.values())
-                    self._f.flush()
-                    recent = self.episodes[-20:]
-                    self.logger.record("rollout/env_return", float(np.mean([e["env_return"] for e in recent])))
-                    self.logger.record("rollout/train_return", float(np.mean([e["train_return"] for e in recent])))
-                    self.logger.record("rollout/success", float(np.mean([e["success"] for e in recent])))
-                    self.logger.record("rollout/success_once", float(np.mean([e["success_once"] for e in recent])))
-                    self.train_ret[i] = self.env_ret[i] = 0.0
-                    self.length[i] = 0
-                    self.ever[i] = False
-            return True
-
-        def _on_training_end(self) -> None:
-            self._f.close()
-
-    return EpisodeLogger()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -109,7 +60,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--learning-rate", type=float, default=3e-4)
     p.add_argument("--gamma", type=float, default=0.8, help="ManiSkill's SAC baselines use 0.8 for short horizons")
     p.add_argument("--net", type=int, nargs="+", default=[256, 256, 256])
-    p.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between checkpoints (0: none)")
+    p.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between resumable checkpoints (0: none)")
+    p.add_argument("--gradient-steps", type=int, default=1, help="SAC updates per vector step (train_freq 1)")
+    p.add_argument("--eval-every", type=int, default=0, help="env steps between deterministic evaluations (0: none)")
+    p.add_argument("--eval-episodes", type=int, default=16, help="evaluation episodes per evaluation seed")
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=[100, 101, 102], help="evaluation seeds (apart from training's)")
+    p.add_argument("--no-resume", action="store_true", help="start over even if OUT has a checkpoint")
+    p.add_argument("--no-progress", action="store_true")
     p.add_argument("--subtask", type=int, help="train subpolicy M (needs --demos and a subtask bundle)")
     p.add_argument("--demos", type=pathlib.Path, help="demo collection (demos.jsonl + states.npz) for subtask start states")
     p.add_argument("--qpos-noise", type=float, default=0.02, help="start-state perturbation of the robot's joints (rad)")
@@ -118,67 +75,91 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--subtask needs --demos and --reward learned")
 
     from stable_baselines3 import SAC
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.logger import configure
 
+    from .checkpoint import keep_rows_until, latest_checkpoint
+    from .sac_callbacks import Checkpointer, EpisodeLogger, Evaluator, ProgressBar
     from .sb3_vec_env import SB3VecEnv
     from .session import worker_session
 
     a.out.mkdir(parents=True, exist_ok=True)
+    resume = None if a.no_resume else latest_checkpoint(a.out)
     with worker_session(a.server if a.reward == "learned" else None, a.env, a.task) as session:
         task = session.task
         env_kwargs: dict[str, Any] = {"control_mode": a.control_mode, "max_episode_steps": a.max_episode_steps}
+        eval_kwargs = dict(env_kwargs)
         if session.client is not None and a.subtask is not None:
             from .starts import subtask_start_states
 
             env_kwargs["start_states"] = subtask_start_states(session.client, task, a.demos, a.subtask)
             env_kwargs["qpos_noise"] = a.qpos_noise
             print(f"subtask {a.subtask}: {len(env_kwargs['start_states'])} start states from {a.demos}", flush=True)
-        vec = session.wrap(make_vector_env(a.env, a.num_envs, **env_kwargs), subtask=a.subtask, episode_prefix=f"sac-{a.seed}")
+        # A resumed run's new episodes get new ids (the server forgot the cut-off ones).
+        prefix = f"sac-{a.seed}" if resume is None else f"sac-{a.seed}-r{resume.env_steps}"
+        vec = session.wrap(make_vector_env(a.env, a.num_envs, **env_kwargs), subtask=a.subtask, episode_prefix=prefix)
         env = SB3VecEnv(vec)
         try:
-            env.seed(a.seed)
-            model = SAC(
-                "MlpPolicy",
-                env,
-                learning_rate=a.learning_rate,
-                buffer_size=a.buffer_size,
-                learning_starts=a.learning_starts,
-                batch_size=a.batch_size,
-                gamma=a.gamma,
-                train_freq=1,
-                gradient_steps=1,
-                policy_kwargs={"net_arch": a.net},
-                seed=a.seed,
-                device="cpu",
-                verbose=0,
-            )
+            env.seed(a.seed if resume is None else a.seed + resume.env_steps)
+            if resume is None:
+                model = SAC(
+                    "MlpPolicy",
+                    env,
+                    learning_rate=a.learning_rate,
+                    buffer_size=a.buffer_size,
+                    learning_starts=a.learning_starts,
+                    batch_size=a.batch_size,
+                    gamma=a.gamma,
+                    train_freq=1,
+                    gradient_steps=a.gradient_steps,
+                    policy_kwargs={"net_arch": a.net},
+                    seed=a.seed,
+                    device="cpu",
+                    verbose=0,
+                )
+                logged = 0
+            else:
+                model = SAC.load(resume.policy, env=env, device="cpu")
+                model.load_replay_buffer(resume.replay_buffer)
+                logged = keep_rows_until(a.out / "episodes.csv", resume.env_steps)
+                keep_rows_until(a.out / "evals.csv", resume.env_steps)
+                if (a.out / "progress.csv").is_file():
+                    (a.out / "progress.csv").rename(a.out / f"progress.{resume.env_steps}.csv")
+                print(f"resuming {a.out} at env step {resume.env_steps} ({logged} episodes logged)", flush=True)
             model.set_logger(configure(str(a.out), ["csv", "tensorboard"]))
-            episodes = _episode_logger(a.out, a.num_envs)
+            episodes = EpisodeLogger(a.out, a.num_envs, start=logged)
             callbacks: list[Any] = [episodes]
+            evaluator = None
+            if a.eval_every > 0:
+                evaluator = Evaluator(a.out, a.env, eval_kwargs, a.eval_every, a.eval_episodes, a.eval_seeds, append=resume is not None)
+                callbacks.append(evaluator)
             if a.checkpoint_every > 0:
-                every = max(a.checkpoint_every // a.num_envs, 1)
-                callbacks.append(CheckpointCallback(every, str(a.out / "checkpoints"), name_prefix="sac"))
+                callbacks.append(Checkpointer(a.out, a.checkpoint_every))
+            if not a.no_progress:
+                callbacks.append(ProgressBar(a.steps, episodes, evaluator, f"SAC {a.env} ({a.reward})"))
+            done_before = int(model.num_timesteps)
             t0 = time.perf_counter()
-            model.learn(total_timesteps=a.steps, callback=CallbackList(callbacks), progress_bar=True)
+            model.learn(total_timesteps=max(a.steps - done_before, 0), callback=CallbackList(callbacks), reset_num_timesteps=False)
             wall = time.perf_counter() - t0
             model.save(a.out / "sac_final")
         finally:
             env.close()
-        eps = episodes.episodes
-        recent = eps[-20:]
+        recent = episodes.recent
         summary = {
             "env": a.env,
             "task": task,
             "reward": a.reward,
             "subtask": a.subtask,
+            "seed": a.seed,
             "env_steps": int(model.num_timesteps),
-            "episodes": len(eps),
+            "resumed_at": resume.env_steps if resume is not None else None,
+            "episodes": episodes.count,
             "wall_s": round(wall, 1),
-            "env_steps_per_s": round(model.num_timesteps / wall, 1),
+            "env_steps_per_s": round((model.num_timesteps - done_before) / wall, 1) if wall > 0 else None,
             "frames_scored": session.frames_scored,
             "recent_success": float(np.mean([e["success"] for e in recent])) if recent else 0.0,
             "recent_env_return": float(np.mean([e["env_return"] for e in recent])) if recent else 0.0,
+            "eval": evaluator.latest if evaluator is not None else None,
             "model": str(a.out / "sac_final.zip"),
         }
     (a.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
