@@ -162,6 +162,11 @@ def make_env(
 ) -> ManiSkillEnv:
     """One CPU ManiSkill3 env with state observations (importable for ``spawn``)."""
     import mani_skill.envs  # noqa: F401  (registers the envs)
+    import torch
+
+    # ManiSkill keeps its state in torch tensors: with torch's default threads, N env
+    # processes on 2 cores oversubscribe them (8 envs ran at 31 steps/s, not ~150).
+    torch.set_num_threads(1)
 
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
