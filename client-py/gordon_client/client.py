@@ -252,6 +252,17 @@ class _Episodes:
         with self._lock:
             return [(e, log) for (t, e), log in self._logs.items() if t == task]
 
+    def take(self, task: str, episode_ids: Iterable[str]) -> list[tuple[str, _EpisodeLog]]:
+        """Removes and returns the logs of these episodes (those it holds)."""
+        with self._lock:
+            out = [(e, self._logs.pop((task, e))) for e in episode_ids if (task, e) in self._logs]
+        return out
+
+    def adopt(self, task: str, logs: Iterable[tuple[str, _EpisodeLog]]) -> None:
+        with self._lock:
+            for e, lg in logs:
+                self._logs[(task, e)] = lg
+
     def __len__(self) -> int:
         return len(self._logs)
 
@@ -296,8 +307,12 @@ class RewardClient:
         resume: bool = True,
         backoff: Backoff = Backoff(),
         max_resume_frames: int = 100_000,
+        wait_for_ready: bool = True,
     ) -> None:
+        """``wait_for_ready`` off: a call to an unreachable server fails at once with
+        UNAVAILABLE instead of waiting out its deadline (replica failover wants that)."""
         self.target = target
+        self.wait_for_ready = wait_for_ready
         self.timeout = timeout
         self.resume = resume
         self.backoff = backoff
@@ -339,7 +354,7 @@ class RewardClient:
         """
         req = score_request(task, next(self._seq), frames)
         t = timeout if timeout is not None else self.timeout
-        resp = self._resilient(task, lambda: self._score(req, timeout=t, wait_for_ready=True))
+        resp = self._resilient(task, lambda: self._score(req, timeout=t, wait_for_ready=self.wait_for_ready))
         self._record(task, req, resp)
         return [Result.from_proto(r) for r in resp.results]
 
@@ -380,7 +395,10 @@ class RewardClient:
 
     def _resume(self, task: str) -> None:
         """Rebuilds this client's live episodes of ``task`` on the server."""
-        logs = self._episodes.snapshot(task)
+        self.resume_logs(task, self._episodes.snapshot(task))
+
+    def resume_logs(self, task: str, logs: list[tuple[str, _EpisodeLog]]) -> None:
+        """Rebuilds these episodes (logs of this or another client) on the server."""
         if not logs:
             return
         # Bounded messages: a few episodes per call.
@@ -401,7 +419,7 @@ class RewardClient:
                     for e, lg in chunk
                 ],
             )
-            resp = self._stub.ResumeEpisodes(req, timeout=self.timeout, wait_for_ready=True)
+            resp = self._stub.ResumeEpisodes(req, timeout=self.timeout, wait_for_ready=self.wait_for_ready)
             failed = [(e, err) for (e, _), err in zip(chunk, resp.errors, strict=True) if err.field]
             for e, err in failed:
                 log.warning("could not resume episode %s: %s: %s", e, err.field, err.reason)
@@ -412,7 +430,9 @@ class RewardClient:
         """Ends episodes explicitly; returns how many the server held."""
         ids = list(episode_ids)
         self._episodes.forget(task, ids)
-        resp = self._stub.EndEpisodes(pb.EndEpisodesRequest(task=task, episode_ids=ids), timeout=self.timeout, wait_for_ready=True)
+        resp = self._stub.EndEpisodes(
+            pb.EndEpisodesRequest(task=task, episode_ids=ids), timeout=self.timeout, wait_for_ready=self.wait_for_ready
+        )
         return resp.ended
 
     def stream(self, task: str, *, timeout: float | None = None) -> ScoreStream:
@@ -465,7 +485,7 @@ class ScoreStream:
     def _open(self) -> None:
         self._requests: queue.Queue[Any] = queue.Queue()
         requests = self._requests
-        self._call = self._client._score_stream(self._iter(requests), timeout=self._timeout, wait_for_ready=True)
+        self._call = self._client._score_stream(self._iter(requests), timeout=self._timeout, wait_for_ready=self._client.wait_for_ready)
         self._responses: Iterator[pb.ScoreResponse] = iter(self._call)
         self._broken = False
 

@@ -75,6 +75,21 @@ class EncodedFrames:
     def count(self) -> int:
         return len(self.episodes)
 
+    def subset(self, idx: Sequence[int]) -> EncodedFrames:
+        """Frames ``idx`` (in that order) as a batch of their own."""
+        parts: list[bytes] = []
+        spans = []
+        at = 0
+        for k in idx:
+            start, stop = self.spans[k]
+            tag = _FRAMES_FIELD + _varint(stop - start)
+            parts += (tag, self.payload[start:stop])
+            at += len(tag)
+            spans.append((at, at + stop - start))
+            at += stop - start
+        pick = lambda xs: tuple(xs[k] for k in idx)  # noqa: E731
+        return EncodedFrames(b"".join(parts), pick(self.episodes), pick(self.resets), pick(self.ends), tuple(spans))
+
     def message(self, k: int) -> pb.Frame:
         start, stop = self.spans[k]
         return pb.Frame.FromString(self.payload[start:stop])
