@@ -33,7 +33,7 @@ PY = sys.executable
 CONFIG = ROOT / "models" / "maniskill.train.json"
 # Where the target is a region (PushCube's 10 cm disc), the displaced-goal encoder term;
 # on StackCube it flattens the reward's rise over the demo (BENCHMARKS), so it is per task.
-TASK_CONFIGS = {"PushCube-v1": ROOT / "models" / "maniskill-region.train.json"}
+TASK_CONFIGS = {t: ROOT / "models" / "maniskill-progress.train.json" for t in ("PushCube-v1", "PickCube-v1")}
 TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
 KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal"
 TRAIN_SEED, FRESH_SEED, NEGATIVE_SEED = 0, 200_000, 500_000

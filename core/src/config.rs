@@ -90,6 +90,19 @@ pub struct AugmentSettings {
     pub encoder_margin: f32,
     /// Weight of that term in the encoder loss.
     pub encoder_weight: f32,
+    /// Frame pairs per encoder step ordered by progress (0: off): the frame in which the
+    /// manipulated objects are nearer their final place embeds nearer the goal frame, by
+    /// `progress_margin` × (start-to-goal distance) × (difference in progress)
+    /// (`train::progress`). Keeps the reward's rise where the displaced-goal hinge alone
+    /// flattens it.
+    pub encoder_progress: usize,
+    pub progress_margin: f32,
+    pub progress_weight: f32,
+    /// Per segment, displaced goal copies (`augment::displaced`) placed in that ordering
+    /// as far along as a demo frame with the object as far from its final place: a goal
+    /// with the object off target ranks *between* demo frames instead of being pushed away
+    /// from every frame (0: none).
+    pub progress_displaced: usize,
 }
 
 impl Default for AugmentSettings {
@@ -108,6 +121,10 @@ impl Default for AugmentSettings {
             encoder_displaced: 0,
             encoder_margin: 0.5,
             encoder_weight: 1.0,
+            encoder_progress: 0,
+            progress_margin: 1.0,
+            progress_weight: 1.0,
+            progress_displaced: 0,
         }
     }
 }
@@ -261,6 +278,9 @@ impl TrainConfig {
         }
         if !(a.encoder_margin >= 0.0 && a.encoder_weight >= 0.0) {
             return Err("augment: encoder_margin and encoder_weight must be >= 0".into());
+        }
+        if !(a.progress_margin >= 0.0 && a.progress_weight >= 0.0) {
+            return Err("augment: progress_margin and progress_weight must be >= 0".into());
         }
         if !serde_json::to_value(&self.optimizer).is_ok_and(|v| v["weight_decay"].is_null()) {
             return Err("optimizer.weight_decay: set the top-level weight_decay instead".into());

@@ -63,6 +63,11 @@ fn dataset(episodes: &[String]) -> Dataset {
 }
 
 fn config(encoder_displaced: usize) -> TrainConfig {
+    config_with(json!({"displaced_copies": 2, "displace_away": true,
+                       "encoder_displaced": encoder_displaced, "encoder_margin": 1.0}))
+}
+
+fn config_with(augment: serde_json::Value) -> TrainConfig {
     serde_json::from_value(json!({
         "seed": 0,
         "steps": 300,
@@ -74,8 +79,7 @@ fn config(encoder_displaced: usize) -> TrainConfig {
         "classifier": {"steps": 50},
         "lambda_rec": 0.05,
         "graph": {"edges": "relational", "position": "height", "scale": 0.1},
-        "augment": {"displaced_copies": 2, "displace_away": true,
-                    "encoder_displaced": encoder_displaced, "encoder_margin": 1.0}
+        "augment": augment
     }))
     .unwrap()
 }
@@ -153,5 +157,89 @@ fn the_displaced_goal_term_makes_the_embedding_say_where_the_object_ended() {
     assert!(
         on.1 > off.1,
         "the term did not widen the gap: on {on:?}, off {off:?}"
+    );
+}
+
+/// Spearman rank correlation of the rewards with time over one episode (ties averaged).
+fn spearman_with_time(rewards: &[f32]) -> f32 {
+    let ranks = |v: &[f32]| {
+        let mut idx: Vec<usize> = (0..v.len()).collect();
+        idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+        let mut r = vec![0.0f32; v.len()];
+        let mut i = 0;
+        while i < idx.len() {
+            let mut j = i;
+            while j + 1 < idx.len() && (v[idx[j + 1]] - v[idx[i]]).abs() < 1e-4 {
+                j += 1;
+            }
+            for k in i..=j {
+                r[idx[k]] = (i + j) as f32 / 2.0;
+            }
+            i = j + 1;
+        }
+        r
+    };
+    let t: Vec<f32> = (0..rewards.len()).map(|i| i as f32).collect();
+    let (a, b) = (ranks(rewards), ranks(&t));
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    let (ma, mb) = (mean(&a), mean(&b));
+    let cov: f32 = a.iter().zip(&b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let var = |v: &[f32], m: f32| v.iter().map(|x| (x - m).powi(2)).sum::<f32>().sqrt();
+    cov / (var(&a, ma) * var(&b, mb)).max(1e-12)
+}
+
+#[test]
+fn progress_ordering_with_displaced_goals_ranks_the_end_and_keeps_the_rise() {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut train: Vec<String> = (0..10)
+        .map(|i| push(&format!("demo-{i}"), 0.09, true, &mut rng))
+        .collect();
+    train.extend((0..3).map(|i| push(&format!("fail-{i}"), 0.19, false, &mut rng)));
+    let train = dataset(&train);
+    let mut fresh = ChaCha8Rng::seed_from_u64(500_000);
+    let successes = dataset(
+        &(0..6)
+            .map(|i| push(&format!("ok-{i}"), 0.09, true, &mut fresh))
+            .collect::<Vec<_>>(),
+    );
+    let misplaced = dataset(
+        &(0..6)
+            .map(|i| push(&format!("short-{i}"), 0.14, false, &mut fresh))
+            .collect::<Vec<_>>(),
+    );
+    let cfg = config_with(json!({"displaced_copies": 2, "displace_away": true,
+                                 "encoder_progress": 16, "progress_displaced": 3}));
+    let (model, report) = train_model(&train, &cfg, "t", false).unwrap();
+    let term: Vec<f32> = report
+        .losses
+        .iter()
+        .map(|l| l.progress.expect("on: logged every time"))
+        .collect();
+    assert!(report.losses.iter().all(|l| l.displaced.is_none()));
+    assert!(term.last() < term.first(), "not minimised: {term:?}");
+    let (ok, short) = (
+        end_distances(&model, &successes),
+        end_distances(&model, &misplaced),
+    );
+    let wins = ok
+        .iter()
+        .flat_map(|a| short.iter().map(move |b| a < b))
+        .filter(|w| *w)
+        .count() as f32
+        / (ok.len() * short.len()) as f32;
+    assert!(wins >= 0.95, "misplaced still wins: {wins}");
+    // The push phase (frames 12–23) rises: the reward's profile over it follows time.
+    let rise: f32 = successes
+        .episodes
+        .iter()
+        .map(|ep| {
+            let r: Vec<f32> = model.score_episode(ep).iter().map(|s| s.reward).collect();
+            spearman_with_time(&r[12..24])
+        })
+        .sum::<f32>()
+        / successes.episodes.len() as f32;
+    assert!(
+        rise >= 0.9,
+        "the reward does not rise along the push: {rise}"
     );
 }

@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use super::classifier::{detection_noise, displaced_goals};
+use super::progress::{DisplacedRows, ProgressPairs, SegmentProgress};
 use super::{Segment, Stage};
 use crate::activity::EpisodeActivity;
 use crate::augment::noisy_frames;
@@ -57,6 +58,9 @@ pub struct LossLog {
     /// The displaced-goal term (`augment.encoder_displaced`), when on; not in `loss`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub displaced: Option<f32>,
+    /// The progress-ordering term (`augment.encoder_progress`), when on; not in `loss`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub progress: Option<f32>,
 }
 
 /// The trained encoder (on the inference device, the bytes the bundle will hold) and what
@@ -341,6 +345,40 @@ impl DisplacedGoals {
     }
 }
 
+/// Displaced goal frames with their progress, for the progress ordering
+/// (`augment.progress_displaced` copies per segment; `None` when 0, then no RNG draw).
+fn displaced_rows(stage: &Stage, rng: &mut ChaCha8Rng) -> Option<DisplacedRows> {
+    let (spec, cfg) = (stage.spec, stage.cfg);
+    if cfg.augment.encoder_progress == 0 || cfg.augment.progress_displaced == 0 {
+        return None;
+    }
+    let copies = TrainConfig {
+        augment: AugmentSettings {
+            displaced_copies: cfg.augment.progress_displaced,
+            ..cfg.augment.clone()
+        },
+        ..cfg.clone()
+    };
+    let mut rows = DisplacedRows {
+        graphs: training_batch(spec, cfg),
+        segment: vec![],
+        progress: vec![],
+    };
+    for (k, (frames, _)) in displaced_goals(stage.train, &copies, rng) {
+        let seg = &stage.train[k];
+        let Some(progress) = SegmentProgress::of(seg, cfg.augment.manipulated_move) else {
+            continue;
+        };
+        let views: Vec<&[ObjectBox]> = frames.iter().map(Vec::as_slice).collect();
+        rows.graphs
+            .extend_from(&trajectory_graphs(&views, spec, cfg), seg.end);
+        rows.segment.push(k);
+        rows.progress
+            .push(progress.of_goal_copy(seg, &frames[seg.end]));
+    }
+    Some(rows)
+}
+
 /// Number of loss terms a step reports: total, TCC, reconstruction and its four parts.
 const LOSS_TERMS: usize = 7;
 
@@ -383,16 +421,22 @@ fn step_loss(
 struct LossMeans {
     sum: [f32; LOSS_TERMS],
     displaced: Option<f32>,
+    progress: Option<f32>,
     n: usize,
 }
 
 impl LossMeans {
-    fn add(&mut self, scalars: &[f32], displaced: Option<f32>) {
+    fn add(&mut self, scalars: &[f32], displaced: Option<f32>, progress: Option<f32>) {
         for (a, v) in self.sum.iter_mut().zip(scalars) {
             *a += v;
         }
-        if let Some(d) = displaced {
-            *self.displaced.get_or_insert(0.0) += d;
+        for (mean, term) in [
+            (&mut self.displaced, displaced),
+            (&mut self.progress, progress),
+        ] {
+            if let Some(d) = term {
+                *mean.get_or_insert(0.0) += d;
+            }
         }
         self.n += 1;
     }
@@ -410,6 +454,7 @@ impl LossMeans {
             giou: m(5),
             cls: m(6),
             displaced: self.displaced.map(|d| d / self.n as f32),
+            progress: self.progress.map(|d| d / self.n as f32),
         };
         *self = Self::default();
         log
@@ -428,6 +473,7 @@ fn report_losses(label: &str, log: &LossLog, bar: &ProgressBar) {
         giou = log.giou,
         cls = log.cls,
         displaced = log.displaced,
+        progress = log.progress,
         "train"
     );
     bar.set_message(format!(
@@ -437,7 +483,7 @@ fn report_losses(label: &str, log: &LossLog, bar: &ProgressBar) {
 }
 
 /// Trains the encoder (TCC + reconstruction, plus the displaced-goal hinge when
-/// `augment.encoder_displaced` > 0) on the stage's segments for `stage.steps` steps. Activity always runs over the whole episode, as on the server.
+/// `augment.encoder_displaced` > 0 and the progress ordering when `encoder_progress` > 0) on the stage's segments for `stage.steps` steps. Activity always runs over the whole episode, as on the server.
 pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncoder {
     let started = Instant::now();
     let (spec, cfg) = (stage.spec, stage.cfg);
@@ -450,19 +496,28 @@ pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncod
     let (mut losses, mut means) = (Vec::new(), LossMeans::default());
     let mut batch = training_batch(spec, cfg);
     let mut pool = DisplacedGoals::new(stage, &sampler, rng);
+    let rows = displaced_rows(stage, rng);
+    let mut pairs = ProgressPairs::new(stage.train, cfg, training_batch(spec, cfg), rows);
+    let demo_graphs: Vec<&GraphBatch> = sampler.prepared.iter().map(|(p, _)| &p.graphs).collect();
     for step in 1..=stage.steps {
         let targets = sampler.sample(stage, &mut batch, rng);
         let shape = (sampler.b, sampler.f);
-        let (loss, scalars) = step_loss(&model, &batch, targets, stage, shape, &dev);
+        let (mut loss, scalars) = step_loss(&model, &batch, targets, stage, shape, &dev);
         let hinge = pool.as_mut().map(|p| p.loss(&model, cfg, rng, &dev));
         let displaced = hinge.as_ref().map(|d| d.clone().into_scalar());
-        let loss = match hinge {
-            Some(d) => loss + d.mul_scalar(cfg.augment.encoder_weight),
-            None => loss,
-        };
+        if let Some(d) = hinge {
+            loss = loss + d.mul_scalar(cfg.augment.encoder_weight);
+        }
+        let order = pairs
+            .as_mut()
+            .map(|p| p.loss(&model.encoder, &demo_graphs, cfg, rng, &dev));
+        let progress = order.as_ref().map(|d| d.clone().into_scalar());
+        if let Some(d) = order {
+            loss = loss + d.mul_scalar(cfg.augment.progress_weight);
+        }
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(cfg.learning_rate, model, grads);
-        means.add(&scalars, displaced);
+        means.add(&scalars, displaced, progress);
         if step % cfg.log_every.max(1) == 0 || step == stage.steps {
             let log = means.take(step);
             report_losses(stage.label, &log, &bar);

@@ -9,6 +9,7 @@
 mod classifier;
 mod encoder;
 mod goal;
+mod progress;
 mod split;
 mod threshold;
 mod validate;
