@@ -82,3 +82,78 @@ def test_kill_9_of_a_replica_moves_its_episodes_with_the_same_rewards(demos):
     finally:
         for s in (a, b):
             s.stop()
+
+
+def test_rolling_hot_swap_then_a_replica_kill_keeps_every_episode_on_its_version(tmp_path):
+    """4 workers (a ReplicaClient each) score stub episodes over two replicas while
+    version 2 is loaded on both and activated on one, then the other; then one replica is
+    killed. No failed frame, every episode finishes on the version it started on (the
+    moved ones too: the resume pins them), and both versions were served."""
+    import threading
+    import time
+
+    from test_admin import TASK, TOKEN, admin, make_version
+
+    from gordon_client.proto import admin_pb2 as apb
+
+    root = tmp_path / "models"
+    make_version(root, "1")
+    env = gym.make("gordon/StubPlace1-v0")
+    demos = [demo_episode(env, 300 + k, "x") for k in range(4)]
+    a, b = Server(root, admin_token=TOKEN), Server(root, admin_token=TOKEN)
+    try:
+        stop = threading.Event()
+        episodes: list[dict] = []
+        errors: list[str] = []
+        failovers: list[int] = []
+
+        def worker(w: int) -> None:
+            with ReplicaClient(f"ipv4:{a.target},{b.target}") as client:
+                n = 0
+                while not stop.is_set():
+                    frames = demos[n % len(demos)]
+                    ep = {"id": f"w{w}-{n}", "versions": []}
+                    for i in range(0, len(frames), 4):
+                        chunk = [
+                            dict(f, episode=ep["id"], reset=j == 0, end=j == len(frames) - 1)
+                            for j, f in enumerate(frames[i : i + 4], start=i)
+                        ]
+                        for r in client.score(TASK, chunk):
+                            if r.error:
+                                errors.append(r.error)
+                            ep["versions"].append(r.version)
+                        time.sleep(0.005)
+                    episodes.append(ep)
+                    n += 1
+                failovers.append(client.failovers)
+
+        threads = [threading.Thread(target=worker, args=(w,)) for w in range(4)]
+        for t in threads:
+            t.start()
+        time.sleep(1.0)
+        make_version(root, "2")
+        for s in (a, b):
+            channel, stub, md = admin(s.admin_target)
+            assert stub.LoadModel(apb.LoadModelRequest(path="stub-place1/2"), metadata=md, timeout=60).model.version == "2"
+            channel.close()
+        for s in (a, b):  # rolling: one replica, then the other
+            channel, stub, md = admin(s.admin_target)
+            assert stub.ActivateVersion(apb.ActivateVersionRequest(task=TASK, version="2"), metadata=md, timeout=10).active
+            channel.close()
+            time.sleep(1.0)
+        a.proc.send_signal(signal.SIGKILL)
+        a.proc.wait(timeout=10)
+        time.sleep(1.5)
+        stop.set()
+        for t in threads:
+            t.join(timeout=60)
+        assert not any(t.is_alive() for t in threads)
+    finally:
+        for s in (a, b):
+            s.stop()
+    assert not errors, errors[:5]
+    assert len(episodes) >= 8
+    for ep in episodes:
+        assert len(set(ep["versions"])) == 1, f"{ep['id']} changed version: {set(ep['versions'])}"
+    assert {ep["versions"][0] for ep in episodes} == {"1", "2"}
+    assert sum(failovers) >= 1, "no episode was on the killed replica"
