@@ -20,6 +20,8 @@ source scripts/lib.sh
 setup_rust_tests
 # The Python client with the ManiSkill3 extra and the Vulkan driver SAPIEN needs.
 bash scripts/setup-maniskill.sh
+# Ray for the distributed-SAC tests (tests/test_ray.py).
+"$PY" -m pip install --quiet -e "client-py[ray]"
 bash scripts/lint-docker.sh
 cargo fmt --all --check
 # --release: clippy reuses the release build's build scripts and proc macros (~40 s).

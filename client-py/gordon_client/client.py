@@ -15,7 +15,7 @@ import threading
 import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import grpc
 
@@ -103,6 +103,15 @@ def frame_to_proto(frame: Mapping[str, Any]) -> pb.Frame:
 
 
 Frames = Iterable[Mapping[str, Any]] | EncodedFrames
+
+
+class Scorer(Protocol):
+    """What the wrappers need of a client: ``RewardClient`` or ``ReplicaClient``."""
+
+    @property
+    def frames_scored(self) -> int: ...
+
+    def score(self, task: str, frames: Frames, *, timeout: float | None = None) -> list[Result]: ...
 
 
 @dataclass(frozen=True, slots=True)

@@ -7,14 +7,15 @@ their rewards are exactly those an uninterrupted run would give.
     >>> client.score("stub-place1", frames)   # frames of one episode go to one replica
 
 gRPC's own ``round_robin`` balances *calls*, which would send an episode's frames to
-different replicas; this client balances *episodes* (a new episode goes to the live
-replica holding the fewest) and fails over per episode.
+different replicas; this client balances *episodes* (a new episode goes to a live
+replica holding the fewest, picked by the episode id's hash among ties) and fails over per episode.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import zlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -85,7 +86,11 @@ class ReplicaClient:
             for (t, _), i in self._home.items():
                 if t == task and i in load:
                     load[i] += 1
-            home = min(load, key=lambda i: (load[i], i))
+            # Among the least loaded, the episode id's hash decides: clients that hold one
+            # episode each (one per env runner) still spread over the replicas.
+            fewest = min(load.values())
+            ties = [i for i in sorted(load) if load[i] == fewest]
+            home = ties[zlib.crc32(episode.encode()) % len(ties)]
             self._home[key] = home
         return home
 

@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
-from .client import Frames, Result, RewardClient
+from .client import Frames, Result, RewardClient, Scorer
 from .frames import EncodedFrames, FrameEncoder
 from .scene import SceneLayout, SceneObjects, info_scene
 
@@ -51,7 +51,7 @@ class _ScoredByService:
 
     def _connect(
         self,
-        target: str | RewardClient,
+        target: str | Scorer,
         task: str,
         scene_fn: Callable[[dict[str, Any]], SceneObjects],
         episode_prefix: str | None,
@@ -59,7 +59,7 @@ class _ScoredByService:
     ) -> None:
         #: Subtask every episode starts in (per-subtask training); None: the service's (0).
         self.start_subtask = subtask
-        self.client = target if isinstance(target, RewardClient) else RewardClient(target)
+        self.client: Scorer = RewardClient(target) if isinstance(target, str) else target
         self.task = task
         self.scene_fn = scene_fn
         self._prefix = episode_prefix or uuid.uuid4().hex[:12]
@@ -91,7 +91,7 @@ class LearnedReward(_ScoredByService, gym.Wrapper):
     def __init__(
         self,
         env: gym.Env,
-        target: str | RewardClient,
+        target: str | Scorer,
         task: str,
         *,
         scene_fn: Callable[[dict[str, Any]], SceneObjects] = info_scene,
@@ -151,7 +151,7 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
     def __init__(
         self,
         env: VectorEnv,
-        target: str | RewardClient,
+        target: str | Scorer,
         task: str,
         *,
         scene_fn: Callable[[dict[str, Any]], SceneObjects] = info_scene,
