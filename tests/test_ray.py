@@ -14,6 +14,7 @@ import time
 import pytest
 
 pytest.importorskip("ray", reason="the client's ray extra is not installed")
+pytestmark = pytest.mark.slow  # a Ray instance, actors importing torch: minutes
 
 from conftest import ROOT, Server  # noqa: E402
 
