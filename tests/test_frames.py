@@ -60,19 +60,6 @@ def test_encoded_frames_are_the_per_object_bytes(dim, oriented, dtype):
     resets = [i % 3 == 0 for i in range(n)]
     ends = [i % 4 == 1 for i in range(n)]
     subtasks = [None, 0, 1, 200, *([None] * (n - 4))]
-    got = enc.encode(episodes, steps, c, h, q if oriented else None, resets=resets, ends=ends, subtasks=subtasks)
-    for i in range(n):
-        frame = {
-            "episode": episodes[i],
-            "step": steps[i],
-            "reset": resets[i],
-            "end": ends[i],
-            "subtask": subtasks[i],
-            "objects": with_boxes(objs, c[i], h[i], q[i]),
-        }
-        assert got[i] == frame_to_proto(frame).SerializeToString(), f"frame {i}"
-    # As a request: the same message as the per-object request.
-    batch = enc.batch(episodes, steps, c, h, q if oriented else None, resets=resets, ends=ends, subtasks=subtasks)
     frames = [
         {
             "episode": episodes[i],
@@ -84,6 +71,11 @@ def test_encoded_frames_are_the_per_object_bytes(dim, oriented, dtype):
         }
         for i in range(n)
     ]
+    got = enc.encode(episodes, steps, c, h, q if oriented else None, resets=resets, ends=ends, subtasks=subtasks)
+    for i, frame in enumerate(frames):
+        assert got[i] == frame_to_proto(frame).SerializeToString(), f"frame {i}"
+    # As a request: the same message as the per-object request.
+    batch = enc.batch(episodes, steps, c, h, q if oriented else None, resets=resets, ends=ends, subtasks=subtasks)
     assert score_request("t", 7, batch).data == score_request("t", 7, frames).SerializeToString()
     assert [batch.message(k).SerializeToString() for k in range(n)] == got
     assert batch.count == n

@@ -6,6 +6,7 @@
 use std::path::Path;
 
 use gordon_core::dataset::{Dataset, Reader};
+use gordon_core::metrics::spearman_with_time;
 use gordon_core::reward::RewardModel;
 use gordon_core::train::train_model;
 use gordon_core::TrainConfig;
@@ -92,8 +93,9 @@ fn end_distances(model: &RewardModel, data: &Dataset) -> Vec<f32> {
         .collect()
 }
 
-#[test]
-fn the_displaced_goal_term_makes_the_embedding_say_where_the_object_ended() {
+/// Training pushes (10 into the disc, 3 stopped far short) and, from another stream,
+/// fresh successes and misplaced pushes (stopped 14 cm from the disc's centre).
+fn region_data() -> (Dataset, Dataset, Dataset) {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut train: Vec<String> = (0..10)
         .map(|i| push(&format!("demo-{i}"), 0.09, true, &mut rng))
@@ -112,6 +114,12 @@ fn the_displaced_goal_term_makes_the_embedding_say_where_the_object_ended() {
             .map(|i| push(&format!("short-{i}"), 0.14, false, &mut fresh))
             .collect::<Vec<_>>(),
     );
+    (train, successes, misplaced)
+}
+
+#[test]
+fn the_displaced_goal_term_makes_the_embedding_say_where_the_object_ended() {
+    let (train, successes, misplaced) = region_data();
 
     // (fraction of pairs the success wins, mean of misplaced − success end distance in
     // units of the mean success start distance)
@@ -160,53 +168,9 @@ fn the_displaced_goal_term_makes_the_embedding_say_where_the_object_ended() {
     );
 }
 
-/// Spearman rank correlation of the rewards with time over one episode (ties averaged).
-fn spearman_with_time(rewards: &[f32]) -> f32 {
-    let ranks = |v: &[f32]| {
-        let mut idx: Vec<usize> = (0..v.len()).collect();
-        idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
-        let mut r = vec![0.0f32; v.len()];
-        let mut i = 0;
-        while i < idx.len() {
-            let mut j = i;
-            while j + 1 < idx.len() && (v[idx[j + 1]] - v[idx[i]]).abs() < 1e-4 {
-                j += 1;
-            }
-            for k in i..=j {
-                r[idx[k]] = (i + j) as f32 / 2.0;
-            }
-            i = j + 1;
-        }
-        r
-    };
-    let t: Vec<f32> = (0..rewards.len()).map(|i| i as f32).collect();
-    let (a, b) = (ranks(rewards), ranks(&t));
-    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
-    let (ma, mb) = (mean(&a), mean(&b));
-    let cov: f32 = a.iter().zip(&b).map(|(x, y)| (x - ma) * (y - mb)).sum();
-    let var = |v: &[f32], m: f32| v.iter().map(|x| (x - m).powi(2)).sum::<f32>().sqrt();
-    cov / (var(&a, ma) * var(&b, mb)).max(1e-12)
-}
-
 #[test]
 fn progress_ordering_with_displaced_goals_ranks_the_end_and_keeps_the_rise() {
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut train: Vec<String> = (0..10)
-        .map(|i| push(&format!("demo-{i}"), 0.09, true, &mut rng))
-        .collect();
-    train.extend((0..3).map(|i| push(&format!("fail-{i}"), 0.19, false, &mut rng)));
-    let train = dataset(&train);
-    let mut fresh = ChaCha8Rng::seed_from_u64(500_000);
-    let successes = dataset(
-        &(0..6)
-            .map(|i| push(&format!("ok-{i}"), 0.09, true, &mut fresh))
-            .collect::<Vec<_>>(),
-    );
-    let misplaced = dataset(
-        &(0..6)
-            .map(|i| push(&format!("short-{i}"), 0.14, false, &mut fresh))
-            .collect::<Vec<_>>(),
-    );
+    let (train, successes, misplaced) = region_data();
     let cfg = config_with(json!({"displaced_copies": 2, "displace_away": true,
                                  "encoder_progress": 16, "progress_displaced": 3}));
     let (model, report) = train_model(&train, &cfg, "t", false).unwrap();
@@ -233,8 +197,12 @@ fn progress_ordering_with_displaced_goals_ranks_the_end_and_keeps_the_rise() {
         .episodes
         .iter()
         .map(|ep| {
-            let r: Vec<f32> = model.score_episode(ep).iter().map(|s| s.reward).collect();
-            spearman_with_time(&r[12..24])
+            // Rewards within 1e-4 of each other are ties (float rounding, not order).
+            let r: Vec<f64> = model.score_episode(ep)[12..24]
+                .iter()
+                .map(|s| (f64::from(s.reward) * 1e4).round() / 1e4)
+                .collect();
+            spearman_with_time(&r) as f32
         })
         .sum::<f32>()
         / successes.episodes.len() as f32;
