@@ -6,5 +6,8 @@ global:
 scrape_configs:
   - job_name: gordon
     metrics_path: /metrics
-    static_configs:
-      - targets: ["server:9095"]
+    # Every replica of the compose service `server` (docker compose --scale server=N).
+    dns_sd_configs:
+      - names: ["server"]
+        type: A
+        port: 9095

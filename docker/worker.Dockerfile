@@ -32,6 +32,7 @@ WORKDIR /home/gordon
 # A stub worker loop: scripted episodes of the stub env, rewards from the server. The
 # client waits for the server's channel (10 s) and Score waits for readiness; compose
 # restarts the worker if the server was not up yet.
-CMD ["python", "-m", "gordon_client.worker", "--target", "server:50051", \
+# dns:///server:50051 --replicas: every replica the compose service `server` has.
+CMD ["python", "-m", "gordon_client.worker", "--target", "dns:///server:50051", "--replicas", \
      "--env", "gordon/StubPlace1-v0", "--task", "stub-place1", \
      "--policy", "scripted", "--episodes", "1000000", "--every", "50"]

@@ -52,6 +52,31 @@ def test_replica_targets_parse_grpc_address_lists():
     assert replica_targets(["a:1"]) == ["a:1"]
     with pytest.raises(ValueError, match="no replica"):
         replica_targets("ipv4:")
+    with pytest.raises(ValueError, match="NAME:PORT"):
+        replica_targets("dns:///server")
+
+
+def test_a_dns_name_resolving_to_two_replicas_spreads_episodes_over_both(demos):
+    """``dns:///NAME:PORT`` takes every address NAME resolves to (a compose service scaled to
+    2): two servers on one port of two loopback addresses (127.0.0.1, 127.0.0.2). The name
+    is resolved by the system resolver for localhost, and by a stand-in returning both
+    addresses for the service name (no DNS server on loopback)."""
+    frames = rf'gordon_frames_scored_total\{{task="{PLACE3}",version="1"\}}'
+    with serve(MODELS) as a:
+        port = int(a.target.rsplit(":", 1)[1])
+        assert f"127.0.0.1:{port}" in replica_targets(f"dns:///localhost:{port}")
+        with serve(MODELS, listen=f"127.0.0.2:{port}") as b:
+            both = lambda host, p: ["127.0.0.2", "127.0.0.1", "127.0.0.1"] if host == "gordon-server" else []  # noqa: E731
+            with ReplicaClient(f"dns:///gordon-server:{port}", resolve=both) as client:
+                assert client.targets == [f"127.0.0.1:{port}", f"127.0.0.2:{port}"]
+                homes = set()
+                for t in range(len(demos[0])):
+                    results = client.score(PLACE3, step_batch(demos, t, "dns"))
+                    assert [r.error for r in results] == [None] * len(results)
+                    homes |= {client.replica_of(PLACE3, f"dns{k}") for k in range(len(demos))} - {None}
+            on_a, on_b = a.metric(frames), b.metric(frames)
+    assert homes == {0, 1}
+    assert on_a + on_b == len(demos) * len(demos[0]) and on_a > 0 and on_b > 0
 
 
 def test_kill_9_of_a_replica_moves_its_episodes_with_the_same_rewards(demos):
@@ -157,3 +182,25 @@ def test_rolling_hot_swap_then_a_replica_kill_keeps_every_episode_on_its_version
         assert len(set(ep["versions"])) == 1, f"{ep['id']} changed version: {set(ep['versions'])}"
     assert {ep["versions"][0] for ep in episodes} == {"1", "2"}
     assert sum(failovers) >= 1, "no episode was on the killed replica"
+
+
+def test_the_worker_images_command_scores_through_every_replica_of_a_name():
+    """docker/worker.Dockerfile's CMD (``--target dns:///server:50051 --replicas``), with the
+    compose service name `server` pointed at a loopback server, runs an episode."""
+    import json
+    import subprocess
+    import sys
+
+    text = (ROOT / "docker" / "worker.Dockerfile").read_text()
+    cmd = json.loads(text[text.index("CMD [") + 4 :].split("]", 1)[0].replace("\\\n", "") + "]")
+    assert cmd[:3] == ["python", "-m", "gordon_client.worker"] and "--replicas" in cmd
+    with serve(MODELS) as server:
+        port = server.target.rsplit(":", 1)[1]
+        assert cmd[cmd.index("--target") + 1] == "dns:///server:50051"
+        cmd[cmd.index("--target") + 1] = f"dns:///localhost:{port}"
+        cmd[cmd.index("--episodes") + 1] = "1"
+        run = subprocess.run([sys.executable, *cmd[1:]], capture_output=True, text=True, timeout=120)
+        scored = server.metric(r'gordon_frames_scored_total\{task="stub-place1",version="1"\}')
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "episode 0 done after" in run.stdout
+    assert scored > 0

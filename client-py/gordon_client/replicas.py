@@ -9,14 +9,17 @@ their rewards are exactly those an uninterrupted run would give.
 gRPC's own ``round_robin`` balances *calls*, which would send an episode's frames to
 different replicas; this client balances *episodes* (a new episode goes to a live
 replica holding the fewest, picked by the episode id's hash among ties) and fails over per episode.
+``ReplicaClient("dns:///server:50051")`` takes every address the name resolves to when it
+is built (``docker compose --scale server=N``); a replica that fails is not taken back.
 """
 
 from __future__ import annotations
 
 import logging
+import socket
 import threading
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import grpc
@@ -27,11 +30,33 @@ from .frames import EncodedFrames
 log = logging.getLogger(__name__)
 
 
-def replica_targets(target: str | Sequence[str]) -> list[str]:
-    """``"ipv4:HOST:P1,HOST:P2"`` (gRPC's address-list syntax), ``"HOST:P1,HOST:P2"`` or a
-    list → one ``HOST:PORT`` per replica."""
+Resolver = Callable[[str, int], Sequence[str]]
+
+
+def resolve_host(host: str, port: int) -> list[str]:
+    """The addresses ``host`` resolves to (A and AAAA records), as the system resolver
+    returns them."""
+    return [str(info[4][0]) for info in socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)]
+
+
+def replica_targets(target: str | Sequence[str], resolve: Resolver = resolve_host) -> list[str]:
+    """One ``HOST:PORT`` per replica, from ``"ipv4:HOST:P1,HOST:P2"`` (gRPC's address-list
+    syntax), ``"HOST:P1,HOST:P2"``, a list, or ``"dns:///NAME:PORT"``: every address NAME
+    resolves to now (a compose service scaled to N, a headless Kubernetes service), sorted
+    so that every worker sees the replicas in one order."""
     if not isinstance(target, str):
         return list(target)
+    if target.startswith("dns:"):
+        name = target[len("dns:") :].lstrip("/")
+        if "/" in name:  # dns://AUTHORITY/NAME:PORT: the authority is the resolver's, not ours
+            name = name.split("/", 1)[1]
+        host, sep, port = name.rpartition(":")
+        if not sep or not port.isdigit():
+            raise ValueError(f"{target!r}: a dns: target needs NAME:PORT")
+        addresses = sorted(set(resolve(host.strip("[]"), int(port))))
+        if not addresses:
+            raise ValueError(f"{target!r}: {host} resolves to no address")
+        return [f"[{a}]:{port}" if ":" in a else f"{a}:{port}" for a in addresses]
     body = target
     for scheme in ("ipv4:", "ipv6:"):
         if body.startswith(scheme):
@@ -40,6 +65,14 @@ def replica_targets(target: str | Sequence[str]) -> list[str]:
     if not out:
         raise ValueError(f"no replica address in {target!r}")
     return out
+
+
+def connect(target: str, *, replicas: bool = False, **kwargs: Any) -> RewardClient | ReplicaClient:
+    """A :class:`ReplicaClient` for a list of replicas (``ipv4:H:P1,H:P2``) or, with
+    ``replicas``, for every address a ``dns:`` name resolves to; else a RewardClient."""
+    if replicas or "," in target:
+        return ReplicaClient(target, **kwargs)
+    return RewardClient(target, **kwargs)
 
 
 class NoReplicaLeft(RuntimeError):
@@ -53,8 +86,16 @@ class ReplicaClient:
     before its episodes move to another one.
     """
 
-    def __init__(self, target: str | Sequence[str], *, failover_after: float = 1.0, timeout: float = 10.0, **kwargs: Any) -> None:
-        self.targets = replica_targets(target)
+    def __init__(
+        self,
+        target: str | Sequence[str],
+        *,
+        failover_after: float = 1.0,
+        timeout: float = 10.0,
+        resolve: Resolver = resolve_host,
+        **kwargs: Any,
+    ) -> None:
+        self.targets = replica_targets(target, resolve)
         backoff = Backoff(initial=0.02, maximum=0.2, deadline=failover_after)
         self.replicas = [
             RewardClient(t, timeout=timeout, wait_ready=None, backoff=backoff, wait_for_ready=False, **kwargs) for t in self.targets

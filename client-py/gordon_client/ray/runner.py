@@ -1,7 +1,8 @@
 """An env runner for distributed SAC (:mod:`.train`): one env (a stub env or a ManiSkill3
 task) whose every reward comes from the gordon service, stepped with the learner's latest
 policy; it returns transitions and the episodes that ended. Plain Python: ``train`` makes
-it a Ray actor (``ray.remote(EnvRunner)``), and it runs as it is without Ray."""
+it a Ray actor (``ray.remote(EnvRunner)``), and it runs as it is without Ray. With no
+server it trains on the env's own reward (the oracle baseline)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ..client import RewardClient, Scorer
-from ..replicas import ReplicaClient
+from ..replicas import connect
 from ..wrappers import LearnedReward
 
 
@@ -27,11 +27,6 @@ def make_env(env_id: str, max_episode_steps: int | None) -> gym.Env:
     from ..maniskill.envs import make_env as make_maniskill
 
     return make_maniskill(env_id, max_episode_steps=max_episode_steps)
-
-
-def connect(server: str) -> Scorer:
-    """One server, or a list of replicas (``ipv4:H:P1,H:P2``) behind a ReplicaClient."""
-    return ReplicaClient(server) if "," in server else RewardClient(server)
 
 
 @dataclass
@@ -51,13 +46,23 @@ class Batch:
 
 class EnvRunner:
     def __init__(
-        self, env_id: str, server: str, task: str, *, seed: int, prefix: str, net: list[int], max_episode_steps: int | None = None
+        self,
+        env_id: str,
+        server: str | None,
+        task: str,
+        *,
+        seed: int,
+        prefix: str,
+        net: list[int],
+        max_episode_steps: int | None = None,
     ) -> None:
         import torch
 
         torch.set_num_threads(1)
-        self.client = connect(server)
-        self.env = LearnedReward(make_env(env_id, max_episode_steps), self.client, task, episode_prefix=prefix)
+        env = make_env(env_id, max_episode_steps)
+        # A list of replicas (ipv4:H:P1,H:P2) or every address of a dns: name: a ReplicaClient.
+        self.client = connect(server, replicas=server.startswith("dns:")) if server is not None else None
+        self.env = LearnedReward(env, self.client, task, episode_prefix=prefix) if self.client is not None else env
         self.env.action_space.seed(seed)
         self._seed = seed
         self._obs: np.ndarray | None = None
@@ -89,7 +94,7 @@ class EnvRunner:
                 action = self.policy.predict(obs, deterministic=False)[0]
             next_obs, reward, term, trunc, info = self.env.step(action)
             self._ret += float(reward)
-            self._env_ret += float(info.get("env_reward", 0.0))
+            self._env_ret += float(info.get("env_reward", reward))
             self._len += 1
             self._success = bool(info.get("success", False))
             for k, v in zip(cols, (obs, next_obs, action, reward, term, trunc), strict=True):
@@ -102,7 +107,11 @@ class EnvRunner:
             else:
                 self._obs = next_obs
         arrays = {k: np.asarray(v, dtype=np.float32 if k in ("obs", "next_obs", "actions", "rewards") else bool) for k, v in cols.items()}
-        return Batch(**arrays, episodes=episodes, frames_scored=self.client.frames_scored)
+        return Batch(**arrays, episodes=episodes, frames_scored=self.frames_scored)
+
+    @property
+    def frames_scored(self) -> int:
+        return self.client.frames_scored if self.client is not None else 0
 
     def close(self) -> None:
         self.env.close()

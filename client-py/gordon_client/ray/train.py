@@ -14,7 +14,10 @@ broadcasts its actor's weights, every runner collects ``--rollout`` steps with t
 learner adds the transitions to its buffer and takes ``utd × new steps`` gradient steps.
 
 ``--address local`` starts a Ray instance on 127.0.0.1 with ``--num-cpus``; ``auto`` joins
-a running cluster. ``--server`` takes any gRPC target; a list of replicas
+a running cluster; ``none`` runs the runners in this process, one after the other, without
+Ray (what one run of :mod:`.grid` does, and the single-process reference of the Ray
+overhead benchmark). ``--reward env`` trains on the env's own reward (no server).
+``--server`` takes any gRPC target; a list of replicas
 (``ipv4:H:P1,H:P2``) gives each runner a ReplicaClient (episodes pinned to a replica,
 failover when one dies). Outputs in ``OUT``: ``episodes.csv``, SB3's ``progress.csv`` and
 TensorBoard, ``checkpoint/`` (resumable: the same command resumes a cut-off run, see
@@ -38,6 +41,8 @@ import numpy as np
 from ..maniskill.checkpoint import keep_rows_until, latest_checkpoint, save_checkpoint
 from .runner import EnvRunner
 
+#: Episodes (this session's) behind the summary's ``recent_success``.
+RECENT = 20
 EPISODE_FIELDS = ["episode", "env_steps", "runner", "length", "train_return", "env_return", "success"]
 
 
@@ -64,19 +69,56 @@ def start_ray(address: str, num_cpus: int) -> Any:
     return ray
 
 
+class RunnerPool:
+    """The env runners: Ray actors (``ray`` given), or plain objects stepped in turn."""
+
+    def __init__(self, ray: Any | None, make: list[dict[str, Any]]) -> None:
+        self.ray = ray
+        if ray is None:
+            self.runners: list[Any] = [EnvRunner(**kw) for kw in make]
+        else:
+            remote = ray.remote(num_cpus=0.5)(EnvRunner)
+            self.runners = [remote.remote(**kw) for kw in make]
+
+    def __len__(self) -> int:
+        return len(self.runners)
+
+    def spaces(self) -> tuple[gym.Space, gym.Space]:
+        r = self.runners[0]
+        return r.spaces() if self.ray is None else self.ray.get(r.spaces.remote())
+
+    def collect(self, actor: Any, steps: int) -> list[Any]:
+        """Every runner's ``steps`` steps with the actor's weights (None: random actions)."""
+        if self.ray is None:
+            weights = None if actor is None else actor.state_dict()
+            return [r.collect(weights, steps) for r in self.runners]
+        weights = None if actor is None else self.ray.put({k: v.cpu() for k, v in actor.state_dict().items()})
+        return self.ray.get([r.collect.remote(weights, steps) for r in self.runners])
+
+    def close(self) -> None:
+        if self.ray is None:
+            for r in self.runners:
+                r.close()
+        else:
+            self.ray.get([r.close.remote() for r in self.runners])
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m gordon_client.ray.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--address", default="local", help="'local' (a Ray instance on 127.0.0.1) or a cluster address ('auto')")
+    p.add_argument(
+        "--address", default="local", help="'local' (a Ray instance on 127.0.0.1), a cluster address ('auto'), or 'none' (no Ray)"
+    )
     p.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray instance")
     p.add_argument("--env", required=True, help="gordon/StubPlace1-v0 or a ManiSkill3 id")
     p.add_argument("--task", required=True)
-    p.add_argument("--server", required=True, help="gRPC target, or ipv4:H:P1,H:P2 for replicas")
+    p.add_argument("--reward", choices=("learned", "env"), default="learned", help="env: the env's own reward, no server")
+    p.add_argument("--server", help="gRPC target, or ipv4:H:P1,H:P2 for replicas (--reward learned)")
     p.add_argument("--env-runners", type=int, default=2)
     p.add_argument("--steps", type=int, default=20_000, help="env steps, all runners together")
     p.add_argument("--rollout", type=int, default=25, help="env steps per runner per round")
-    p.add_argument("--utd", type=float, default=0.25, help="gradient steps per env step")
+    p.add_argument("--utd", type=float, default=0.25, help="gradient steps per env step (0: collect only)")
     p.add_argument("--learning-starts", type=int, default=500)
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--net", type=int, nargs="+", default=[256, 256])
@@ -86,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=pathlib.Path, required=True)
     a = p.parse_args(argv)
+    if a.reward == "learned" and a.server is None:
+        p.error("--reward learned needs --server")
 
     import torch
     from stable_baselines3 import SAC
@@ -94,24 +138,26 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     a.out.mkdir(parents=True, exist_ok=True)
     resume = latest_checkpoint(a.out)
-    ray = start_ray(a.address, a.num_cpus)
+    ray = start_ray(a.address, a.num_cpus) if a.address != "none" else None
     try:
-        remote = ray.remote(num_cpus=0.5)(EnvRunner)
+        # A resumed run's new episodes get new ids (the server forgot the cut-off ones).
         tag = "" if resume is None else f"-r{resume.env_steps}"
-        runners = [
-            remote.remote(
-                a.env,
-                a.server,
-                a.task,
-                seed=a.seed * 1000 + k + (resume.env_steps if resume else 0),
-                prefix=f"ray-{a.seed}-{k}{tag}",
-                net=a.net,
-                max_episode_steps=a.max_episode_steps,
-            )
-            for k in range(a.env_runners)
-        ]
-        obs_space, act_space = ray.get(runners[0].spaces.remote())
-        env = SpacesEnv(obs_space, act_space)
+        runners = RunnerPool(
+            ray,
+            [
+                {
+                    "env_id": a.env,
+                    "server": a.server if a.reward == "learned" else None,
+                    "task": a.task,
+                    "seed": a.seed * 1000 + k + (resume.env_steps if resume else 0),
+                    "prefix": f"ray-{a.seed}-{k}{tag}",
+                    "net": a.net,
+                    "max_episode_steps": a.max_episode_steps,
+                }
+                for k in range(a.env_runners)
+            ],
+        )
+        env = SpacesEnv(*runners.spaces())
         if resume is None:
             model = SAC(
                 "MlpPolicy",
@@ -129,18 +175,22 @@ def main(argv: list[str] | None = None) -> int:
             model = SAC.load(resume.policy, env=env, device="cpu")
             model.load_replay_buffer(resume.replay_buffer)
             logged = keep_rows_until(a.out / "episodes.csv", resume.env_steps)
+            if (a.out / "progress.csv").is_file():
+                (a.out / "progress.csv").rename(a.out / f"progress.{resume.env_steps}.csv")
+            print(f"resuming {a.out} at env step {resume.env_steps} ({logged} episodes logged)", flush=True)
         model.set_logger(configure(str(a.out), ["csv", "tensorboard"]))
-        summary = learn(a, ray, runners, model, logged)
-        for r in runners:
-            ray.get(r.close.remote())
+        summary = learn(a, runners, model, logged)
+        summary["resumed_at"] = resume.env_steps if resume is not None else None
+        runners.close()
     finally:
-        ray.shutdown()
+        if ray is not None:
+            ray.shutdown()
     (a.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps(summary), flush=True)
     return 0
 
 
-def learn(a: argparse.Namespace, ray: Any, runners: list[Any], model: Any, logged: int) -> dict[str, Any]:
+def learn(a: argparse.Namespace, runners: RunnerPool, model: Any, logged: int) -> dict[str, Any]:
     """Rounds of (broadcast weights, collect, add, train) until ``a.steps``."""
     from tqdm import tqdm
 
@@ -150,14 +200,15 @@ def learn(a: argparse.Namespace, ray: Any, runners: list[Any], model: Any, logge
     if new:
         w.writerow(EPISODE_FIELDS)
     episodes, frames, t0 = logged, [0] * len(runners), time.perf_counter()
+    recent: list[bool] = []
     start = int(model.num_timesteps)
+    warmed: tuple[int, float] | None = None
     next_checkpoint = (start // a.checkpoint_every + 1) * a.checkpoint_every if a.checkpoint_every else None
     bar = tqdm(total=a.steps, initial=start, desc=f"ray SAC {a.env}", unit="step")
     while model.num_timesteps < a.steps:
         per = min(a.rollout, max((a.steps - model.num_timesteps) // len(runners), 1))
         warm = model.num_timesteps < a.learning_starts
-        weights = None if warm else ray.put({k: v.cpu() for k, v in model.policy.actor.state_dict().items()})
-        batches = ray.get([r.collect.remote(weights, per) for r in runners])
+        batches = runners.collect(None if warm else model.policy.actor, per)
         for k, b in enumerate(batches):
             add(model, b)
             frames[k] = b.frames_scored
@@ -174,11 +225,15 @@ def learn(a: argparse.Namespace, ray: Any, runners: list[Any], model: Any, logge
                     ]
                 )
                 episodes += 1
+                recent = (recent + [bool(ep["success"])])[-RECENT:]
         f.flush()
         steps = sum(len(b.rewards) for b in batches)
         model.num_timesteps += steps
         bar.update(steps)
-        if model.num_timesteps >= a.learning_starts and model.replay_buffer.size() >= a.batch_size:
+        if warmed is None:
+            # Rate from here: the first round also waits for the runners' start-up.
+            warmed = (int(model.num_timesteps), time.perf_counter())
+        if a.utd > 0 and model.num_timesteps >= a.learning_starts and model.replay_buffer.size() >= a.batch_size:
             model.train(gradient_steps=max(int(round(a.utd * steps)), 1), batch_size=a.batch_size)
             model.logger.dump(model.num_timesteps)
         if next_checkpoint is not None and model.num_timesteps >= next_checkpoint:
@@ -186,17 +241,23 @@ def learn(a: argparse.Namespace, ray: Any, runners: list[Any], model: Any, logge
             next_checkpoint += a.checkpoint_every
     bar.close()
     f.close()
-    wall = time.perf_counter() - t0
+    end = time.perf_counter()
+    wall = end - t0
+    rated = model.num_timesteps - warmed[0] if warmed is not None else 0
     model.save(a.out / "sac_final")
     return {
         "env": a.env,
         "task": a.task,
+        "reward": a.reward,
+        "seed": a.seed,
         "env_runners": len(runners),
         "env_steps": int(model.num_timesteps),
         "episodes": episodes,
         "frames_scored": sum(frames),
         "wall_s": round(wall, 1),
-        "env_steps_per_s": round((model.num_timesteps - start) / wall, 1) if wall > 0 else None,
+        # After the first round (actors started); None when the run had one round.
+        "env_steps_per_s": round(rated / (end - warmed[1]), 1) if warmed is not None and rated > 0 else None,
+        "recent_success": float(np.mean(recent)) if recent else 0.0,
         "model": str(a.out / "sac_final.zip"),
     }
 

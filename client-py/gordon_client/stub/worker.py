@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from ..executor import SequentialExecutor
+from ..replicas import ReplicaClient
 from ..wrappers import LearnedReward
 from . import STUB_ENVS, register_envs
 from .env import StubPlaceEnv
@@ -39,9 +40,15 @@ def main(argv: list[str] | None = None) -> int:
         help="executor: one scripted subpolicy per subtask, switched on the service's subtask_done",
     )
     p.add_argument("--every", type=int, default=1, help="print every N-th step")
+    p.add_argument(
+        "--replicas",
+        action="store_true",
+        help="--target names several replicas (ipv4:H:P1,H:P2, or dns:///NAME:PORT for every address of NAME): "
+        "each episode on one of them, moved to another if it dies",
+    )
     a = p.parse_args(argv)
     register_envs()
-    env = LearnedReward(gym.make(a.env), a.target, a.task)
+    env = LearnedReward(gym.make(a.env), ReplicaClient(a.target) if a.replicas else a.target, a.task)
     if a.policy == "executor":
         return run_executor(env, a)
     for ep in range(a.episodes):

@@ -1,0 +1,171 @@
+"""Scale-out benchmarks (BENCHMARKS "Many machines"), not CI:
+
+1. ``scaling``: aggregate env steps/s of N Ray env runners (``gordon_client.ray.train
+   --address local``) against 1 and 2 ``gordon serve`` replicas on this machine, every
+   reward from the service, and the same collection in one process without Ray
+   (``--address none``, 1 runner) for the per-frame overhead Ray adds. The runners step
+   the policy's sampled actions with no learning (``--utd 0``) so that what is measured is
+   env + policy + reward service + Ray, not SAC's updates.
+2. ``recovery``: a ReplicaClient over two replicas scoring one episode frame by frame; its
+   replica is killed (``kill -9``) or drained (SIGTERM) and the time from the kill to the
+   first successful reward (on the other replica) is recorded; p50/p99 over ``--kills``.
+
+    .venv/bin/python scripts/bench_ray.py [--runners 1 2 4 8] [--steps 3000] [--kills 20] \\
+        [--only scaling|recovery] [--out docs/ray-bench.json]
+
+Results are written to ``--out`` as each measurement ends (a rerun keeps the ones there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from gordon_client.frames import FrameEncoder  # noqa: E402
+from gordon_client.replicas import ReplicaClient  # noqa: E402
+from gordon_client.scene import SceneLayout  # noqa: E402
+
+from conftest import Server  # noqa: E402
+
+MODELS = ROOT / "models"
+ENV, TASK = "gordon/StubPlace3-v0", "stub-place3"
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def save(out: pathlib.Path, results: dict[str, Any]) -> None:
+    out.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+
+
+def collect_rate(servers: list[Server], runners: int, steps: int, address: str) -> dict[str, Any]:
+    target = "ipv4:" + ",".join(s.target for s in servers) if len(servers) > 1 else servers[0].target
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [
+            sys.executable, "-m", "gordon_client.ray.train", "--address", address, "--num-cpus", str(os.cpu_count() or 2),
+            "--env", ENV, "--task", TASK, "--server", target, "--env-runners", str(runners), "--steps", str(steps),
+            "--rollout", "50", "--utd", "0", "--learning-starts", "0", "--net", "256", "256",
+            "--checkpoint-every", "0", "--out", out,
+        ]  # fmt: skip
+        run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
+        if run.returncode != 0:
+            raise RuntimeError(run.stderr[-3000:])
+        return json.loads(run.stdout.strip().splitlines()[-1])
+
+
+def scaling(a: argparse.Namespace, results: dict[str, Any]) -> None:
+    rows = results.setdefault("scaling", {})
+    for replicas in (1, 2):
+        servers = [Server(MODELS) for _ in range(replicas)]
+        try:
+            configs = [("none", 1)] if replicas == 1 else []
+            configs += [("local", n) for n in a.runners]
+            for address, n in configs:
+                key = f"{'ray' if address == 'local' else 'single-process'}/{n} runners/{replicas} replicas"
+                if key in rows:
+                    continue
+                s = collect_rate(servers, n, a.steps, address)
+                rows[key] = {"address": address, "runners": n, "replicas": replicas, "env_steps_per_s": s["env_steps_per_s"]}
+                rows[key]["frames_scored"] = s["frames_scored"]
+                log(f"{key}: {s['env_steps_per_s']} env steps/s")
+                save(a.out, results)
+        finally:
+            for s in servers:
+                s.stop()
+    single = rows.get("single-process/1 runners/1 replicas")
+    ray1 = rows.get("ray/1 runners/1 replicas")
+    if single and ray1:
+        results["ray_overhead_us_per_frame"] = round(1e6 * (1 / ray1["env_steps_per_s"] - 1 / single["env_steps_per_s"]), 1)
+        save(a.out, results)
+
+
+def episode_frames() -> list:
+    """One StubPlace3 demonstration, encoded frame by frame (one frame per request)."""
+    import gymnasium as gym
+
+    from gordon_client.stub import register_envs
+    from gordon_client.stub.scripted import demo_episode
+
+    register_envs()
+    demo = demo_episode(gym.make(ENV), 4242, "x")
+    layout = SceneLayout.of(demo[0]["objects"])
+    out = []
+    for t, frame in enumerate(demo):
+        c, h, q = (x[None] for x in layout.arrays(frame["objects"]))
+        out.append((t, c, h, q, t == 0, t == len(demo) - 1, layout))
+    return out
+
+
+def recovery(a: argparse.Namespace, results: dict[str, Any]) -> None:
+    frames = episode_frames()
+    for how, sig in (("kill -9", signal.SIGKILL), ("SIGTERM drain", signal.SIGTERM)):
+        key = f"recovery/{how}"
+        if key in results:
+            continue
+        times = []
+        for k in range(a.kills):
+            servers = [Server(MODELS), Server(MODELS)]
+            try:
+                with ReplicaClient([s.target for s in servers]) as client:
+                    episode = f"kill{k}"
+                    cut = len(frames) // 2
+                    for t, c, h, q, reset, end, layout in frames[:cut]:
+                        client.score(TASK, FrameEncoder(layout).batch([episode], [t], c, h, q, resets=[reset], ends=[end]))
+                    home = client.replica_of(TASK, episode)
+                    assert home is not None
+                    servers[home].proc.send_signal(sig)
+                    servers[home].proc.wait(timeout=30)
+                    t0 = time.perf_counter()
+                    t, c, h, q, reset, end, layout = frames[cut]
+                    (r,) = client.score(TASK, FrameEncoder(layout).batch([episode], [t], c, h, q, resets=[reset], ends=[end]))
+                    times.append(time.perf_counter() - t0)
+                    assert r.error is None and client.replica_of(TASK, episode) == 1 - home
+            finally:
+                for s in servers:
+                    s.stop()
+        ms = np.array(times) * 1e3
+        results[key] = {
+            "kills": a.kills,
+            "p50_ms": round(float(np.percentile(ms, 50)), 1),
+            "p99_ms": round(float(np.percentile(ms, 99)), 1),
+            "max_ms": round(float(ms.max()), 1),
+            "failover_after_s": 1.0,
+        }
+        log(f"{key}: {results[key]}")
+        save(a.out, results)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runners", type=int, nargs="+", default=[1, 2, 4, 8])
+    p.add_argument("--steps", type=int, default=3000, help="env steps per scaling measurement")
+    p.add_argument("--kills", type=int, default=20)
+    p.add_argument("--only", choices=("scaling", "recovery"))
+    p.add_argument("--out", type=pathlib.Path, default=ROOT / "docs" / "ray-bench.json")
+    a = p.parse_args()
+    results = json.loads(a.out.read_text()) if a.out.is_file() else {}
+    results["machine"] = f"{os.cpu_count()} cores"
+    if a.only in (None, "scaling"):
+        scaling(a, results)
+    if a.only in (None, "recovery"):
+        recovery(a, results)
+    print(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
