@@ -10,16 +10,19 @@
    replica is killed (``kill -9``) or drained (SIGTERM) and the time from the kill to the
    first successful reward (on the other replica) is recorded; p50/p99 over ``--kills``.
 
-    .venv/bin/python scripts/bench_ray.py [--runners 1 2 4 8] [--steps 3000] [--kills 20] \\
+    .venv/bin/python scripts/bench_ray.py [--runners 1 2 4 8] [--steps 3000] [--repeats 3] [--kills 20] \\
         [--only scaling|recovery] [--out docs/ray-bench.json]
 
-Results are written to ``--out`` as each measurement ends (a rerun keeps the ones there).
+Results are written to ``--out`` as each part ends (a rerun keeps the recovery numbers
+there and redoes the scaling).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import logging
 import os
 import pathlib
 import signal
@@ -68,29 +71,35 @@ def collect_rate(servers: list[Server], runners: int, steps: int, address: str) 
 
 
 def scaling(a: argparse.Namespace, results: dict[str, Any]) -> None:
-    rows = results.setdefault("scaling", {})
-    for replicas in (1, 2):
-        servers = [Server(MODELS) for _ in range(replicas)]
-        try:
-            configs = [("none", 1)] if replicas == 1 else []
-            configs += [("local", n) for n in a.runners]
-            for address, n in configs:
+    """Every configuration once per repeat, interleaved (both replicas up throughout, the
+    1-replica runs using the first), the median of the repeats reported."""
+    configs = [("none", 1, 1)] + [("local", n, r) for r in (1, 2) for n in a.runners]
+    samples: dict[str, list[float]] = {}
+    servers = [Server(MODELS), Server(MODELS)]
+    try:
+        for rep in range(a.repeats):
+            for address, n, replicas in configs:
                 key = f"{'ray' if address == 'local' else 'single-process'}/{n} runners/{replicas} replicas"
-                if key in rows:
-                    continue
-                s = collect_rate(servers, n, a.steps, address)
-                rows[key] = {"address": address, "runners": n, "replicas": replicas, "env_steps_per_s": s["env_steps_per_s"]}
-                rows[key]["frames_scored"] = s["frames_scored"]
-                log(f"{key}: {s['env_steps_per_s']} env steps/s")
-                save(a.out, results)
-        finally:
-            for s in servers:
-                s.stop()
-    single = rows.get("single-process/1 runners/1 replicas")
-    ray1 = rows.get("ray/1 runners/1 replicas")
-    if single and ray1:
-        results["ray_overhead_us_per_frame"] = round(1e6 * (1 / ray1["env_steps_per_s"] - 1 / single["env_steps_per_s"]), 1)
-        save(a.out, results)
+                s = collect_rate(servers[:replicas], n, a.steps, address)
+                samples.setdefault(key, []).append(s["env_steps_per_s"])
+                log(f"repeat {rep}: {key}: {s['env_steps_per_s']} env steps/s")
+    finally:
+        for s in servers:
+            s.stop()
+    rows = {}
+    for (address, n, replicas), (key, rates) in zip(configs, samples.items(), strict=True):
+        rows[key] = {
+            "address": address,
+            "runners": n,
+            "replicas": replicas,
+            "env_steps_per_s": round(float(np.median(rates)), 1),
+            "samples": rates,
+        }
+    results["scaling"] = rows
+    results["scaling_steps"] = a.steps
+    single, ray1 = rows["single-process/1 runners/1 replicas"], rows["ray/1 runners/1 replicas"]
+    results["ray_overhead_us_per_frame"] = round(1e6 * (1 / ray1["env_steps_per_s"] - 1 / single["env_steps_per_s"]), 1)
+    save(a.out, results)
 
 
 def episode_frames() -> list:
@@ -112,15 +121,17 @@ def episode_frames() -> list:
 
 def recovery(a: argparse.Namespace, results: dict[str, Any]) -> None:
     frames = episode_frames()
-    for how, sig in (("kill -9", signal.SIGKILL), ("SIGTERM drain", signal.SIGTERM)):
-        key = f"recovery/{how}"
+    # Each failover logs a line per retry; the numbers are what this measures.
+    logging.getLogger("gordon_client").setLevel(logging.ERROR)
+    for (how, sig), after in itertools.product((("kill -9", signal.SIGKILL), ("SIGTERM drain", signal.SIGTERM)), a.failover_after):
+        key = f"recovery/{how}/failover_after {after} s"
         if key in results:
             continue
         times = []
         for k in range(a.kills):
             servers = [Server(MODELS), Server(MODELS)]
             try:
-                with ReplicaClient([s.target for s in servers]) as client:
+                with ReplicaClient([s.target for s in servers], failover_after=after) as client:
                     episode = f"kill{k}"
                     cut = len(frames) // 2
                     for t, c, h, q, reset, end, layout in frames[:cut]:
@@ -143,7 +154,7 @@ def recovery(a: argparse.Namespace, results: dict[str, Any]) -> None:
             "p50_ms": round(float(np.percentile(ms, 50)), 1),
             "p99_ms": round(float(np.percentile(ms, 99)), 1),
             "max_ms": round(float(ms.max()), 1),
-            "failover_after_s": 1.0,
+            "failover_after_s": after,
         }
         log(f"{key}: {results[key]}")
         save(a.out, results)
@@ -153,7 +164,9 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runners", type=int, nargs="+", default=[1, 2, 4, 8])
     p.add_argument("--steps", type=int, default=3000, help="env steps per scaling measurement")
+    p.add_argument("--repeats", type=int, default=3, help="rounds over the scaling configurations (median reported)")
     p.add_argument("--kills", type=int, default=20)
+    p.add_argument("--failover-after", type=float, nargs="+", default=[1.0, 0.2], help="ReplicaClient's failover_after (s)")
     p.add_argument("--only", choices=("scaling", "recovery"))
     p.add_argument("--out", type=pathlib.Path, default=ROOT / "docs" / "ray-bench.json")
     a = p.parse_args()

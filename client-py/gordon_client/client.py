@@ -435,6 +435,17 @@ class RewardClient:
             self._episodes.forget(task, (e for e, _ in failed))
         log.info("resumed %d episodes of %s on %s", len(logs), task, self.target)
 
+    def hand_over(self, task: str, episode_ids: Iterable[str]) -> list[tuple[str, _EpisodeLog]]:
+        """Stops tracking these episodes and returns their resume logs, for another client
+        (another replica) to :meth:`take_over`."""
+        return self._episodes.take(task, episode_ids)
+
+    def take_over(self, task: str, logs: list[tuple[str, _EpisodeLog]]) -> None:
+        """Tracks episodes handed over by another client and rebuilds them on this
+        client's server, so their next frames score as if they had never moved."""
+        self._episodes.adopt(task, logs)
+        self.resume_logs(task, logs)
+
     def end_episodes(self, task: str, episode_ids: Iterable[str]) -> int:
         """Ends episodes explicitly; returns how many the server held."""
         ids = list(episode_ids)

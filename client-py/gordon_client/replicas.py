@@ -177,7 +177,7 @@ class ReplicaClient:
         tasks = {t for (t, _), i in self._home.items() if i == replica} | {task}
         for t in tasks:
             ids = [e for (tt, e), i in self._home.items() if tt == t and i == replica]
-            logs = self.replicas[replica]._episodes.take(t, ids)
+            logs = self.replicas[replica].hand_over(t, ids)
             for e in ids:
                 del self._home[(t, e)]
             by_home: dict[int, list[Any]] = {}
@@ -188,8 +188,7 @@ class ReplicaClient:
             for e, lg in logs:
                 by_home.setdefault(self._home[(t, e)], []).append((e, lg))
             for home, chunk in by_home.items():
-                self.replicas[home]._episodes.adopt(t, chunk)
-                self.replicas[home].resume_logs(t, chunk)
+                self.replicas[home].take_over(t, chunk)
             self.failovers += len(ids)
         return moved
 

@@ -45,6 +45,12 @@ class _Row:
     end: bool
     subtask: int | None
 
+    @property
+    def scene(self) -> Any | None:
+        """The sub-env's scene in ``source`` (None: not published)."""
+        scenes = self.source.get("scene")
+        return None if scenes is None else scenes[self.env]
+
 
 class _ScoredByService:
     """What both wrappers hold: the client, the task, the scene extractor, episode ids."""
@@ -184,12 +190,12 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
         return [_check(r) for r in self.client.score(self.task, frames)]
 
     def _frame(self, r: _Row) -> dict[str, Any]:
-        scenes = r.source.get("scene")
-        if scenes is None or scenes[r.env] is None:
+        scene = r.scene
+        if scene is None:
             raise KeyError(
                 "vector infos have no 'scene' (or final_info['scene'] for an ended sub-env): pass scene_fn= or use envs that publish it"
             )
-        frame = {"episode": r.episode, "step": r.step, "objects": self.scene_fn({"scene": scenes[r.env]}), "reset": r.reset, "end": r.end}
+        frame = {"episode": r.episode, "step": r.step, "objects": self.scene_fn({"scene": scene}), "reset": r.reset, "end": r.end}
         if r.subtask is not None:
             frame["subtask"] = r.subtask
         return frame
@@ -225,10 +231,10 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
         """The encoder of layout ``key``, made from the row's scene the first time."""
         enc = self._encoders.get(key)
         if enc is None:
-            scenes = row.source.get("scene")
-            if scenes is None or scenes[row.env] is None:
+            scene = row.scene
+            if scene is None:
                 return None
-            layout = SceneLayout.of(scenes[row.env])
+            layout = SceneLayout.of(scene)
             if layout.key != key:
                 raise ValueError(f"scene_boxes layout {key} does not match its scene's objects ({layout.key})")
             enc = self._encoders[key] = FrameEncoder(layout)

@@ -69,15 +69,23 @@ def start_ray(address: str, num_cpus: int) -> Any:
     return ray
 
 
+def runner_cpus(a: argparse.Namespace) -> float:
+    """Each actor's CPU request: Ray places an actor only where its CPUs are free, so
+    more runners than a local instance's CPUs allow would wait forever."""
+    if a.runner_cpus is not None:
+        return float(a.runner_cpus)
+    return min(0.5, a.num_cpus / a.env_runners) if a.address == "local" else 0.5
+
+
 class RunnerPool:
     """The env runners: Ray actors (``ray`` given), or plain objects stepped in turn."""
 
-    def __init__(self, ray: Any | None, make: list[dict[str, Any]]) -> None:
+    def __init__(self, ray: Any | None, make: list[dict[str, Any]], cpus: float = 0.5) -> None:
         self.ray = ray
         if ray is None:
             self.runners: list[Any] = [EnvRunner(**kw) for kw in make]
         else:
-            remote = ray.remote(num_cpus=0.5)(EnvRunner)
+            remote = ray.remote(num_cpus=cpus)(EnvRunner)
             self.runners = [remote.remote(**kw) for kw in make]
 
     def __len__(self) -> int:
@@ -116,6 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reward", choices=("learned", "env"), default="learned", help="env: the env's own reward, no server")
     p.add_argument("--server", help="gRPC target, or ipv4:H:P1,H:P2 for replicas (--reward learned)")
     p.add_argument("--env-runners", type=int, default=2)
+    p.add_argument(
+        "--runner-cpus",
+        type=float,
+        help="Ray CPUs per runner actor (default 0.5; on a local instance at most --num-cpus / --env-runners, so all fit)",
+    )
     p.add_argument("--steps", type=int, default=20_000, help="env steps, all runners together")
     p.add_argument("--rollout", type=int, default=25, help="env steps per runner per round")
     p.add_argument("--utd", type=float, default=0.25, help="gradient steps per env step (0: collect only)")
@@ -156,6 +169,7 @@ def main(argv: list[str] | None = None) -> int:
                 }
                 for k in range(a.env_runners)
             ],
+            runner_cpus(a),
         )
         env = SpacesEnv(*runners.spaces())
         if resume is None:

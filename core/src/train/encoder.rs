@@ -13,7 +13,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use super::classifier::{detection_noise, displaced_goals};
-use super::progress::{DisplacedRows, ProgressPairs, SegmentProgress};
+use super::progress::{
+    embedding_distance, segments_progress, DisplacedRows, ProgressPairs, SegmentProgress,
+};
 use super::{Segment, Stage};
 use crate::activity::EpisodeActivity;
 use crate::augment::noisy_frames;
@@ -335,9 +337,7 @@ impl DisplacedGoals {
             .forward(GraphInput::from_batch(&self.batch, dev))
             .embedding;
         let [goal, moved, start]: [Tensor<2>; 3] = z.chunk(3, 0).try_into().expect("3 chunks");
-        let dist = |a: Tensor<2>, b: Tensor<2>| {
-            (a - b).powf_scalar(2.0).sum_dim(1).add_scalar(1e-12).sqrt()
-        };
+        let dist = embedding_distance;
         let unit = dist(start, goal.clone()).detach();
         (unit.mul_scalar(cfg.augment.encoder_margin) - dist(moved, goal))
             .clamp_min(0.0)
@@ -347,7 +347,11 @@ impl DisplacedGoals {
 
 /// Displaced goal frames with their progress, for the progress ordering
 /// (`augment.progress_displaced` copies per segment; `None` when 0, then no RNG draw).
-fn displaced_rows(stage: &Stage, rng: &mut ChaCha8Rng) -> Option<DisplacedRows> {
+fn displaced_rows(
+    stage: &Stage,
+    progress: &[Option<SegmentProgress>],
+    rng: &mut ChaCha8Rng,
+) -> Option<DisplacedRows> {
     let (spec, cfg) = (stage.spec, stage.cfg);
     if cfg.augment.encoder_progress == 0 || cfg.augment.progress_displaced == 0 {
         return None;
@@ -366,7 +370,7 @@ fn displaced_rows(stage: &Stage, rng: &mut ChaCha8Rng) -> Option<DisplacedRows> 
     };
     for (k, (frames, _)) in displaced_goals(stage.train, &copies, rng) {
         let seg = &stage.train[k];
-        let Some(progress) = SegmentProgress::of(seg, cfg.augment.manipulated_move) else {
+        let Some(progress) = &progress[k] else {
             continue;
         };
         let views: Vec<&[ObjectBox]> = frames.iter().map(Vec::as_slice).collect();
@@ -496,8 +500,13 @@ pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncod
     let (mut losses, mut means) = (Vec::new(), LossMeans::default());
     let mut batch = training_batch(spec, cfg);
     let mut pool = DisplacedGoals::new(stage, &sampler, rng);
-    let rows = displaced_rows(stage, rng);
-    let mut pairs = ProgressPairs::new(stage.train, cfg, training_batch(spec, cfg), rows);
+    let progress = if cfg.augment.encoder_progress > 0 {
+        segments_progress(stage.train, cfg.augment.manipulated_move)
+    } else {
+        vec![]
+    };
+    let rows = displaced_rows(stage, &progress, rng);
+    let mut pairs = ProgressPairs::new(stage.train, progress, cfg, training_batch(spec, cfg), rows);
     let demo_graphs: Vec<&GraphBatch> = sampler.prepared.iter().map(|(p, _)| &p.graphs).collect();
     for step in 1..=stage.steps {
         let targets = sampler.sample(stage, &mut batch, rng);

@@ -40,6 +40,20 @@ pub(super) struct SegmentProgress {
     moved: Vec<String>,
 }
 
+/// Each segment's progress (`None` where nothing moved), computed once for the ordering
+/// and for the displaced rows placed in it.
+pub(super) fn segments_progress(segs: &[Segment], min_move: f32) -> Vec<Option<SegmentProgress>> {
+    segs.iter()
+        .map(|s| SegmentProgress::of(s, min_move))
+        .collect()
+}
+
+/// Euclidean distance between the rows of two `[n, d]` embeddings, `[n, 1]` (with a floor
+/// inside the root so that its gradient stays finite at 0).
+pub(super) fn embedding_distance(a: Tensor<2>, b: Tensor<2>) -> Tensor<2> {
+    (a - b).powf_scalar(2.0).sum_dim(1).add_scalar(1e-12).sqrt()
+}
+
 impl SegmentProgress {
     /// `None` when nothing moved.
     pub fn of(seg: &Segment, min_move: f32) -> Option<Self> {
@@ -92,8 +106,10 @@ pub(super) struct ProgressPairs<'p> {
 
 impl<'p> ProgressPairs<'p> {
     /// `None` when the term is off (then no RNG draw) or no segment moved an object.
+    /// `progress`: [`segments_progress`] of `segs`.
     pub fn new(
         segs: &'p [Segment<'p>],
+        progress: Vec<Option<SegmentProgress>>,
         cfg: &TrainConfig,
         batch: GraphBatch,
         displaced: Option<DisplacedRows>,
@@ -103,9 +119,10 @@ impl<'p> ProgressPairs<'p> {
         }
         let segments: Vec<_> = segs
             .iter()
+            .zip(progress)
             .enumerate()
-            .filter_map(|(k, s)| {
-                let p = SegmentProgress::of(s, cfg.augment.manipulated_move)?;
+            .filter_map(|(k, (s, p))| {
+                let p = p?;
                 let rows = displaced.as_ref().map_or(vec![], |d| {
                     (0..d.segment.len())
                         .filter(|&r| d.segment[r] == k)
@@ -190,9 +207,7 @@ impl<'p> ProgressPairs<'p> {
             .forward(GraphInput::from_batch(&self.batch, dev))
             .embedding;
         let [goal, start, a, b]: [Tensor<2>; 4] = z.chunk(4, 0).try_into().expect("4 chunks");
-        let dist = |x: Tensor<2>, y: Tensor<2>| {
-            (x - y).powf_scalar(2.0).sum_dim(1).add_scalar(1e-12).sqrt()
-        };
+        let dist = embedding_distance;
         // In units of the start's distance, so that the term does not grow with the
         // embedding's scale.
         let unit = dist(start, goal.clone()).detach().clamp_min(1e-6);
