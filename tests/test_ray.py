@@ -23,13 +23,13 @@ TASK = "stub-place1"
 FRAMES = rf'gordon_frames_scored_total\{{task="{TASK}",version="1"\}}'
 
 
-def ray_train(a: Server, b: Server, out, steps: int) -> subprocess.Popen:
+def ray_train(a: Server, b: Server, out, steps: int, *more: str) -> subprocess.Popen:
     cmd = [
         sys.executable, "-m", "gordon_client.ray.train", "--address", "local", "--num-cpus", "2",
         "--env", "gordon/StubPlace1-v0", "--task", TASK, "--server", f"ipv4:{a.target},{b.target}",
         "--env-runners", "4", "--steps", str(steps), "--rollout", "10", "--learning-starts", "200",
         "--batch-size", "64", "--net", "32", "32", "--max-episode-steps", "25", "--checkpoint-every", "0",
-        "--out", str(out),
+        "--out", str(out), *more,
     ]  # fmt: skip
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -43,7 +43,8 @@ def finish(proc: subprocess.Popen) -> dict:
 def test_four_env_runners_over_two_replicas_score_every_frame_once(tmp_path):
     a, b = Server(MODELS), Server(MODELS)
     try:
-        summary = finish(ray_train(a, b, tmp_path / "run", 400))
+        # --overlap: each round is stepped while the learner trains on the previous one.
+        summary = finish(ray_train(a, b, tmp_path / "run", 400, "--overlap"))
         on_a, on_b = a.metric(FRAMES), b.metric(FRAMES)
     finally:
         a.stop()

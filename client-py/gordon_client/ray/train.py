@@ -12,6 +12,8 @@ also run without Ray, and the reward path (``LearnedReward`` over a ``RewardClie
 ``ReplicaClient``) is the one the rest of the project tests. Each round, the learner
 broadcasts its actor's weights, every runner collects ``--rollout`` steps with them, the
 learner adds the transitions to its buffer and takes ``utd × new steps`` gradient steps.
+With ``--overlap`` the next round is started before those gradient steps, so stepping and
+learning run at once (on other cores), the runners' policy one round older.
 
 ``--address local`` starts a Ray instance on 127.0.0.1 with ``--num-cpus``; ``auto`` joins
 a running cluster; ``none`` runs the runners in this process, one after the other, without
@@ -95,13 +97,21 @@ class RunnerPool:
         r = self.runners[0]
         return r.spaces() if self.ray is None else self.ray.get(r.spaces.remote())
 
-    def collect(self, actor: Any, steps: int) -> list[Any]:
-        """Every runner's ``steps`` steps with the actor's weights (None: random actions)."""
+    def start(self, actor: Any, steps: int) -> Any:
+        """Starts a round: every runner's ``steps`` steps with the actor's weights as they
+        are now (None: random actions); :meth:`wait` returns its batches."""
         if self.ray is None:
-            weights = None if actor is None else actor.state_dict()
-            return [r.collect(weights, steps) for r in self.runners]
+            # Copies: the learner may train before the round is stepped (in wait).
+            weights = None if actor is None else {k: v.detach().clone() for k, v in actor.state_dict().items()}
+            return (weights, steps)
         weights = None if actor is None else self.ray.put({k: v.cpu() for k, v in actor.state_dict().items()})
-        return self.ray.get([r.collect.remote(weights, steps) for r in self.runners])
+        return [r.collect.remote(weights, steps) for r in self.runners]
+
+    def wait(self, round_: Any) -> list[Any]:
+        if self.ray is None:
+            weights, steps = round_
+            return [r.collect(weights, steps) for r in self.runners]
+        return self.ray.get(round_)
 
     def close(self) -> None:
         if self.ray is None:
@@ -133,6 +143,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rollout", type=int, default=25, help="env steps per runner per round")
     p.add_argument("--utd", type=float, default=0.25, help="gradient steps per env step (0: collect only)")
     p.add_argument("--learning-starts", type=int, default=500)
+    p.add_argument(
+        "--overlap",
+        action="store_true",
+        help="the runners step the next round while the learner trains (with the weights from before that training)",
+    )
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--net", type=int, nargs="+", default=[256, 256])
     p.add_argument("--gamma", type=float, default=0.8)
@@ -219,10 +234,15 @@ def learn(a: argparse.Namespace, runners: RunnerPool, model: Any, logged: int) -
     warmed: tuple[int, float] | None = None
     next_checkpoint = (start // a.checkpoint_every + 1) * a.checkpoint_every if a.checkpoint_every else None
     bar = tqdm(total=a.steps, initial=start, desc=f"ray SAC {a.env}", unit="step")
-    while model.num_timesteps < a.steps:
-        per = min(a.rollout, max((a.steps - model.num_timesteps) // len(runners), 1))
-        warm = model.num_timesteps < a.learning_starts
-        batches = runners.collect(None if warm else model.policy.actor, per)
+
+    def round_at(done: int) -> Any:
+        per = min(a.rollout, max((a.steps - done) // len(runners), 1))
+        return runners.start(None if done < a.learning_starts else model.policy.actor, per)
+
+    pending = round_at(start) if start < a.steps else None
+    while pending is not None:
+        batches = runners.wait(pending)
+        pending = None
         for k, b in enumerate(batches):
             add(model, b)
             frames[k] = b.frames_scored
@@ -247,12 +267,18 @@ def learn(a: argparse.Namespace, runners: RunnerPool, model: Any, logged: int) -
         if warmed is None:
             # Rate from here: the first round also waits for the runners' start-up.
             warmed = (int(model.num_timesteps), time.perf_counter())
+        more = model.num_timesteps < a.steps
+        if more and a.overlap:
+            # The runners step the next round while the learner trains on this one.
+            pending = round_at(int(model.num_timesteps))
         if a.utd > 0 and model.num_timesteps >= a.learning_starts and model.replay_buffer.size() >= a.batch_size:
             model.train(gradient_steps=max(int(round(a.utd * steps)), 1), batch_size=a.batch_size)
             model.logger.dump(model.num_timesteps)
         if next_checkpoint is not None and model.num_timesteps >= next_checkpoint:
             save_checkpoint(model, a.out)
             next_checkpoint += a.checkpoint_every
+        if more and pending is None:
+            pending = round_at(int(model.num_timesteps))
     bar.close()
     f.close()
     end = time.perf_counter()
