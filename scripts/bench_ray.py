@@ -6,12 +6,16 @@
    (``--address none``, 1 runner) for the per-frame overhead Ray adds. The runners step
    the policy's sampled actions with no learning (``--utd 0``) so that what is measured is
    env + policy + reward service + Ray, not SAC's updates.
-2. ``recovery``: a ReplicaClient over two replicas scoring one episode frame by frame; its
+2. ``sac``: ``gordon_client.ray.train`` on a ManiSkill3 task (``--sac-env``, learned reward
+   from the bundled model) while SAC learns, with and without ``--overlap`` (the runners
+   step the next round while the learner trains), for each ``--sac-utd``; side by side,
+   interleaved, median of ``--repeats``.
+3. ``recovery``: a ReplicaClient over two replicas scoring one episode frame by frame; its
    replica is killed (``kill -9``) or drained (SIGTERM) and the time from the kill to the
    first successful reward (on the other replica) is recorded; p50/p99 over ``--kills``.
 
     .venv/bin/python scripts/bench_ray.py [--runners 1 2 4 8] [--steps 3000] [--repeats 3] [--kills 20] \\
-        [--only scaling|recovery] [--out docs/ray-bench.json]
+        [--only scaling|sac|recovery] [--out docs/ray-bench.json]
 
 Results are written to ``--out`` as each part ends (a rerun keeps the recovery numbers
 there and redoes the scaling).
@@ -102,6 +106,39 @@ def scaling(a: argparse.Namespace, results: dict[str, Any]) -> None:
     save(a.out, results)
 
 
+def sac(a: argparse.Namespace, results: dict[str, Any]) -> None:
+    from gordon_client.maniskill.envs import task_name
+
+    configs = [(utd, overlap) for utd in a.sac_utd for overlap in (False, True)]
+    samples: dict[tuple[float, bool], list[float]] = {}
+    with Server(MODELS) as server:
+        for rep in range(a.repeats):
+            for utd, overlap in configs:
+                with tempfile.TemporaryDirectory() as out:
+                    cmd = [
+                        sys.executable, "-m", "gordon_client.ray.train", "--address", "local", "--num-cpus", "2",
+                        "--env", a.sac_env, "--task", task_name(a.sac_env), "--server", server.target,
+                        "--env-runners", str(a.sac_runners), "--steps", str(a.sac_steps), "--rollout", "50",
+                        "--utd", str(utd), "--learning-starts", "500", "--batch-size", "256", "--net", "256", "256", "256",
+                        "--max-episode-steps", "50", "--checkpoint-every", "0", "--out", out,
+                    ] + (["--overlap"] if overlap else [])  # fmt: skip
+                    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
+                    if run.returncode != 0:
+                        raise RuntimeError(run.stderr[-3000:])
+                    rate = json.loads(run.stdout.strip().splitlines()[-1])["env_steps_per_s"]
+                samples.setdefault((utd, overlap), []).append(rate)
+                log(f"repeat {rep}: {a.sac_env} UTD {utd} overlap {overlap}: {rate} env steps/s")
+    results["sac"] = {
+        f"{a.sac_env}/{a.sac_runners} runners/UTD {utd}/{'overlap' if overlap else 'in turn'}": {
+            "env_steps_per_s": round(float(np.median(rates)), 1),
+            "samples": rates,
+        }
+        for (utd, overlap), rates in samples.items()
+    }
+    results["sac_steps"] = a.sac_steps
+    save(a.out, results)
+
+
 def episode_frames() -> list:
     """One StubPlace3 demonstration, encoded frame by frame (one frame per request)."""
     import gymnasium as gym
@@ -167,13 +204,19 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=3, help="rounds over the scaling configurations (median reported)")
     p.add_argument("--kills", type=int, default=20)
     p.add_argument("--failover-after", type=float, nargs="+", default=[1.0, 0.2], help="ReplicaClient's failover_after (s)")
-    p.add_argument("--only", choices=("scaling", "recovery"))
+    p.add_argument("--only", choices=("scaling", "sac", "recovery"))
+    p.add_argument("--sac-env", default="PushCube-v1")
+    p.add_argument("--sac-runners", type=int, default=2)
+    p.add_argument("--sac-steps", type=int, default=4000)
+    p.add_argument("--sac-utd", type=float, nargs="+", default=[0.25, 0.125])
     p.add_argument("--out", type=pathlib.Path, default=ROOT / "docs" / "ray-bench.json")
     a = p.parse_args()
     results = json.loads(a.out.read_text()) if a.out.is_file() else {}
     results["machine"] = f"{os.cpu_count()} cores"
     if a.only in (None, "scaling"):
         scaling(a, results)
+    if a.only in (None, "sac"):
+        sac(a, results)
     if a.only in (None, "recovery"):
         recovery(a, results)
     print(json.dumps(results, indent=2))
