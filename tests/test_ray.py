@@ -81,3 +81,18 @@ def test_a_replica_killed_mid_run_the_run_finishes_on_the_other(tmp_path):
     # Every frame was answered once (the client counts answers), none lost, none twice.
     assert summary["frames_scored"] == 600 + 4 + summary["episodes"]
     assert on_b > summary["frames_scored"] / 2  # B took over A's episodes
+
+
+@pytest.mark.parametrize(
+    ("address", "runners", "asked", "cpus"),
+    [("local", 2, None, 0.5), ("local", 8, None, 0.25), ("auto", 8, None, 0.5), ("local", 8, 1.0, 1.0)],
+)
+def test_runner_actors_ask_for_cpus_a_local_instance_can_place(address, runners, asked, cpus):
+    """More runners than a 2-CPU local instance fits at 0.5 CPU each would never be placed
+    (the run hangs): locally each asks for at most num_cpus / runners."""
+    import argparse
+
+    from gordon_client.ray.train import runner_cpus
+
+    a = argparse.Namespace(address=address, num_cpus=2, env_runners=runners, runner_cpus=asked)
+    assert runner_cpus(a) == cpus

@@ -127,3 +127,21 @@ def test_ray_tasks_run_the_grid_and_a_killed_run_resumes_from_its_checkpoint(tmp
     # The episode log: the rows up to the checkpoint kept, then the resumed run's, in order.
     steps = [int(line.split(",")[1]) for line in (victim / "episodes.csv").read_text().splitlines()[1:]]
     assert steps == sorted(steps) and steps[-1] < 1500
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"seed": [0]}, "unknown grid fields ['seed']"),
+        ({"server": None}, "server: a grid with learned-reward runs needs"),
+        ({"rewards": ["learned", "oracle"]}, "rewards: ['oracle'] not in"),
+    ],
+)
+def test_a_bad_grid_config_is_refused_naming_the_field(tmp_path, change, message):
+    cfg = {"out": str(tmp_path / "grid"), "envs": [ENV], "seeds": [0], "steps": 10, "server": "127.0.0.1:1", **change}
+    cfg = {k: v for k, v in cfg.items() if v is not None}
+    path = tmp_path / "grid.json"
+    path.write_text(json.dumps(cfg))
+    run = subprocess.run([sys.executable, "-m", "gordon_client.ray.grid", "--config", str(path)], capture_output=True, text=True)
+    assert run.returncode == 2 and message in run.stderr, run.stderr
+    assert not (tmp_path / "grid").exists()
