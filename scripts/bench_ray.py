@@ -59,6 +59,14 @@ def save(out: pathlib.Path, results: dict[str, Any]) -> None:
     out.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
 
 
+def ray_train(cmd: list[str]) -> dict[str, Any]:
+    """Runs a ``gordon_client.ray.train`` command; its summary (the last stdout line)."""
+    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
+    if run.returncode != 0:
+        raise RuntimeError(run.stderr[-3000:])
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
 def collect_rate(servers: list[Server], runners: int, steps: int, address: str) -> dict[str, Any]:
     target = "ipv4:" + ",".join(s.target for s in servers) if len(servers) > 1 else servers[0].target
     with tempfile.TemporaryDirectory() as out:
@@ -68,10 +76,7 @@ def collect_rate(servers: list[Server], runners: int, steps: int, address: str) 
             "--rollout", "50", "--utd", "0", "--learning-starts", "0", "--net", "256", "256",
             "--checkpoint-every", "0", "--out", out,
         ]  # fmt: skip
-        run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
-        if run.returncode != 0:
-            raise RuntimeError(run.stderr[-3000:])
-        return json.loads(run.stdout.strip().splitlines()[-1])
+        return ray_train(cmd)
 
 
 def scaling(a: argparse.Namespace, results: dict[str, Any]) -> None:
@@ -122,10 +127,7 @@ def sac(a: argparse.Namespace, results: dict[str, Any]) -> None:
                         "--utd", str(utd), "--learning-starts", "500", "--batch-size", "256", "--net", "256", "256", "256",
                         "--max-episode-steps", "50", "--checkpoint-every", "0", "--out", out,
                     ] + (["--overlap"] if overlap else [])  # fmt: skip
-                    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
-                    if run.returncode != 0:
-                        raise RuntimeError(run.stderr[-3000:])
-                    rate = json.loads(run.stdout.strip().splitlines()[-1])["env_steps_per_s"]
+                    rate = ray_train(cmd)["env_steps_per_s"]
                 samples.setdefault((utd, overlap), []).append(rate)
                 log(f"repeat {rep}: {a.sac_env} UTD {utd} overlap {overlap}: {rate} env steps/s")
     results["sac"] = {

@@ -123,6 +123,10 @@ class Run:
     seed: int
     dir: pathlib.Path
 
+    def entry(self) -> dict[str, Any]:
+        """What names the run in the grid summary."""
+        return {"env": self.env, "reward": self.reward, "seed": self.seed, "dir": str(self.dir), "attempts": 0}
+
 
 def run_dir(out: pathlib.Path, env_id: str, reward: str, seed: int) -> pathlib.Path:
     return out / env_id.replace("/", "_") / reward / f"seed{seed}"
@@ -147,7 +151,7 @@ def execute(cmd: list[str], run: Run, steps: int, retries: int) -> dict[str, Any
     ``retries`` times after a failure. Never raises: a run that keeps failing is reported
     as failed, with the tail of its log, and the rest of the grid goes on."""
     run.dir.mkdir(parents=True, exist_ok=True)
-    result: dict[str, Any] = {"env": run.env, "reward": run.reward, "seed": run.seed, "dir": str(run.dir), "attempts": 0}
+    result = run.entry()
     done = summary_of(run.dir)
     rc = 0
     while done is None or done["env_steps"] < steps:
@@ -186,7 +190,7 @@ def collect(grid: Grid) -> dict[str, Any]:
     ``summary.json`` is reported as not run)."""
     runs = []
     for run in grid.runs():
-        entry: dict[str, Any] = {"env": run.env, "reward": run.reward, "seed": run.seed, "dir": str(run.dir), "attempts": 0}
+        entry = run.entry()
         done = summary_of(run.dir)
         runs.append({**entry, **outcome(run, done)} if done is not None else {**entry, "status": "not run", "rc": None})
     return write_summary(grid, runs)
@@ -238,17 +242,19 @@ def run_grid(grid: Grid, address: str = "none", num_cpus: int = 2) -> dict[str, 
     try:
         # Ray retries a task whose worker process dies; execute() retries a failed trainer.
         task = ray.remote(num_cpus=grid.cpus_per_run, max_retries=grid.retries)(execute)
-        pending = {task.remote(cmd, run, grid.steps, grid.retries): run for run, cmd in todo}
+        # Each result goes to its run's place in the grid, whatever order they end in.
+        pending = {task.remote(cmd, run, grid.steps, grid.retries): k for k, (run, cmd) in enumerate(todo)}
+        ended: list[dict[str, Any] | None] = [None] * len(todo)
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
-            run = pending.pop(ready[0])
-            runs.append(ray.get(ready[0]))
-            log(f"{run.env} {run.reward} seed {run.seed}: {runs[-1]['status']} ({len(pending)} to go)")
+            k = pending.pop(ready[0])
+            run, result = todo[k][0], ray.get(ready[0])
+            ended[k] = result
+            log(f"{run.env} {run.reward} seed {run.seed}: {result['status']} ({len(pending)} to go)")
+            runs = [r for r in ended if r is not None]
             write_summary(grid, runs)
     finally:
         ray.shutdown()
-    order = {(r.env, r.reward, r.seed): k for k, (r, _) in enumerate(todo)}
-    runs.sort(key=lambda r: order[(r["env"], r["reward"], r["seed"])])
     return write_summary(grid, runs)
 
 

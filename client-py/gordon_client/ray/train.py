@@ -35,6 +35,7 @@ import json
 import pathlib
 import sys
 import time
+from collections import deque
 from typing import Any
 
 import gymnasium as gym
@@ -229,7 +230,7 @@ def learn(a: argparse.Namespace, runners: RunnerPool, model: Any, logged: int) -
     if new:
         w.writerow(EPISODE_FIELDS)
     episodes, frames, t0 = logged, [0] * len(runners), time.perf_counter()
-    recent: list[bool] = []
+    recent: deque[bool] = deque(maxlen=RECENT)
     start = int(model.num_timesteps)
     warmed: tuple[int, float] | None = None
     next_checkpoint = (start // a.checkpoint_every + 1) * a.checkpoint_every if a.checkpoint_every else None
@@ -259,7 +260,7 @@ def learn(a: argparse.Namespace, runners: RunnerPool, model: Any, logged: int) -
                     ]
                 )
                 episodes += 1
-                recent = (recent + [bool(ep["success"])])[-RECENT:]
+                recent.append(bool(ep["success"]))
         f.flush()
         steps = sum(len(b.rewards) for b in batches)
         model.num_timesteps += steps
