@@ -6,6 +6,7 @@ use burn::optim::AdamConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::activity::ActivityConfig;
+use crate::approach::ApproachSettings;
 use crate::discovery::DiscoveryConfig;
 use crate::loss::{ReconWeights, TccVariant};
 use crate::scene::GraphFeatures;
@@ -186,6 +187,8 @@ pub struct TrainConfig {
     /// same); `false` pads every graph to the task's node budget, as serving does, and is
     /// there to measure the difference (BENCHMARKS).
     pub compact_batches: bool,
+    /// The approach term (`crate::approach`; off by default).
+    pub approach: ApproachSettings,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -222,6 +225,7 @@ impl Default for TrainConfig {
             discovery: DiscoveryConfig::default(),
             subtask_steps: None,
             compact_batches: true,
+            approach: ApproachSettings::default(),
         }
     }
 }
@@ -288,7 +292,7 @@ impl TrainConfig {
         if self.activity.average == 0 {
             return Err("activity.average must be >= 1".into());
         }
-        Ok(())
+        self.approach.validate()
     }
 }
 

@@ -20,7 +20,7 @@ pub use crate::dataset::without_robot_flags;
 use crate::dataset::{Dataset, Episode};
 use crate::metrics::discrimination;
 use crate::noise::DetectionNoise;
-use crate::reward::{self, RewardModel};
+use crate::reward::RewardModel;
 use crate::scene::SceneSpec;
 use crate::train::{train_model, TrainError, TrainReport};
 
@@ -111,13 +111,13 @@ pub fn discrimination_of(
     }
 }
 
-/// Dense reward `−s·‖z − z_g‖` of every frame, as `gordon profile` computes it.
+/// Dense reward `−s·‖z − z_g‖` (plus the approach term) of every frame, as `gordon profile` computes it.
 pub fn dense_reward(model: &RewardModel, ep: &Episode) -> Vec<f64> {
     let s = model.params.distance_scale;
     model
         .score_episode(ep)
         .iter()
-        .map(|x| reward::dense_reward(s, x.distance) as f64)
+        .map(|x| x.dense(s) as f64)
         .collect()
 }
 

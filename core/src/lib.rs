@@ -5,6 +5,7 @@
 //! versioned model bundle; the evaluation harness (detection noise, the GraphIRL baseline, ρ). Nothing here knows about gRPC; the service crate builds on it.
 
 pub mod activity;
+pub mod approach;
 pub mod augment;
 pub mod baseline;
 pub mod bundle;

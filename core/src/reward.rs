@@ -6,6 +6,7 @@ use burn::tensor::activation::sigmoid;
 use burn::tensor::Device;
 
 use crate::activity::{ActivityConfig, EpisodeActivity};
+use crate::approach::Approach;
 use crate::dataset::ObjectBox;
 use crate::fast::{self, FastClassifier, FastEncoder};
 use crate::model::{GoalClassifier, GraphEncoder, GraphInput};
@@ -40,6 +41,9 @@ pub struct RewardParams {
     pub threshold_rule: String,
     /// Goal fraction `q` used to label the classifier.
     pub goal_fraction: f32,
+    /// The approach term of this stage (`crate::approach`); none: the paper's reward.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub approach: Option<Approach>,
 }
 
 /// One frame's scores.
@@ -50,6 +54,15 @@ pub struct FrameScore {
     pub distance: f32,
     pub goal_prob: f32,
     pub goal: bool,
+    /// The approach term's share of `reward` (0 without one; ≤ 0).
+    pub approach: f32,
+}
+
+impl FrameScore {
+    /// The dense part of `reward`, without the goal bonus: `−s·d` plus the approach term.
+    pub fn dense(&self, scale: f32) -> f32 {
+        dense_reward(scale, self.distance) + self.approach
+    }
 }
 
 /// A frozen encoder, goal embedding and classifier on the inference device.
@@ -118,18 +131,35 @@ impl RewardModel {
         flat.chunks(d).map(|c| c.to_vec()).collect()
     }
 
-    /// One frame's score from its embedding and goal probability (both scoring paths).
-    fn frame_score(&self, z: &[f32], goal_prob: f32) -> FrameScore {
+    /// One frame's score from its embedding, goal probability and approach term (both
+    /// scoring paths).
+    fn frame_score(&self, z: &[f32], goal_prob: f32, approach: f32) -> FrameScore {
         let distance = l2(z, &self.goal_embedding);
         let goal = goal_prob >= self.params.goal_threshold;
         let reward = dense_reward(self.params.distance_scale, distance)
+            + approach
             + if goal { self.params.beta } else { 0.0 };
         FrameScore {
             reward,
             distance,
             goal_prob,
             goal,
+            approach,
         }
+    }
+
+    /// The approach term of each row of `batch` (0 without one).
+    fn approach_terms<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = f32> + 'b {
+        let w = batch.reach_width;
+        let term = self
+            .params
+            .approach
+            .as_ref()
+            .and_then(|a| Some((a, self.scene.slot(&a.object).filter(|_| w > 0)?)));
+        (0..batch.len).map(move |row| match term {
+            Some((a, slot)) => a.term(batch.reach[row * w + slot]),
+            None => 0.0,
+        })
     }
 
     /// Scores a batch in one forward pass.
@@ -149,7 +179,8 @@ impl RewardModel {
         let flat = z.into_data().try_to_vec::<f32>().expect("f32 embeddings");
         flat.chunks(d)
             .zip(probs)
-            .map(|(z, goal_prob)| self.frame_score(z, goal_prob))
+            .zip(self.approach_terms(batch))
+            .map(|((z, goal_prob), a)| self.frame_score(z, goal_prob, a))
             .collect()
     }
 
@@ -178,7 +209,8 @@ impl RewardModel {
         out.extend(
             z.chunks(d)
                 .zip(&probs)
-                .map(|(z, &goal_prob)| self.frame_score(z, goal_prob)),
+                .zip(self.approach_terms(batch))
+                .map(|((z, &goal_prob), a)| self.frame_score(z, goal_prob, a)),
         );
         scratch.z = z;
         scratch.probs = probs;

@@ -15,6 +15,7 @@ use std::collections::HashMap;
 
 use serde::{Deserialize, Serialize};
 
+use crate::approach;
 use crate::geometry::{self, OrientedBox};
 pub use crate::object::{clip, validate_objects, FieldError, ObjectBox, UNIT_TOLERANCE};
 
@@ -115,6 +116,10 @@ pub struct SceneSpec {
     /// absolute positions).
     #[serde(default)]
     pub graph: GraphFeatures,
+    /// The robot node the approach term measures from (`crate::approach`): every frame
+    /// must carry it. Absent when no stage has the term.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub effector: Option<String>,
     #[serde(skip)]
     class_index: HashMap<String, usize>,
     #[serde(skip)]
@@ -138,6 +143,7 @@ impl SceneSpec {
             origin,
             scale,
             graph: GraphFeatures::default(),
+            effector: None,
             class_index: HashMap::new(),
             slot_index: HashMap::new(),
         };
@@ -254,6 +260,17 @@ impl SceneSpec {
             ));
         }
         validate_objects(objects, Some(self.box_dim))?;
+        if let Some(e) = &self.effector {
+            if !objects.iter().any(|o| o.robot && &o.id == e) {
+                return Err(FieldError::new(
+                    "objects",
+                    format!(
+                        "no robot object with id '{}': the model's approach term measures from it",
+                        clip(e)
+                    ),
+                ));
+            }
+        }
         for (i, o) in objects.iter().enumerate() {
             if self.class_id(&o.class).is_none() {
                 return Err(FieldError::new(
@@ -312,6 +329,11 @@ pub struct GraphBatch {
     pub slots: Vec<i64>,
     /// Robot objects left out and the others packed to the front (see [`Self::compact`]).
     pub compact: bool,
+    /// `[B, S]` centre distance from the spec's effector to each reconstruction slot's
+    /// object (`NaN` where the frame lacks it); `S` = [`Self::reach_width`], 0 without an
+    /// effector. Read by the approach term, never by the encoder.
+    pub reach: Vec<f32>,
+    pub reach_width: usize,
 }
 
 impl GraphBatch {
@@ -320,6 +342,11 @@ impl GraphBatch {
             nodes: spec.max_objects,
             box_dim: spec.box_dim,
             edge_width: spec.edge_width(),
+            reach_width: if spec.effector.is_some() {
+                spec.slots.len()
+            } else {
+                0
+            },
             ..Default::default()
         }
     }
@@ -344,6 +371,7 @@ impl GraphBatch {
         self.node_mask.clear();
         self.pool_weight.clear();
         self.slots.clear();
+        self.reach.clear();
     }
 
     /// Appends one checked frame (`spec.check` passed). `active[i]` is object i's activity.
@@ -416,7 +444,25 @@ impl GraphBatch {
                 edge_features(a, b, spec.graph.edges, inv, &mut self.edges[e..e + ew]);
             }
         }
+        self.push_reach(spec, objects);
         self.len += 1;
+    }
+
+    /// The frame's row of [`Self::reach`].
+    fn push_reach(&mut self, spec: &SceneSpec, objects: &[ObjectBox]) {
+        let base = self.reach.len();
+        self.reach.resize(base + self.reach_width, f32::NAN);
+        let Some(e) = spec.effector.as_ref() else {
+            return;
+        };
+        let Some(effector) = objects.iter().find(|o| o.robot && &o.id == e) else {
+            return;
+        };
+        for o in objects.iter().filter(|o| !o.robot) {
+            if let Some(s) = spec.slot(&o.id) {
+                self.reach[base + s] = approach::centre_distance(effector, o);
+            }
+        }
     }
 }
 
@@ -482,6 +528,10 @@ impl GraphBatch {
             .extend_from_slice(&other.geometry[row * n * g..(row + 1) * n * g]);
         self.edges
             .extend_from_slice(&other.edges[row * e..(row + 1) * e]);
+        let w = other.reach_width;
+        self.reach_width = w;
+        self.reach
+            .extend_from_slice(&other.reach[row * w..(row + 1) * w]);
         self.len += 1;
     }
 }

@@ -9,6 +9,7 @@ use burn::store::ModuleSnapshot;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::TensorData;
 use gordon_core::activity::ActivityConfig;
+use gordon_core::approach::Approach;
 use gordon_core::fast::{FastClassifier, FastEncoder, Isa, Scratch};
 use gordon_core::model::{
     GoalClassifier, GoalClassifierConfig, GraphEncoder, GraphEncoderConfig, GraphInput,
@@ -403,6 +404,10 @@ fn compact_batches_embed_as_full_ones() {
 }
 
 fn reward_model(m: Model) -> RewardModel {
+    reward_model_with(m, None)
+}
+
+fn reward_model_with(m: Model, approach: Option<Approach>) -> RewardModel {
     let mut rng = ChaCha8Rng::seed_from_u64(99);
     let d = FastEncoder::new(&m.encoder, m.encoder.heads()).embedding_dim();
     let goal: Vec<f32> = (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -412,6 +417,7 @@ fn reward_model(m: Model) -> RewardModel {
         goal_threshold: 0.5,
         threshold_rule: "test".into(),
         goal_fraction: 0.1,
+        approach,
     };
     RewardModel::new(
         m.spec,
@@ -469,6 +475,44 @@ fn score_fast_matches_score() {
     // Empty batch: empty output.
     rm.score_fast(&GraphBatch::new(&rm.scene), &mut scratch, &mut got);
     assert!(got.is_empty());
+}
+
+#[test]
+fn score_fast_matches_score_with_the_approach_term() {
+    let mut m = model(3, 12, 128, 3, 4, 32, 21);
+    // o0 is a robot object in some frames (the effector), o1 an object in others.
+    m.spec.effector = Some("o0".into());
+    let approach = Approach {
+        object: "o1".into(),
+        contact: 0.2,
+        start: 1.5,
+        weight: 0.5,
+    };
+    let rm = reward_model_with(m, Some(approach.clone()));
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let b = batch(&mut rng, &rm.scene, 200);
+    assert_eq!(b.reach_width, rm.scene.slots.len());
+    let want = rm.score(&b);
+    let mut got = Vec::new();
+    rm.score_fast(&b, &mut Scratch::new(), &mut got);
+    assert_scores_close(&got, &want);
+    let slot = rm.scene.slot("o1").unwrap();
+    for (row, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert_eq!(g.approach, w.approach);
+        assert_eq!(
+            g.approach,
+            approach.term(b.reach[row * b.reach_width + slot])
+        );
+    }
+    let between = want
+        .iter()
+        .filter(|x| x.approach > -0.5 && x.approach < 0.0)
+        .count();
+    let absent = want.iter().filter(|x| x.approach == -0.5).count();
+    assert!(
+        between > 0 && absent > 0,
+        "{between} partial, {absent} absent"
+    );
 }
 
 #[test]

@@ -172,6 +172,7 @@ fn manifest(spec: &SceneSpec, cfg: &GraphEncoderConfig) -> Manifest {
             goal_threshold: 0.7,
             threshold_rule: "test".into(),
             goal_fraction: 0.03,
+            approach: None,
         },
         subtasks: vec![],
         discovery: None,

@@ -23,7 +23,7 @@ use serde::Serialize;
 use crate::dataset::{without_robot_flags, Dataset, DatasetError, Episode, Reader};
 use crate::metrics::{discrimination, spearman_with_time};
 use crate::noise::DetectionNoise;
-use crate::reward::{dense_reward, RewardModel};
+use crate::reward::RewardModel;
 use crate::scene::SceneSpec;
 
 #[derive(Debug, thiserror::Error)]
@@ -165,10 +165,7 @@ pub fn model_scores(model: &RewardModel, ep: &Episode) -> EpisodeScores {
     let scores = model.score_episode(ep);
     EpisodeScores {
         id: ep.id.clone(),
-        dense: scores
-            .iter()
-            .map(|x| dense_reward(s, x.distance) as f64)
-            .collect(),
+        dense: scores.iter().map(|x| x.dense(s) as f64).collect(),
         goal: Some(scores.iter().map(|x| x.goal).collect()),
     }
 }
@@ -338,6 +335,9 @@ impl SetInfo {
 pub struct NegativesReport {
     pub dir: PathBuf,
     pub fresh: SetInfo,
+    /// The most a reward that reads only the non-robot boxes can reach on the fresh
+    /// successes (clean).
+    pub masked_bound: MaskedBound,
     pub kinds: BTreeMap<String, SetInfo>,
     pub variants: BTreeMap<String, VariantNegatives>,
 }
@@ -347,12 +347,77 @@ impl NegativesReport {
         Self {
             dir: set.dir.clone(),
             fresh: SetInfo::of(&set.fresh_source, &set.fresh),
+            masked_bound: MaskedBound::of(&set.fresh),
             kinds: set
                 .kinds
                 .iter()
                 .map(|k| (k.name.clone(), SetInfo::of(&k.file, &k.data)))
                 .collect(),
             variants: BTreeMap::new(),
+        }
+    }
+}
+
+/// Until an object moves, every frame of an episode has the same non-robot boxes, so a
+/// reward that reads only those (robot masked) is constant there, and its Spearman with
+/// time can be no higher than that of a reward tied over the still prefix and strictly
+/// rising after it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MaskedBound {
+    /// Mean and least of that Spearman over the episodes.
+    pub spearman_mean: f64,
+    pub spearman_min: f64,
+    /// Mean fraction of an episode's frames before any non-robot box changes.
+    pub still_fraction: f64,
+}
+
+/// Boxes closer than this (m) to frame 0's count as unchanged (the simulator's settling).
+const STILL_TOLERANCE: f32 = 1e-4;
+
+/// Frames at the start of `ep` whose non-robot boxes are frame 0's.
+pub fn still_prefix(ep: &Episode) -> usize {
+    let boxes = |t: usize| ep.frames[t].objects.iter().filter(|o| !o.robot);
+    let same = |t: usize| {
+        boxes(t).count() == boxes(0).count()
+            && boxes(t).all(|o| {
+                boxes(0).any(|a| {
+                    a.id == o.id
+                        && [
+                            (&a.center, &o.center),
+                            (&a.half_extents, &o.half_extents),
+                            (&a.orientation, &o.orientation),
+                        ]
+                        .iter()
+                        .all(|(x, y)| {
+                            x.len() == y.len()
+                                && x.iter()
+                                    .zip(y.iter())
+                                    .all(|(p, q)| (p - q).abs() <= STILL_TOLERANCE)
+                        })
+                })
+            })
+    };
+    (0..ep.len()).take_while(|&t| same(t)).count()
+}
+
+impl MaskedBound {
+    pub fn of(data: &Dataset) -> Self {
+        let per: Vec<(f64, f64)> = data
+            .episodes
+            .iter()
+            .filter(|e| !e.is_empty())
+            .map(|ep| {
+                let still = still_prefix(ep);
+                let best: Vec<f64> = (0..ep.len())
+                    .map(|t| t.saturating_sub(still - 1) as f64)
+                    .collect();
+                (spearman_with_time(&best), still as f64 / ep.len() as f64)
+            })
+            .collect();
+        Self {
+            spearman_mean: mean(per.iter().map(|p| p.0)),
+            spearman_min: per.iter().map(|p| p.0).reduce(f64::min).unwrap_or(f64::NAN),
+            still_fraction: mean(per.iter().map(|p| p.1)),
         }
     }
 }
@@ -547,6 +612,36 @@ mod tests {
             (0.0, -1.0, -6.0)
         );
         assert_eq!((m.goal_recall, m.goal_fires_episodes), (None, None));
+    }
+
+    #[test]
+    fn the_masked_bound_ties_the_frames_before_an_object_moves() {
+        // The arm moves from the first frame; the block only from frame 3.
+        let line = |t: usize, x: f32, arm: f32| {
+            format!(
+                r#"{{"episode":"E","step":{t},"objects":[{{"id":"a","class":"block","center":[{x},0.2],"half_extents":[0.03,0.03]}},{{"id":"arm","class":"arm","robot":true,"center":[{arm},0.5],"half_extents":[0.05,0.05]}}]}}"#
+            )
+        };
+        let xs = [0.1, 0.1, 0.10005, 0.2, 0.3, 0.4];
+        let text: Vec<String> = xs
+            .iter()
+            .enumerate()
+            .map(|(t, &x)| line(t, x, t as f32 * 0.1))
+            .collect();
+        let mut reader = Reader::default();
+        reader
+            .read_str(Path::new("b.jsonl"), &text.join("\n"))
+            .unwrap();
+        let data = reader.finish(Path::new("b.jsonl")).unwrap();
+        assert_eq!(
+            still_prefix(&data.episodes[0]),
+            3,
+            "5e-5 m is settling, not motion"
+        );
+        let b = MaskedBound::of(&data);
+        let expect = spearman_with_time(&[0.0, 0.0, 0.0, 1.0, 2.0, 3.0]);
+        assert_eq!((b.spearman_mean, b.spearman_min), (expect, expect));
+        assert!(expect < 0.95 && (b.still_fraction - 0.5).abs() < 1e-12);
     }
 
     fn tmp(name: &str) -> PathBuf {

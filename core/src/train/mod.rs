@@ -6,6 +6,7 @@
 //! classifier, [`threshold`] its `τ_c`, [`validate`] measures the stage, [`split`] divides
 //! the dataset. This module runs the stages and writes the bundle.
 
+mod approach;
 mod classifier;
 mod encoder;
 mod goal;
@@ -20,6 +21,7 @@ use std::time::Instant;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
+use crate::approach::Approach;
 use crate::bundle::{
     goal_head, Bundle, BundleError, DiscoveryRecord, GoalHead, Manifest, Progression, StageWeights,
     SubtaskManifest, FORMAT_VERSION,
@@ -109,6 +111,16 @@ struct Stage<'s, 'a> {
     steps: usize,
     negative_fraction: f32,
     progress: bool,
+    /// The stage's approach term, fitted on `train` (none when off).
+    approach: Option<Approach>,
+}
+
+/// The approach term of a stage trained on `train` (none when the config has it off).
+fn stage_approach(train: &[Segment], spec: &SceneSpec, cfg: &TrainConfig) -> Option<Approach> {
+    let effector = spec.effector.as_deref()?;
+    let fitted = approach::fit(train, effector, &cfg.approach);
+    tracing::info!(effector, approach = ?fitted, "approach term");
+    fitted
 }
 
 impl Stage<'_, '_> {
@@ -119,6 +131,7 @@ impl Stage<'_, '_> {
             goal_threshold,
             threshold_rule: rule.into(),
             goal_fraction: self.cfg.classifier.goal_fraction,
+            approach: self.approach.clone(),
         }
     }
 
@@ -240,6 +253,7 @@ fn fit_full<'a>(
         steps: cfg.steps,
         negative_fraction: cfg.classifier.negative_fraction,
         progress,
+        approach: stage_approach(&train_whole, &split.spec, cfg),
     };
     let full = fit_stage(&stage, &mut rng);
     Ok(FullFit { split, rng, full })
@@ -383,6 +397,7 @@ fn fit_subtask_models(
                 steps: cfg.subtask_steps.unwrap_or(cfg.steps),
                 negative_fraction: cfg.classifier.negative_fraction,
                 progress,
+                approach: stage_approach(&tr, &split.spec, cfg),
             };
             fit_stage(&stage, rng)
         })

@@ -47,7 +47,7 @@ pub(crate) fn split<'a>(
     cfg.graph
         .validate(dataset.box_dim)
         .map_err(TrainError::Config)?;
-    let spec = SceneSpec::fit(
+    let mut spec = SceneSpec::fit(
         dataset.box_dim,
         dataset
             .episodes
@@ -55,6 +55,17 @@ pub(crate) fn split<'a>(
             .flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice())),
     )
     .with_graph(cfg.graph);
+    if cfg.approach.enabled() {
+        spec.effector = Some(
+            super::approach::fit_effector(&train, cfg.approach.onset).ok_or_else(|| {
+                TrainError::Data(
+                    "approach.weight > 0, but no training demo has a robot node and an object \
+                     that moves approach.onset from its start"
+                        .into(),
+                )
+            })?,
+        );
+    }
     tracing::info!(
         train = train.len(),
         validation = val.len(),
@@ -62,6 +73,7 @@ pub(crate) fn split<'a>(
         classes = spec.classes.len(),
         slots = spec.slots.len(),
         nodes = spec.max_objects,
+        effector = ?spec.effector,
         "training on {dataset}"
     );
     dataset

@@ -9,7 +9,7 @@ use super::encoder::TrainedEncoder;
 use super::{goal_frames, slice, Segment, Stage};
 use crate::metrics::{discrimination, precision_recall, spearman_with_time, PrecisionRecall};
 use crate::reward::l2;
-use crate::reward::{dense_reward, FrameScore, RewardModel};
+use crate::reward::{FrameScore, RewardModel};
 
 pub use super::encoder::LossLog;
 
@@ -44,15 +44,11 @@ pub(super) fn segment_scores(m: &RewardModel, segs: &[Segment]) -> Vec<Vec<Frame
         .collect()
 }
 
-/// The dense reward `−s·d` of each frame of each trajectory.
+/// The dense reward `−s·d` (plus the approach term) of each frame of each trajectory.
 fn dense(scores: &[Vec<FrameScore>], distance_scale: f32) -> Vec<Vec<f64>> {
     scores
         .iter()
-        .map(|s| {
-            s.iter()
-                .map(|x| dense_reward(distance_scale, x.distance) as f64)
-                .collect()
-        })
+        .map(|s| s.iter().map(|x| x.dense(distance_scale) as f64).collect())
         .collect()
 }
 

@@ -272,6 +272,13 @@ fn print_negatives(n: &NegativesReport, variants: &[Variant]) {
             );
         }
     }
+    let b = &n.masked_bound;
+    println!(
+        "fresh successes: objects still for {:.0} % of the frames; a robot-masked reward's Spearman is at most {:.3} (mean; least {:.3})",
+        100.0 * b.still_fraction,
+        b.spearman_mean,
+        b.spearman_min
+    );
     println!(
         "{:<10} {:<16} {:>5} {:>13} {:>13} {:>13} {:>13}",
         "variant", "fresh", "eps", "goal_recall", "goal_fires", "spearman", "spearman_min"

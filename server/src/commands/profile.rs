@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use gordon_core::metrics::{discrimination, spearman_with_time};
-use gordon_core::reward::dense_reward;
 use gordon_core::{Bundle, Dataset};
 
 #[derive(clap::Args, Debug)]
@@ -48,10 +47,7 @@ pub fn run(args: ProfileArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("{} step {}", ep.id, ep.frames[i].step))?;
         }
         let scores = bundle.model.score_trajectory(&frames);
-        let dense: Vec<f64> = scores
-            .iter()
-            .map(|x| dense_reward(s, x.distance) as f64)
-            .collect();
+        let dense: Vec<f64> = scores.iter().map(|x| x.dense(s) as f64).collect();
         let goals = scores.iter().filter(|x| x.goal).count();
         println!(
             "{:<24} {:>7} {:>6} {:>9.3} {:>9.3} {:>9.3} {:>6}",

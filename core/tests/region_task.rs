@@ -1,15 +1,17 @@
-//! The displaced-goal encoder term (`augment.encoder_displaced`) on a synthetic region task
-//! shaped like PushCube: a cube pushed into a 10 cm disc stops 9 cm from its centre; a
+//! The training levers on a synthetic region task shaped like PushCube (the displaced-goal
+//! encoder term `augment.encoder_displaced`, the progress ordering, the approach term): a cube pushed into a 10 cm disc stops 9 cm from its centre; a
 //! "misplaced" push stops 14 cm short. TCC alone sees *that* the cube moved; the term has
 //! to make the embedding say *where* it ended relative to the disc.
 
 use std::path::Path;
+use std::sync::{Mutex, MutexGuard};
 
 use gordon_core::dataset::{Dataset, Reader};
+use gordon_core::eval::negatives::MaskedBound;
 use gordon_core::metrics::spearman_with_time;
 use gordon_core::reward::RewardModel;
-use gordon_core::train::train_model;
-use gordon_core::TrainConfig;
+use gordon_core::train::{self, train_model};
+use gordon_core::{device, Bundle, TrainConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -95,6 +97,13 @@ fn end_distances(model: &RewardModel, data: &Dataset) -> Vec<f32> {
 
 /// Training pushes (10 into the disc, 3 stopped far short) and, from another stream,
 /// fresh successes and misplaced pushes (stopped 14 cm from the disc's centre).
+/// burn's random generator is global to the process: trainings in parallel test threads
+/// would draw from it in turn and differ from run to run, so these tests train one at a time.
+fn one_at_a_time() -> MutexGuard<'static, ()> {
+    static TRAINING: Mutex<()> = Mutex::new(());
+    TRAINING.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn region_data() -> (Dataset, Dataset, Dataset) {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut train: Vec<String> = (0..10)
@@ -119,6 +128,7 @@ fn region_data() -> (Dataset, Dataset, Dataset) {
 
 #[test]
 fn the_displaced_goal_term_makes_the_embedding_say_where_the_object_ended() {
+    let _one = one_at_a_time();
     let (train, successes, misplaced) = region_data();
 
     // (fraction of pairs the success wins, mean of misplaced − success end distance in
@@ -170,6 +180,7 @@ fn the_displaced_goal_term_makes_the_embedding_say_where_the_object_ended() {
 
 #[test]
 fn progress_ordering_with_displaced_goals_ranks_the_end_and_keeps_the_rise() {
+    let _one = one_at_a_time();
     let (train, successes, misplaced) = region_data();
     let cfg = config_with(json!({"displaced_copies": 2, "displace_away": true,
                                  "encoder_progress": 16, "progress_displaced": 3}));
@@ -210,4 +221,79 @@ fn progress_ordering_with_displaced_goals_ranks_the_end_and_keeps_the_rise() {
         rise >= 0.9,
         "the reward does not rise along the push: {rise}"
     );
+}
+
+#[test]
+fn the_approach_term_rises_while_the_finger_reaches_and_every_frame_must_carry_the_finger() {
+    let _one = one_at_a_time();
+    let (train, successes, _) = region_data();
+    let mut cfg = config_with(json!({}));
+    let (masked, _) = train_model(&train, &cfg, "t", false).unwrap();
+    cfg.approach.weight = 0.5;
+    let (model, _) = train_model(&train, &cfg, "t", false).unwrap();
+    assert_eq!(model.scene.effector.as_deref(), Some("finger"));
+    let a = model.params.approach.clone().expect("fitted");
+    assert_eq!(a.object, "cube");
+    // The finger touches the cube's back face (4 cm between centres) when it moves.
+    assert!((a.contact - 0.04).abs() < 1e-3, "{a:?}");
+    assert!(a.start > 0.25, "{a:?}");
+    let mean_spearman = |m: &RewardModel| {
+        let s = m.params.distance_scale;
+        successes
+            .episodes
+            .iter()
+            .map(|ep| {
+                let dense: Vec<f64> = m
+                    .score_episode(ep)
+                    .iter()
+                    .map(|x| f64::from(x.dense(s)))
+                    .collect();
+                spearman_with_time(&dense)
+            })
+            .sum::<f64>()
+            / successes.episodes.len() as f64
+    };
+    for ep in &successes.episodes {
+        let (with, without) = (model.score_episode(ep), masked.score_episode(ep));
+        // Robot masked: nothing in the graph changes while the finger reaches (frames 0–12).
+        assert!(without[..13]
+            .iter()
+            .all(|x| x.distance == without[0].distance));
+        // The term rises over the reach and is 0 from contact on.
+        let term: Vec<f32> = with.iter().map(|x| x.approach).collect();
+        assert!(term[..12].windows(2).all(|w| w[1] > w[0]), "{term:?}");
+        assert!(
+            term[0] < -0.3 && term[13..].iter().all(|&t| t.abs() < 1e-3),
+            "{term:?}"
+        );
+        for x in &with {
+            let s = model.params.distance_scale;
+            assert_eq!(x.dense(s), -s * x.distance + x.approach);
+        }
+    }
+    // The bundle keeps the effector and the term: the loaded model scores the same.
+    let dir = std::env::temp_dir().join(format!("gordon-approach-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = train::train(&train, "approach", &dir, &cfg, false).unwrap();
+    let loaded = Bundle::load(&out.bundle_dir, &device::inference()).unwrap();
+    assert_eq!(loaded.model.scene.effector, model.scene.effector);
+    assert_eq!(loaded.model.params.approach, model.params.approach);
+    let ep = &successes.episodes[0];
+    assert_eq!(loaded.model.score_episode(ep), model.score_episode(ep));
+    std::fs::remove_dir_all(&dir).unwrap();
+    // Without the term the reward is tied over the reach, so its Spearman is at most the
+    // masked bound; the term is what lets it past.
+    let bound = MaskedBound::of(&successes).spearman_mean;
+    let (on, off) = (mean_spearman(&model), mean_spearman(&masked));
+    assert!(
+        off <= bound + 1e-9 && on > bound && on > 0.95,
+        "Spearman with the term {on}, without {off}, masked bound {bound}"
+    );
+    // A frame without the effector is refused, naming the field and the id.
+    let frame = &successes.episodes[0].frames[0].objects;
+    let without_finger: Vec<_> = frame.iter().filter(|o| !o.robot).cloned().collect();
+    assert!(masked.scene.check(&without_finger).is_ok());
+    let err = model.scene.check(&without_finger).unwrap_err();
+    assert_eq!(err.field, "objects");
+    assert!(err.reason.contains("'finger'"), "{err}");
 }
