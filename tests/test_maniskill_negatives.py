@@ -115,3 +115,14 @@ def test_misplaced_puts_cube_a_on_the_table_beside_b(negatives):
         assert 0.07 <= np.linalg.norm((a - b)[:2]) <= 0.13, ep
         assert not last["stages"]["is_cubeA_grasped"], ep
         assert np.linalg.norm(a - center(frames[0], "cubeA")) > 0.03, ep  # it was moved
+
+
+def test_a_wrong_goal_carry_is_kept_clear_of_the_goal():
+    from gordon_client.maniskill.negatives import WRONG_GOAL_CLEARANCE, _segment_distance
+
+    goal = np.array([0.0, 0.0, 0.2])
+    # A carry from one side of the goal to the other passes through it; one beside it does not.
+    assert _segment_distance(goal, np.array([-0.1, 0.0, 0.2]), np.array([0.1, 0.0, 0.2])) == 0.0
+    assert _segment_distance(goal, np.array([-0.1, 0.06, 0.2]), np.array([0.1, 0.06, 0.2])) > WRONG_GOAL_CLEARANCE
+    # Beyond the segment's end the distance is to the end point.
+    assert abs(_segment_distance(goal, np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.1])) - 0.1) < 1e-12

@@ -365,6 +365,18 @@ def arm_only(s: Script, spec: Task, i: int, length: int) -> None:
         raise Skip("no reachable arm pose")
 
 
+#: How close (m) a ``wrong_goal`` carry may pass the goal: twice PickCube's 2.5 cm success
+#: radius, so that the episode never passes through the goal on its way to the wrong point.
+WRONG_GOAL_CLEARANCE = 0.05
+
+
+def _segment_distance(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from point ``x`` to the segment ``a``–``b``."""
+    ab = b - a
+    t = float(np.clip(np.dot(x - a, ab) / max(float(np.dot(ab, ab)), 1e-12), 0.0, 1.0))
+    return float(np.linalg.norm(x - (a + t * ab)))
+
+
 def wrong_goal(s: Script, spec: Task, i: int) -> None:
     import sapien
 
@@ -390,6 +402,8 @@ def wrong_goal(s: Script, spec: Task, i: int) -> None:
         p = goal + 0.12 * d / np.linalg.norm(d)
         if p[2] < h + 0.03 or abs(p[0]) > 0.2 or abs(p[1]) > 0.3:
             continue
+        if _segment_distance(goal, s.pos(m), p) < WRONG_GOAL_CLEARANCE:
+            continue  # the straight carry would pass through the goal: not a wrong goal
         t = s.tcp()
         plan = s.move(sapien.Pose(np.asarray(t.p) + p - s.pos(m), t.q), "carry beside the goal", dry_run=True)
         if plan is not None:
