@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from ..executor import SequentialExecutor
-from ..replicas import ReplicaClient
+from ..replicas import connect
 from ..wrappers import LearnedReward
 from . import STUB_ENVS, register_envs
 from .env import StubPlaceEnv
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     a = p.parse_args(argv)
     register_envs()
-    env = LearnedReward(gym.make(a.env), ReplicaClient(a.target) if a.replicas else a.target, a.task)
+    env = LearnedReward(gym.make(a.env), connect(a.target, replicas=a.replicas), a.task)
     if a.policy == "executor":
         return run_executor(env, a)
     for ep in range(a.episodes):
