@@ -252,6 +252,15 @@ fn check_negatives(set: Option<&Prepared>, spec: &SceneSpec, name: &str) -> Resu
         .map_err(|e| EvalError::Negatives(format!("{name}: {e}")))
 }
 
+/// The robot-included ablation's config: the robot's boxes are in its graph, so it has no
+/// approach term (which exists to read the effector a masked graph cannot see, and needs
+/// robot flags to find it).
+fn robot_included(cfg: &TrainConfig) -> TrainConfig {
+    let mut cfg = cfg.clone();
+    cfg.approach.weight = 0.0;
+    cfg
+}
+
 /// Ours or the robot-included ablation: a [`RewardModel`], given or trained.
 fn score_reward_model(
     v: Variant,
@@ -265,12 +274,12 @@ fn score_reward_model(
     let (model, info) = match (&input.model, v) {
         (Some((m, info)), Variant::Ours) => (*m, info.clone()),
         _ => {
-            let data = if v == Variant::Robot {
-                without_robot_flags(input.train)
+            let (data, cfg) = if v == Variant::Robot {
+                (without_robot_flags(input.train), robot_included(cfg))
             } else {
-                input.train.clone()
+                (input.train.clone(), cfg.clone())
             };
-            let (m, report) = train_model(&data, cfg, name, input.progress).map_err(|source| {
+            let (m, report) = train_model(&data, &cfg, name, input.progress).map_err(|source| {
                 EvalError::Variant {
                     variant: name,
                     source,

@@ -8,7 +8,9 @@ use std::sync::{Mutex, MutexGuard};
 
 use gordon_core::dataset::{Dataset, Reader};
 use gordon_core::eval::negatives::MaskedBound;
+use gordon_core::eval::{evaluate, EvalInput, Variant};
 use gordon_core::metrics::spearman_with_time;
+use gordon_core::noise::DetectionNoise;
 use gordon_core::reward::RewardModel;
 use gordon_core::train::{self, train_model};
 use gordon_core::{device, Bundle, TrainConfig};
@@ -281,6 +283,21 @@ fn the_approach_term_rises_while_the_finger_reaches_and_every_frame_must_carry_t
     let ep = &successes.episodes[0];
     assert_eq!(loaded.model.score_episode(ep), model.score_episode(ep));
     std::fs::remove_dir_all(&dir).unwrap();
+    // `gordon eval`'s robot-included ablation clears the robot flags, so it trains without
+    // the term (it has no effector to find) instead of failing.
+    let report = evaluate(EvalInput {
+        train: &train,
+        val: &train,
+        model: Some((&model, json!({}))),
+        cfg: &cfg,
+        noise: DetectionNoise::default(),
+        variants: &[Variant::Ours, Variant::Robot],
+        negatives: None,
+        progress: false,
+    })
+    .expect("both variants")
+    .report;
+    assert!(report.variants.contains_key("robot"));
     // Without the term the reward is tied over the reach, so its Spearman is at most the
     // masked bound; the term is what lets it past.
     let bound = MaskedBound::of(&successes).spearman_mean;
