@@ -7,8 +7,10 @@
 //! robot-masked reward can reach"). The term reads one robot node's box (the effector,
 //! found in the demos) and one object's, never enters the graph, and is 0 once the
 //! effector is as close as the demos' were when the object started to move:
-//! `a = −w · clamp((d − d_contact) / (d_start − d_contact), 0, 1)` with `d` the centre
-//! distance of the two boxes.
+//! `a = −w · clamp((d − d_contact) / (d_start − d_contact), 0, 1) · min(s·‖z − z_g‖, 1)` with
+//! `d` the centre distance of the two boxes; the last factor (applied in `crate::reward`)
+//! fades the term out as the task gets done, so a finished task is paid the same wherever
+//! the effector went after it.
 
 use serde::{Deserialize, Serialize};
 
@@ -71,7 +73,8 @@ pub struct Approach {
 }
 
 impl Approach {
-    /// The term for an effector–object distance; an absent object (`NaN`) costs all of `w`.
+    /// The reach part of the term for an effector–object distance (before the fading
+    /// factor); an absent object (`NaN`) costs all of `w`.
     pub fn term(&self, distance: f32) -> f32 {
         if distance.is_nan() {
             return -self.weight;

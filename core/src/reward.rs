@@ -54,7 +54,8 @@ pub struct FrameScore {
     pub distance: f32,
     pub goal_prob: f32,
     pub goal: bool,
-    /// The approach term's share of `reward` (0 without one; ≤ 0).
+    /// The approach term's share of `reward` (0 without one; ≤ 0): the reach part
+    /// [`crate::approach::Approach::term`] times `min(s·distance, 1)`.
     pub approach: f32,
 }
 
@@ -132,9 +133,13 @@ impl RewardModel {
     }
 
     /// One frame's score from its embedding, goal probability and approach term (both
-    /// scoring paths).
-    fn frame_score(&self, z: &[f32], goal_prob: f32, approach: f32) -> FrameScore {
+    /// scoring paths). The term fades with the scaled goal distance `min(s·d, 1)` (about 1 at
+    /// a demo's start, 0 at its goal), so that it pays for reaching while nothing has
+    /// happened yet and never for where the effector is once the task is done (a gripper
+    /// withdrawn after the release costs nothing).
+    fn frame_score(&self, z: &[f32], goal_prob: f32, reach: f32) -> FrameScore {
         let distance = l2(z, &self.goal_embedding);
+        let approach = reach * (self.params.distance_scale * distance).clamp(0.0, 1.0);
         let goal = goal_prob >= self.params.goal_threshold;
         let reward = dense_reward(self.params.distance_scale, distance)
             + approach
@@ -148,7 +153,7 @@ impl RewardModel {
         }
     }
 
-    /// The approach term of each row of `batch` (0 without one).
+    /// The approach term's reach part of each row of `batch` (0 without one).
     fn approach_terms<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = f32> + 'b {
         let w = batch.reach_width;
         let term = self

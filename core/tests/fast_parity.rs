@@ -488,30 +488,36 @@ fn score_fast_matches_score_with_the_approach_term() {
         start: 1.5,
         weight: 0.5,
     };
-    let rm = reward_model_with(m, Some(approach.clone()));
+    let mut rm = reward_model_with(m, Some(approach.clone()));
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let b = batch(&mut rng, &rm.scene, 200);
+    // A scale that puts about half the frames within one unit of the goal, where the
+    // term fades.
+    let mut d: Vec<f32> = rm.score(&b).iter().map(|x| x.distance).collect();
+    d.sort_by(f32::total_cmp);
+    rm.params.distance_scale = 1.0 / d[d.len() / 2];
     assert_eq!(b.reach_width, rm.scene.slots.len());
     let want = rm.score(&b);
     let mut got = Vec::new();
     rm.score_fast(&b, &mut Scratch::new(), &mut got);
     assert_scores_close(&got, &want);
     let slot = rm.scene.slot("o1").unwrap();
+    let (mut partial, mut absent, mut faded) = (0, 0, 0);
     for (row, (g, w)) in got.iter().zip(&want).enumerate() {
-        assert_eq!(g.approach, w.approach);
-        assert_eq!(
-            g.approach,
-            approach.term(b.reach[row * b.reach_width + slot])
+        let d = b.reach[row * b.reach_width + slot];
+        let fade = (rm.params.distance_scale * w.distance).clamp(0.0, 1.0);
+        assert!(
+            (w.approach - approach.term(d) * fade).abs() <= TOL,
+            "row {row}"
         );
+        assert!((g.approach - w.approach).abs() <= TOL, "row {row}");
+        partial += usize::from(approach.term(d) > -0.5 && approach.term(d) < 0.0);
+        absent += usize::from(d.is_nan());
+        faded += usize::from(fade < 1.0);
     }
-    let between = want
-        .iter()
-        .filter(|x| x.approach > -0.5 && x.approach < 0.0)
-        .count();
-    let absent = want.iter().filter(|x| x.approach == -0.5).count();
     assert!(
-        between > 0 && absent > 0,
-        "{between} partial, {absent} absent"
+        partial > 0 && absent > 0 && faded > 0,
+        "{partial} partial, {absent} absent, {faded} faded"
     );
 }
 
