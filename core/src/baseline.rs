@@ -108,7 +108,9 @@ pub fn train_graphirl(
 ) -> Result<(GraphIrlReward, GraphIrlReport), TrainError> {
     let started = Instant::now();
     let cleared = without_robot_flags(dataset);
-    let (split, mut rng) = split(&cleared, cfg)?;
+    // Robot included and no goal classifier: the approach term has no place here (and no
+    // robot node to find); the split is the same with or without it.
+    let (split, mut rng) = split(&cleared, &cfg.without_approach())?;
     let spec = split.spec;
     let graphs: Vec<GraphBatch> = split
         .train

@@ -244,6 +244,13 @@ impl TrainConfig {
             .with_weight_decay(Some(WeightDecayConfig::new(self.weight_decay)))
     }
 
+    /// This config with the approach term off (the robot-included variants).
+    pub fn without_approach(&self) -> Self {
+        let mut cfg = self.clone();
+        cfg.approach.weight = 0.0;
+        cfg
+    }
+
     pub fn from_json(text: &str) -> Result<Self, serde_json::Error> {
         serde_json::from_str(text)
     }

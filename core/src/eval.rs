@@ -252,15 +252,6 @@ fn check_negatives(set: Option<&Prepared>, spec: &SceneSpec, name: &str) -> Resu
         .map_err(|e| EvalError::Negatives(format!("{name}: {e}")))
 }
 
-/// The robot-included ablation's config: the robot's boxes are in its graph, so it has no
-/// approach term (which exists to read the effector a masked graph cannot see, and needs
-/// robot flags to find it).
-fn robot_included(cfg: &TrainConfig) -> TrainConfig {
-    let mut cfg = cfg.clone();
-    cfg.approach.weight = 0.0;
-    cfg
-}
-
 /// Ours or the robot-included ablation: a [`RewardModel`], given or trained.
 fn score_reward_model(
     v: Variant,
@@ -275,7 +266,9 @@ fn score_reward_model(
         (Some((m, info)), Variant::Ours) => (*m, info.clone()),
         _ => {
             let (data, cfg) = if v == Variant::Robot {
-                (without_robot_flags(input.train), robot_included(cfg))
+                // The robot's boxes are in its graph: no approach term (which reads the
+                // effector a masked graph cannot see, and needs robot flags to find it).
+                (without_robot_flags(input.train), cfg.without_approach())
             } else {
                 (input.train.clone(), cfg.clone())
             };

@@ -283,21 +283,22 @@ fn the_approach_term_rises_while_the_finger_reaches_and_every_frame_must_carry_t
     let ep = &successes.episodes[0];
     assert_eq!(loaded.model.score_episode(ep), model.score_episode(ep));
     std::fs::remove_dir_all(&dir).unwrap();
-    // `gordon eval`'s robot-included ablation clears the robot flags, so it trains without
-    // the term (it has no effector to find) instead of failing.
+    // `gordon eval`'s robot-included ablation and GraphIRL-style baseline clear the robot
+    // flags, so they train without the term (they have no effector to find) instead of
+    // failing.
     let report = evaluate(EvalInput {
         train: &train,
         val: &train,
         model: Some((&model, json!({}))),
         cfg: &cfg,
         noise: DetectionNoise::default(),
-        variants: &[Variant::Ours, Variant::Robot],
+        variants: &[Variant::Ours, Variant::Robot, Variant::Graphirl],
         negatives: None,
         progress: false,
     })
     .expect("both variants")
     .report;
-    assert!(report.variants.contains_key("robot"));
+    assert!(report.variants.contains_key("robot") && report.variants.contains_key("graphirl"));
     // Without the term the reward is tied over the reach, so its Spearman is at most the
     // masked bound; the term is what lets it past.
     let bound = MaskedBound::of(&successes).spearman_mean;
