@@ -14,6 +14,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::geometry::l2;
 use crate::object::ObjectBox;
 
 /// Training settings of the term.
@@ -86,12 +87,7 @@ impl Approach {
 
 /// Centre distance of two boxes.
 pub fn centre_distance(a: &ObjectBox, b: &ObjectBox) -> f32 {
-    a.center
-        .iter()
-        .zip(&b.center)
-        .map(|(x, y)| (x - y) * (x - y))
-        .sum::<f32>()
-        .sqrt()
+    l2(&a.center, &b.center)
 }
 
 #[cfg(test)]

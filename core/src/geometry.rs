@@ -144,6 +144,15 @@ pub fn giou(a: &ObjectBox, b: &ObjectBox) -> f32 {
     inter / union - (encl - union) / encl
 }
 
+/// Euclidean distance.
+pub fn l2(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f32>()
+        .sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

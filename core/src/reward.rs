@@ -19,14 +19,7 @@ pub fn dense_reward<T: Neg<Output = T> + Mul<Output = T>>(scale: T, distance: T)
     -scale * distance
 }
 
-/// Euclidean distance.
-pub fn l2(a: &[f32], b: &[f32]) -> f32 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y) * (x - y))
-        .sum::<f32>()
-        .sqrt()
-}
+pub use crate::geometry::l2;
 
 /// Scoring parameters stored in the bundle.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
