@@ -9,12 +9,14 @@ Per task, each stage resumable (skipped when its output exists):
    200000…;
 3. negatives a learning policy would produce (``gordon_client.maniskill.negatives``, every
    kind that applies to the task), 8 per kind, seeds 500000…;
-4. ``gordon train`` with ``models/maniskill.train.json`` (PushCube-v1:
-   ``models/maniskill-region.train.json``) → ``models/<task>/<version>/``;
-5. ``gordon eval --model … --negatives …`` (ours, robot included, GraphIRL-style; clean and
-   with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``.
+4. ``gordon train`` with ``models/maniskill.train.json`` (PushCube-v1 and PickCube-v1:
+   ``models/maniskill-progress.train.json``) → ``models/<task>/<version>/``;
+5. ``gordon eval --model … --negatives …`` (ours, robot included, GraphIRL-style, or the
+   ``--variants`` asked for; clean and with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``.
 
-A task whose bundle exists is not retrained; delete ``models/<task>`` to rebuild it.
+A task whose latest bundle was trained with the config file as it reads now (copied beside
+the bundle as ``train-config.json``) is not retrained; otherwise the next version is
+trained and evaluated. Delete ``models/<task>`` to rebuild from scratch.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import argparse
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import time
@@ -35,6 +38,8 @@ CONFIG = ROOT / "models" / "maniskill.train.json"
 # on StackCube it flattens the reward's rise over the demo (BENCHMARKS), so it is per task.
 TASK_CONFIGS = {t: ROOT / "models" / "maniskill-progress.train.json" for t in ("PushCube-v1", "PickCube-v1")}
 TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
+CONFIG_COPY = "train-config.json"
+VARIANTS = ["ours", "robot", "graphirl"]
 KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal"
 TRAIN_SEED, FRESH_SEED, NEGATIVE_SEED = 0, 200_000, 500_000
 
@@ -55,13 +60,42 @@ def run(*args: object, capture: pathlib.Path | None = None) -> str:
 
 def collect(env_id: str, out: pathlib.Path, episodes: int, failures: int, seed: int) -> pathlib.Path:
     if not (out / "collection.json").exists():
-        run(PY, "-m", "gordon_client.maniskill.collect", "--env", env_id, "--episodes", episodes, "--failures", failures, "--seed", seed, "--out", out, "--no-progress")
+        run(
+            PY,
+            "-m",
+            "gordon_client.maniskill.collect",
+            "--env",
+            env_id,
+            "--episodes",
+            episodes,
+            "--failures",
+            failures,
+            "--seed",
+            seed,
+            "--out",
+            out,
+            "--no-progress",
+        )
     return out
 
 
 def negatives(env_id: str, out: pathlib.Path, episodes: int) -> pathlib.Path:
     if not (out / "negatives.json").exists():
-        run(PY, "-m", "gordon_client.maniskill.negatives", "--env", env_id, "--kinds", KINDS, "--episodes", episodes, "--seed", NEGATIVE_SEED, "--out", out)
+        run(
+            PY,
+            "-m",
+            "gordon_client.maniskill.negatives",
+            "--env",
+            env_id,
+            "--kinds",
+            KINDS,
+            "--episodes",
+            episodes,
+            "--seed",
+            NEGATIVE_SEED,
+            "--out",
+            out,
+        )
     return out
 
 
@@ -70,18 +104,30 @@ def bundle(task: str) -> pathlib.Path | None:
     return versions[-1] if versions else None
 
 
+def current(model: pathlib.Path | None, config: pathlib.Path) -> bool:
+    """Whether ``model`` was trained by this script with ``config`` as it reads now (the
+    file is copied beside the bundle; the manifest holds the resolved settings)."""
+    used = None if model is None else model / CONFIG_COPY
+    return used is not None and used.exists() and json.loads(used.read_text()) == json.loads(config.read_text())
+
+
 def train(task: str, demos: pathlib.Path, config: pathlib.Path) -> pathlib.Path:
-    if bundle(task) is None:
-        run(GORDON, "train", "--demos", demos, "--task", task, "--out", ROOT / "models" / task, "--config", config)
     found = bundle(task)
+    if not current(found, config):
+        out = run(GORDON, "train", "--demos", demos, "--task", task, "--out", ROOT / "models" / task, "--config", config)
+        found = pathlib.Path(json.loads(out.strip().splitlines()[-1])["bundle"])
+        shutil.copyfile(config, found / CONFIG_COPY)
     assert found is not None
     return found
 
 
-def evaluate(model: pathlib.Path, demos: pathlib.Path, fresh: pathlib.Path, negs: pathlib.Path, config: pathlib.Path) -> dict:
+def evaluate(
+    model: pathlib.Path, demos: pathlib.Path, fresh: pathlib.Path, negs: pathlib.Path, config: pathlib.Path, variants: list[str]
+) -> dict:
     report = model / "eval.json"
     if not report.exists():
         args = ["eval", "--model", model, "--demos", demos, "--val", fresh, "--negatives", negs, "--config", config, "--out", report]
+        args += ["--variants", ",".join(variants)]
         run(GORDON, *args, capture=model / "eval.txt")
     return json.loads(report.read_text())
 
@@ -91,6 +137,13 @@ def main() -> int:
     p.add_argument("--tasks", nargs="+", default=TASKS, choices=TASKS)
     p.add_argument("--work", type=pathlib.Path, default=ROOT / "work" / "maniskill")
     p.add_argument("--negatives", type=int, default=8, help="episodes per negative kind")
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        default=VARIANTS,
+        choices=VARIANTS,
+        help="gordon eval's variants (the baselines retrain for 20-25 min each here)",
+    )
     a = p.parse_args()
     os.environ.setdefault("PYTHONPATH", str(ROOT / "client-py"))
     sys.path.insert(0, str(ROOT / "client-py"))
@@ -104,7 +157,7 @@ def main() -> int:
         negs = negatives(env_id, work / "negatives", a.negatives)
         config = TASK_CONFIGS.get(env_id, CONFIG)
         model = train(task, demos, config)
-        evaluate(model, demos, fresh, negs, config)
+        evaluate(model, demos, fresh, negs, config, a.variants)
         log(f"{env_id}: {model.relative_to(ROOT)} in {time.perf_counter() - t0:.0f} s")
     return 0
 

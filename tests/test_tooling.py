@@ -59,6 +59,27 @@ def test_training_is_deterministic_for_a_seed(tiny):
     assert manifest["training"]["metrics"]["losses"], "per-interval loss log"
 
 
+def test_bundle_script_retrains_only_when_the_config_changed(tiny, tmp_path, monkeypatch):
+    """scripts/maniskill_models.py trains the next version when the config file changed and
+    keeps the bundle otherwise; the tolerant τ_c rule is recorded in the manifest."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    import maniskill_models
+
+    base, demos, cfg = tiny
+    tolerant = tmp_path / "tolerant.json"
+    tolerant.write_text(json.dumps({**TINY, "classifier": {"steps": 20, "false_positive_rate": 0.05}}))
+    root = tmp_path / "models"
+    monkeypatch.setattr(maniskill_models, "ROOT", tmp_path)
+    first = maniskill_models.train("stub-place1", demos, tolerant)
+    metrics = json.loads((first / "manifest.json").read_text())["training"]["metrics"]
+    assert "firing on at most 5.0%" in metrics["threshold_rule"], metrics["threshold_rule"]
+    assert maniskill_models.train("stub-place1", demos, tolerant) == first, "same config: kept"
+    second = maniskill_models.train("stub-place1", demos, cfg)
+    assert second.parent == first.parent == root / "stub-place1" and second != first
+    assert maniskill_models.bundle("stub-place1") == second
+    assert json.loads((second / "train-config.json").read_text()) == TINY
+
+
 def test_tampered_bundle_is_refused_and_the_others_serve(tiny, tmp_path):
     base, demos, cfg = tiny
     models = tmp_path / "models"

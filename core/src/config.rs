@@ -48,6 +48,17 @@ pub struct ClassifierSettings {
     /// `τ_c` never goes below this (the classifier is class-balanced, so 0.5 is its
     /// natural decision boundary).
     pub min_threshold: f32,
+    /// Fraction of `τ_c`'s negative trajectories (each failure, displaced copy, noisy view
+    /// and held-out segment start) on which the bonus may still fire (0: none, the
+    /// paper's rule). One outlier frame among a few hundred synthetic negatives otherwise
+    /// sets `τ_c` above every real success.
+    pub false_positive_rate: f32,
+    /// Whether displaced-goal copies (`augment.displaced_copies`) of the held-out segments
+    /// count among `τ_c`'s negatives (they always train the classifier). They are the
+    /// hardest negatives there are, the goal scene with one object moved; where the
+    /// classifier cannot tell a third of them from the goal (PegInsertionSide: the peg
+    /// backed out of the hole), they lift `τ_c` above every real success.
+    pub threshold_displaced: bool,
 }
 
 /// Training-time augmentation (off by default: DESIGN trains on the demos as recorded).
@@ -139,6 +150,8 @@ impl Default for ClassifierSettings {
             goal_fraction: 0.03,
             negative_fraction: 0.5,
             min_threshold: 0.5,
+            false_positive_rate: 0.0,
+            threshold_displaced: true,
         }
     }
 }
@@ -295,6 +308,9 @@ impl TrainConfig {
         }
         if !serde_json::to_value(&self.optimizer).is_ok_and(|v| v["weight_decay"].is_null()) {
             return Err("optimizer.weight_decay: set the top-level weight_decay instead".into());
+        }
+        if !(0.0..1.0).contains(&self.classifier.false_positive_rate) {
+            return Err("classifier.false_positive_rate must be in [0, 1)".into());
         }
         if self.activity.average == 0 {
             return Err("activity.average must be >= 1".into());

@@ -1,5 +1,5 @@
-//! The goal threshold `τ_c`: the smallest one (above a floor) with zero false positives on
-//! held-out negatives (DESIGN 2.5).
+//! The goal threshold `τ_c`: the smallest one (above a floor) that fires on at most a set
+//! fraction (by default none) of the held-out negative trajectories (DESIGN 2.5).
 
 use rand_chacha::ChaCha8Rng;
 
@@ -24,69 +24,116 @@ fn next_up(x: f32) -> f32 {
     }
 }
 
-/// The largest goal probability in the final `q` of each `select` segment (positives) and
-/// before `negative_fraction` of it (negatives).
-fn segment_bounds(select: &[Vec<FrameScore>], q: f32, negative_fraction: f32) -> (f32, f32) {
-    let (mut neg_max, mut pos_max) = (f32::NEG_INFINITY, f32::NEG_INFINITY);
+/// The largest goal probability of `scores` (`-∞` when empty).
+fn peak<'a>(scores: impl IntoIterator<Item = &'a FrameScore>) -> f32 {
+    scores
+        .into_iter()
+        .fold(f32::NEG_INFINITY, |m, x| m.max(x.goal_prob))
+}
+
+/// Per `select` segment, the largest goal probability before `negative_fraction` of it
+/// (a negative trajectory; segments with no such frame are left out); and the largest in
+/// the final `q` of any of them (the positives).
+fn segment_bounds(select: &[Vec<FrameScore>], q: f32, negative_fraction: f32) -> (Vec<f32>, f32) {
+    let (mut negatives, mut pos_max) = (vec![], f32::NEG_INFINITY);
     for sc in select {
         let len = sc.len();
         let pos_from = len - goal_frames(len, q);
         let neg_until = ((negative_fraction * len as f32).floor() as usize).min(pos_from);
-        for (i, x) in sc.iter().enumerate() {
-            if i >= pos_from {
-                pos_max = pos_max.max(x.goal_prob);
-            } else if i < neg_until {
-                neg_max = neg_max.max(x.goal_prob);
-            }
+        if neg_until > 0 {
+            negatives.push(peak(&sc[..neg_until]));
         }
+        pos_max = pos_max.max(peak(&sc[pos_from..]));
     }
-    (neg_max, pos_max)
+    (negatives, pos_max)
 }
 
-/// The largest goal probability on τ_c's negatives and on the held-out goal frames:
-/// `select`'s segments (negatives before `negative_fraction` of each, positives in the final
-/// `q`), every failure frame, displaced copies of the held-out segments' goal frames, and
-/// with noise augmentation one noisy view of each failure and displaced copy.
+/// Where a negative trajectory of τ_c's comes from (logged with its peaks).
+const SOURCES: [&str; 5] = [
+    "held-out segment start",
+    "failure",
+    "displaced goal",
+    "noisy failure",
+    "noisy displaced goal",
+];
+
+/// The largest goal probability of each of τ_c's negative trajectories (with its source, an
+/// index into [`SOURCES`]), and of the held-out goal frames: `select`'s segments (negatives
+/// before `negative_fraction` of each, positives in the final `q`), the failures, displaced
+/// copies of the held-out segments' goal frames, and with noise augmentation one noisy
+/// view of each failure and displaced copy.
 pub(super) fn threshold_bounds(
     scorer: &RewardModel,
     select: &[Vec<FrameScore>],
     stage: &Stage,
     held_out: &[Segment],
     rng: &mut ChaCha8Rng,
-) -> (f32, f32) {
+) -> (Vec<(usize, f32)>, f32) {
     let cfg = stage.cfg;
     let q = cfg.classifier.goal_fraction;
-    let (mut neg_max, pos_max) = segment_bounds(select, q, stage.negative_fraction);
-    // Negative trajectories, and the first frame of each that counts.
-    let mut negatives: Vec<Negative> = stage
+    let (starts, pos_max) = segment_bounds(select, q, stage.negative_fraction);
+    let mut peaks: Vec<(usize, f32)> = starts.into_iter().map(|p| (0, p)).collect();
+    // Negative trajectories, the first frame of each that counts, and their source.
+    let mut negatives: Vec<(Negative, usize)> = stage
         .failures
         .iter()
-        .map(|e| (e.frames.iter().map(|f| f.objects.clone()).collect(), 0))
+        .map(|e| ((e.frames.iter().map(|f| f.objects.clone()).collect(), 0), 1))
         .collect();
-    negatives.extend(
-        displaced_goals(held_out, cfg, rng)
-            .into_iter()
-            .map(|(_, n)| n),
-    );
-    let noisy: Vec<Negative> = if cfg.augment.classifier_copies == 0 {
+    if cfg.classifier.threshold_displaced {
+        negatives.extend(
+            displaced_goals(held_out, cfg, rng)
+                .into_iter()
+                .map(|(_, n)| (n, 2)),
+        );
+    }
+    let noisy: Vec<(Negative, usize)> = if cfg.augment.classifier_copies == 0 {
         vec![]
     } else {
         negatives
             .iter()
-            .map(|(frames, from)| {
+            .map(|((frames, from), source)| {
                 let noise = detection_noise(&cfg.augment, rng);
                 let views = noisy_views(frames.iter().map(Vec::as_slice), &noise, "threshold");
-                (views, *from)
+                ((views, *from), source + 2)
             })
             .collect()
     };
-    for (frames, from) in negatives.iter().chain(&noisy) {
+    for ((frames, from), source) in negatives.iter().chain(&noisy) {
         let views: Vec<&[ObjectBox]> = frames.iter().map(Vec::as_slice).collect();
-        for x in &scorer.score_trajectory(&views)[*from..] {
-            neg_max = neg_max.max(x.goal_prob);
+        peaks.push((*source, peak(&scorer.score_trajectory(&views)[*from..])));
+    }
+    (peaks, pos_max)
+}
+
+/// Per source: trajectories, how many peak at or above the best held-out goal frame, and
+/// the highest peak (why τ_c is where it is).
+fn log_sources(stage: &str, peaks: &[(usize, f32)], pos_max: f32) {
+    for (i, source) in SOURCES.iter().enumerate() {
+        let mine: Vec<f32> = peaks
+            .iter()
+            .filter(|(s, _)| *s == i)
+            .map(|(_, p)| *p)
+            .collect();
+        if !mine.is_empty() {
+            tracing::info!(
+                stage,
+                source,
+                trajectories = mine.len(),
+                above_best_goal = mine.iter().filter(|p| **p >= pos_max).count(),
+                peak = mine.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+                "goal-threshold negatives"
+            );
         }
     }
-    (neg_max, pos_max)
+}
+
+/// The smallest threshold ≥ `floor` above all but `⌊rate·n⌋` of the `n` negative
+/// trajectories' `peaks` (`rate = 0`: above every one).
+fn tolerant_threshold(mut peaks: Vec<f32>, rate: f32, floor: f32) -> f32 {
+    peaks.retain(|p| p.is_finite());
+    peaks.sort_by(|a, b| b.total_cmp(a));
+    let allowed = (rate * peaks.len() as f32).floor() as usize;
+    peaks.get(allowed).map_or(floor, |&p| next_up(p).max(floor))
 }
 
 /// Chooses `τ_c` from the held-out segments' scores `select` (validation segments, or the
@@ -100,22 +147,68 @@ pub(super) fn select_threshold(
     rng: &mut ChaCha8Rng,
 ) -> Threshold {
     let (cfg, failures): (_, &[&Episode]) = (stage.cfg, stage.failures);
-    let (neg_max, pos_max) = threshold_bounds(scorer, select, stage, held_out, rng);
+    let (peaks, pos_max) = threshold_bounds(scorer, select, stage, held_out, rng);
+    log_sources(stage.label, &peaks, pos_max);
+    let peaks: Vec<f32> = peaks.into_iter().map(|(_, p)| p).collect();
     let floor = cfg.classifier.min_threshold;
-    let value = if neg_max.is_finite() {
-        next_up(neg_max).max(floor)
+    let rate = cfg.classifier.false_positive_rate;
+    let trajectories = peaks.iter().filter(|p| p.is_finite()).count();
+    let value = tolerant_threshold(peaks, rate, floor);
+    let tolerance = if rate > 0.0 {
+        format!(
+            "firing on at most {:.1}% ({} of {trajectories})",
+            rate * 100.0,
+            (rate * trajectories as f32).floor()
+        )
     } else {
-        floor
+        "with zero false positives".into()
+    };
+    let displaced = if cfg.classifier.threshold_displaced {
+        cfg.augment.displaced_copies
+    } else {
+        0
     };
     let rule = format!(
-        "smallest threshold >= {floor} with zero false positives on validation negatives: the first {:.0}% of {rule_set}, every frame of {} failure trajectories, {} displaced-goal copies of each held-out segment{}",
+        "smallest threshold >= {floor} {tolerance} on validation negatives: the first {:.0}% of {rule_set}, every frame of {} failure trajectories, {displaced} displaced-goal copies of each held-out segment{}",
         stage.negative_fraction * 100.0,
         failures.len(),
-        cfg.augment.displaced_copies,
         if cfg.augment.classifier_copies > 0 { ", and one detection-noise view of each failure and displaced copy" } else { "" }
     );
     if value > pos_max {
-        tracing::warn!(stage = stage.label, goal_threshold = value, pos_max, "no validation goal frame reaches the zero-false-positive threshold: the goal bonus will rarely fire");
+        tracing::warn!(
+            stage = stage.label,
+            goal_threshold = value,
+            pos_max,
+            "no validation goal frame reaches the threshold: the goal bonus will rarely fire"
+        );
     }
     Threshold { value, rule }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zero_rate_is_above_every_negative() {
+        let t = tolerant_threshold(vec![0.7, 0.95, f32::NEG_INFINITY, 0.6], 0.0, 0.5);
+        assert_eq!(t, next_up(0.95));
+    }
+
+    #[test]
+    fn a_rate_leaves_the_highest_outliers_above() {
+        // 20 trajectories, 5 %: the single highest may fire, the second may not.
+        let mut peaks: Vec<f32> = (0..18).map(|i| 0.5 + i as f32 * 0.01).collect();
+        peaks.extend([0.99, 0.8]);
+        assert_eq!(tolerant_threshold(peaks.clone(), 0.05, 0.5), next_up(0.8));
+        // 4.9 % of 20 rounds down to none.
+        assert_eq!(tolerant_threshold(peaks, 0.049, 0.5), next_up(0.99));
+    }
+
+    #[test]
+    fn the_floor_holds_and_no_negatives_give_the_floor() {
+        assert_eq!(tolerant_threshold(vec![0.1, 0.2], 0.0, 0.5), 0.5);
+        assert_eq!(tolerant_threshold(vec![f32::NEG_INFINITY], 0.0, 0.5), 0.5);
+        assert_eq!(tolerant_threshold(vec![0.9, 0.6], 0.5, 0.5), next_up(0.6));
+    }
 }
