@@ -22,32 +22,18 @@ import argparse
 import json
 import os
 import pathlib
-import subprocess
 import sys
 import time
 from typing import Any
 
+from stages import PY, collect, log, run
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GORDON = ROOT / "target" / "release" / "gordon"
-PY = sys.executable
 CONFIG = ROOT / "models" / "maniskill.train.json"
 RL_TASKS = ["PickCube-v1", "PushCube-v1", "StackCube-v1"]
 RHO_TASKS = ["StackCube-v1", "StackPyramid-v1"]
 LONG = "StackPyramid-v1"
-
-
-def log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
-
-
-def run(*args: str, out: pathlib.Path | None = None) -> str:
-    log(" ".join(str(a) for a in args))
-    res = subprocess.run([str(a) for a in args], capture_output=True, text=True)
-    if out is not None:
-        out.write_text(res.stdout + "\n--- stderr ---\n" + res.stderr[-20000:])
-    if res.returncode != 0:
-        raise SystemExit(f"failed ({res.returncode}): {' '.join(map(str, args))}\n{res.stderr[-3000:]}")
-    return res.stdout
 
 
 def last_json(text: str) -> dict:
@@ -59,27 +45,6 @@ def task_of(env_id: str) -> str:
     from gordon_client.maniskill.envs import task_name
 
     return task_name(env_id)
-
-
-def collect(out: pathlib.Path, env_id: str, episodes: int, failures: int, seed: int) -> pathlib.Path:
-    if not (out / "collection.json").exists():
-        run(
-            PY,
-            "-m",
-            "gordon_client.maniskill.collect",
-            "--env",
-            env_id,
-            "--episodes",
-            episodes,
-            "--failures",
-            failures,
-            "--seed",
-            seed,
-            "--out",
-            out,
-            "--no-progress",
-        )
-    return out
 
 
 def train(demos: pathlib.Path, models: pathlib.Path, task: str, *extra: str) -> dict:
@@ -124,8 +89,8 @@ def main() -> int:
     data = {}
     for env_id in tasks:
         data[env_id] = (
-            collect(out / "demos" / env_id, env_id, a.demos, a.failures, 0),
-            collect(out / "val" / env_id, env_id, a.val, a.val, 50_000),
+            collect(env_id, out / "demos" / env_id, a.demos, a.failures, 0),
+            collect(env_id, out / "val" / env_id, a.val, a.val, 50_000),
         )
 
     if "sac" not in a.skip:
@@ -140,7 +105,7 @@ def main() -> int:
                     if not (run_dir / "summary.json").exists():
                         run(PY, "-m", "gordon_client.maniskill.train_sac", "--env", env_id, "--server", server.target, "--task", task, "--reward", reward,
                             "--steps", a.sac_steps, "--num-envs", 2, "--max-episode-steps", 50, "--checkpoint-every", 0, "--out", run_dir,
-                            out=run_dir.with_suffix(".log"))  # fmt: skip
+                            capture=run_dir.with_suffix(".log"), with_stderr=True)  # fmt: skip
                     ev = run_dir / "eval.json"
                     if not ev.exists():
                         run(PY, "-m", "gordon_client.maniskill.evaluate", "--env", env_id, "--policy", run_dir / "sac_final.zip",
@@ -169,7 +134,8 @@ def main() -> int:
                     "--out",
                     report,
                     *(["--steps", a.eval_steps] if a.eval_steps else []),
-                    out=out / f"rho-{task}.log",
+                    capture=out / f"rho-{task}.log",
+                    with_stderr=True,
                 )
 
     if "long" not in a.skip:
@@ -185,7 +151,7 @@ def main() -> int:
                     extra = ["--subtask", str(m), "--demos", str(data[LONG][0])]
                     run(PY, "-m", "gordon_client.maniskill.train_sac", "--env", LONG, "--server", server.target, "--task", task,
                         "--steps", a.subtask_steps, "--num-envs", 2, "--max-episode-steps", 50, "--checkpoint-every", 0,
-                        "--out", run_dir, *extra, out=run_dir.with_suffix(".log"))  # fmt: skip
+                        "--out", run_dir, *extra, capture=run_dir.with_suffix(".log"), with_stderr=True)  # fmt: skip
                 policies += ["--policy", str(run_dir / "sac_final.zip")]
             ev = out / "sac" / f"{task}-chain-eval.json"
             if not ev.exists():
@@ -195,7 +161,7 @@ def main() -> int:
         finally:
             server.stop(timeout=60)
     log(f"done in {time.perf_counter() - t0:.0f} s")
-    run(PY, str(ROOT / "scripts" / "maniskill_tables.py"), out, out=out / "tables.md")
+    run(PY, str(ROOT / "scripts" / "maniskill_tables.py"), out, capture=out / "tables.md", with_stderr=True)
     print((out / "tables.md").read_text().split("\n--- stderr ---")[0])
     return 0
 

@@ -26,13 +26,13 @@ import json
 import os
 import pathlib
 import shutil
-import subprocess
 import sys
 import time
 
+from stages import PY, collect, log, run
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" / "gordon"))
-PY = sys.executable
 CONFIG = ROOT / "models" / "maniskill.train.json"
 # Where the target is a region (PushCube's 10 cm disc), the displaced-goal encoder term;
 # on StackCube it flattens the reward's rise over the demo (BENCHMARKS), so it is per task.
@@ -42,41 +42,6 @@ CONFIG_COPY = "train-config.json"
 VARIANTS = ["ours", "robot", "graphirl"]
 KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal"
 TRAIN_SEED, FRESH_SEED, NEGATIVE_SEED = 0, 200_000, 500_000
-
-
-def log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
-
-
-def run(*args: object, capture: pathlib.Path | None = None) -> str:
-    log(" ".join(map(str, args)))
-    res = subprocess.run([str(a) for a in args], capture_output=True, text=True)
-    if capture is not None:
-        capture.write_text(res.stdout)
-    if res.returncode != 0:
-        raise SystemExit(f"failed ({res.returncode}): {' '.join(map(str, args))}\n{res.stderr[-3000:]}")
-    return res.stdout
-
-
-def collect(env_id: str, out: pathlib.Path, episodes: int, failures: int, seed: int) -> pathlib.Path:
-    if not (out / "collection.json").exists():
-        run(
-            PY,
-            "-m",
-            "gordon_client.maniskill.collect",
-            "--env",
-            env_id,
-            "--episodes",
-            episodes,
-            "--failures",
-            failures,
-            "--seed",
-            seed,
-            "--out",
-            out,
-            "--no-progress",
-        )
-    return out
 
 
 def negatives(env_id: str, out: pathlib.Path, episodes: int) -> pathlib.Path:
