@@ -26,7 +26,7 @@ import sys
 import time
 from typing import Any
 
-from stages import PY, collect, log, run
+from stages import PY, collect, last_json, log, run
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GORDON = ROOT / "target" / "release" / "gordon"
@@ -34,10 +34,6 @@ CONFIG = ROOT / "models" / "maniskill.train.json"
 RL_TASKS = ["PickCube-v1", "PushCube-v1", "StackCube-v1"]
 RHO_TASKS = ["StackCube-v1", "StackPyramid-v1"]
 LONG = "StackPyramid-v1"
-
-
-def last_json(text: str) -> dict:
-    return json.loads(text.strip().splitlines()[-1])
 
 
 def task_of(env_id: str) -> str:

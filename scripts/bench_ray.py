@@ -41,6 +41,8 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
+from stages import last_json, log  # noqa: E402
+
 from gordon_client.frames import FrameEncoder  # noqa: E402
 from gordon_client.replicas import ReplicaClient  # noqa: E402
 from gordon_client.scene import SceneLayout  # noqa: E402
@@ -49,10 +51,6 @@ from conftest import Server  # noqa: E402
 
 MODELS = ROOT / "models"
 ENV, TASK = "gordon/StubPlace3-v0", "stub-place3"
-
-
-def log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
 def save(out: pathlib.Path, results: dict[str, Any]) -> None:
@@ -64,7 +62,7 @@ def ray_train(cmd: list[str]) -> dict[str, Any]:
     run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=False)
     if run.returncode != 0:
         raise RuntimeError(run.stderr[-3000:])
-    return json.loads(run.stdout.strip().splitlines()[-1])
+    return last_json(run.stdout)
 
 
 def collect_rate(servers: list[Server], runners: int, steps: int, address: str) -> dict[str, Any]:

@@ -29,7 +29,7 @@ import shutil
 import sys
 import time
 
-from stages import PY, collect, log, run
+from stages import PY, collect, last_json, log, run
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" / "gordon"))
@@ -80,7 +80,7 @@ def train(task: str, demos: pathlib.Path, config: pathlib.Path) -> pathlib.Path:
     found = bundle(task)
     if not current(found, config):
         out = run(GORDON, "train", "--demos", demos, "--task", task, "--out", ROOT / "models" / task, "--config", config)
-        found = pathlib.Path(json.loads(out.strip().splitlines()[-1])["bundle"])
+        found = pathlib.Path(last_json(out)["bundle"])
         shutil.copyfile(config, found / CONFIG_COPY)
     assert found is not None
     return found

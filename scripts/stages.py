@@ -1,8 +1,10 @@
 """What the benchmark and bundle scripts share: a timestamped log line, a subprocess that
-fails with its command and stderr, and the resumable ManiSkill3 data collection."""
+fails with its command and stderr, the JSON a command prints last, and the resumable
+ManiSkill3 data collection."""
 
 from __future__ import annotations
 
+import json
 import pathlib
 import subprocess
 import sys
@@ -25,6 +27,11 @@ def run(*args: object, capture: pathlib.Path | None = None, with_stderr: bool = 
     if res.returncode != 0:
         raise SystemExit(f"failed ({res.returncode}): {' '.join(map(str, args))}\n{res.stderr[-3000:]}")
     return res.stdout
+
+
+def last_json(text: str) -> dict:
+    """The JSON object on the last line of a command's stdout (what ``gordon`` prints)."""
+    return json.loads(text.strip().splitlines()[-1])
 
 
 def collect(env_id: str, out: pathlib.Path, episodes: int, failures: int, seed: int) -> pathlib.Path:
