@@ -59,6 +59,17 @@ pub struct ClassifierSettings {
     /// classifier cannot tell a third of them from the goal (PegInsertionSide: the peg
     /// backed out of the hole), they lift `τ_c` above every real success.
     pub threshold_displaced: bool,
+    /// Fraction of the failures whose every frame (clean and through
+    /// `augment.classifier_copies` noisy views) trains the classifier as a negative; the
+    /// others stay `τ_c`'s and ρ's negatives. 0 (DESIGN: the classifier sees demos only)
+    /// leaves near-goal failures (StackPyramid's top cube pushed beside the pair, or
+    /// bridged over a pair that is not touching) to score like the goal.
+    pub failure_fraction: f32,
+    /// Whether the classifier trains on standardised embeddings (per dimension, over its
+    /// training frames; folded into its first layer afterwards, so serving is unchanged).
+    /// Off (the paper's plain MLP) leaves it near a constant where the embedding's spread
+    /// is small: StackPyramid's goal and near-goal frames all scored 0.8–0.86.
+    pub standardize: bool,
 }
 
 /// Training-time augmentation (off by default: DESIGN trains on the demos as recorded).
@@ -152,6 +163,8 @@ impl Default for ClassifierSettings {
             min_threshold: 0.5,
             false_positive_rate: 0.0,
             threshold_displaced: true,
+            failure_fraction: 0.0,
+            standardize: false,
         }
     }
 }
@@ -312,6 +325,9 @@ impl TrainConfig {
         if !(0.0..1.0).contains(&self.classifier.false_positive_rate) {
             return Err("classifier.false_positive_rate must be in [0, 1)".into());
         }
+        if !(0.0..=1.0).contains(&self.classifier.failure_fraction) {
+            return Err("classifier.failure_fraction must be in [0, 1]".into());
+        }
         if self.activity.average == 0 {
             return Err("activity.average must be >= 1".into());
         }
@@ -368,5 +384,23 @@ mod tests {
         assert_eq!(json(&back.optimizer), json(&c.optimizer));
         c.optimizer = AdamConfig::new().with_weight_decay(Some(WeightDecayConfig::new(0.1)));
         assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn a_failure_fraction_outside_0_1_is_refused_naming_it() {
+        for (f, ok) in [
+            (0.0, true),
+            (0.5, true),
+            (1.0, true),
+            (-0.1, false),
+            (1.5, false),
+        ] {
+            let mut c = TrainConfig::default();
+            c.classifier.failure_fraction = f;
+            match c.validate() {
+                Ok(()) => assert!(ok, "{f} accepted"),
+                Err(e) => assert!(!ok && e.contains("classifier.failure_fraction"), "{f}: {e}"),
+            }
+        }
     }
 }

@@ -8,7 +8,7 @@ use burn::tensor::{Tensor, TensorData};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{goal_frames, slice, Segment};
+use super::{goal_frames, slice, Segment, Stage};
 use crate::augment::{displaced, manipulated, noisy_frames, Displacement};
 use crate::bundle::reload_into;
 use crate::config::{AugmentSettings, TrainConfig};
@@ -34,14 +34,15 @@ pub(super) fn detection_noise(a: &AugmentSettings, rng: &mut ChaCha8Rng) -> Dete
 }
 
 /// The goal classifier's training set: each training segment (its final `q` positive),
-/// its noisy copies, and its goal frames with a manipulated object displaced (negatives).
+/// its noisy copies, its goal frames with a manipulated object displaced (negatives), and
+/// the stage's classifier failures with their noisy copies (negatives).
 pub(super) fn classifier_examples(
     probe: &RewardModel,
-    train: &[Segment],
+    stage: &Stage,
     train_z: &[Vec<Vec<f32>>],
-    cfg: &TrainConfig,
     rng: &mut ChaCha8Rng,
 ) -> Vec<Labelled> {
+    let (train, cfg) = (stage.train, stage.cfg);
     let q = cfg.classifier.goal_fraction;
     let labels =
         |len: usize| -> Vec<bool> { (0..len).map(|i| i >= len - goal_frames(len, q)).collect() };
@@ -62,6 +63,21 @@ pub(super) fn classifier_examples(
     for (_, (frames, from)) in displaced_goals(train, cfg, rng) {
         let z = embed(&frames)[from..].to_vec();
         out.push((z.clone(), vec![false; z.len()]));
+    }
+    for failure in stage.classifier_failures {
+        let frames: Vec<&[ObjectBox]> = failure
+            .frames
+            .iter()
+            .map(|f| f.objects.as_slice())
+            .collect();
+        let z = probe.embed_frames(&frames);
+        let n = z.len();
+        out.push((z, vec![false; n]));
+        for _ in 0..cfg.augment.classifier_copies {
+            let noise = detection_noise(&cfg.augment, rng);
+            let z = embed(&noisy_frames(failure, &noise));
+            out.push((z.clone(), vec![false; z.len()]));
+        }
     }
     out
 }
@@ -131,8 +147,9 @@ pub(super) fn train_classifier(
 ) -> GoalClassifier {
     let dev = device::training();
     dev.seed(rng.random());
-    let (xs, ys, weights) = balanced_set(examples);
+    let (mut xs, ys, weights) = balanced_set(examples);
     let (n, d) = (ys.len(), cls_cfg.embedding);
+    let standardisation = cfg.classifier.standardize.then(|| standardise(&mut xs, d));
     let x = Tensor::<2>::from_data(TensorData::new(xs, [n, d]), &dev);
     let y = Tensor::<1>::from_data(TensorData::new(ys, [n]), &dev);
     let w = Tensor::<1>::from_data(TensorData::new(weights, [n]), &dev);
@@ -146,5 +163,41 @@ pub(super) fn train_classifier(
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(cfg.classifier.learning_rate, model, grads);
     }
-    reload_into(&model.valid(), cls_cfg.init(&device::inference()))
+    let trained = reload_into(&model.valid(), cls_cfg.init(&device::inference()));
+    match standardisation {
+        Some((mean, std)) => trained.fold_standardisation(&mean, &std),
+        None => trained,
+    }
+}
+
+/// Standardises the rows of `xs` (`[n, d]`) per column in place; the means and stds used.
+/// The embedding's spread near the goal is a few hundredths: unscaled, a small MLP barely
+/// moves off a constant in `classifier.steps` steps. A column's std is floored at 10⁻³ of
+/// the mean std, so a column that never varies stays harmless.
+fn standardise(xs: &mut [f32], d: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = (xs.len() / d).max(1) as f64;
+    let mut mean = vec![0f64; d];
+    for row in xs.chunks(d) {
+        row.iter()
+            .zip(&mut mean)
+            .for_each(|(x, m)| *m += *x as f64 / n);
+    }
+    let mut var = vec![0f64; d];
+    for row in xs.chunks(d) {
+        for ((x, m), v) in row.iter().zip(&mean).zip(&mut var) {
+            *v += (*x as f64 - m).powi(2) / n;
+        }
+    }
+    let floor = 1e-3 * var.iter().map(|v| v.sqrt()).sum::<f64>() / d as f64;
+    let std: Vec<f32> = var
+        .iter()
+        .map(|v| v.sqrt().max(floor).max(1e-12) as f32)
+        .collect();
+    let mean: Vec<f32> = mean.into_iter().map(|m| m as f32).collect();
+    for row in xs.chunks_mut(d) {
+        for ((x, m), s) in row.iter_mut().zip(&mean).zip(&std) {
+            *x = (*x - m) / s;
+        }
+    }
+    (mean, std)
 }

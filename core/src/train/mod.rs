@@ -105,6 +105,8 @@ struct Stage<'s, 'a> {
     val: &'s [Segment<'a>],
     /// Negatives for `τ_c` and ρ (none for subtasks: failures may complete early ones).
     failures: &'s [&'a Episode],
+    /// Negatives the goal classifier trains on (none for subtasks, as above).
+    classifier_failures: &'s [&'a Episode],
     spec: &'s SceneSpec,
     cfg: &'s TrainConfig,
     /// Encoder steps.
@@ -175,7 +177,7 @@ fn fit_stage(stage: &Stage, rng: &mut ChaCha8Rng) -> Fitted {
     let train_z = segment_embeddings(&probe, stage.train);
     let (goal, distance_scale) = goal_and_scale(&train_z);
     // --- goal classifier on frozen embeddings ---
-    let examples = classifier_examples(&probe, stage.train, &train_z, cfg, rng);
+    let examples = classifier_examples(&probe, stage, &train_z, rng);
     let classifier = train_classifier(&examples, cfg, &cls_cfg, rng);
     let params = stage.params(distance_scale, 1.0, "");
     let scorer = stage.model(&trained.encoder, params, goal.clone(), classifier.clone());
@@ -248,6 +250,7 @@ fn fit_full<'a>(
         train: &train_whole,
         val: &val_whole,
         failures: &split.failures,
+        classifier_failures: &split.classifier_failures,
         spec: &split.spec,
         cfg,
         steps: cfg.steps,
@@ -392,6 +395,7 @@ fn fit_subtask_models(
                 val: &va,
                 // Failures may legitimately complete early subtasks: not negatives here.
                 failures: &[],
+                classifier_failures: &[],
                 spec: &split.spec,
                 cfg,
                 steps: cfg.subtask_steps.unwrap_or(cfg.steps),

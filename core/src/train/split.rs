@@ -10,12 +10,16 @@ use crate::dataset::{Dataset, Episode};
 use crate::scene::SceneSpec;
 
 /// The trainer's view of a dataset: the seeded shuffle of successful demos split into
-/// training and held-out validation demos, the failures, and the scene spec fitted on
-/// every frame (each frame checked against it).
+/// training and held-out validation demos, the failures (those the goal classifier trains
+/// on, and the others), and the scene spec fitted on every frame (each frame checked
+/// against it).
 pub(crate) struct Split<'a> {
     pub train: Vec<&'a Episode>,
     pub val: Vec<&'a Episode>,
+    /// `τ_c`'s and ρ's negatives.
     pub failures: Vec<&'a Episode>,
+    /// The goal classifier's negatives (`classifier.failure_fraction` of them).
+    pub classifier_failures: Vec<&'a Episode>,
     pub spec: SceneSpec,
 }
 
@@ -28,7 +32,10 @@ pub(crate) fn split<'a>(
     cfg.validate().map_err(TrainError::Config)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let mut successes: Vec<&Episode> = dataset.successes().filter(|e| e.len() >= 4).collect();
-    let failures: Vec<&Episode> = dataset.failures().filter(|e| !e.is_empty()).collect();
+    let (classifier_failures, failures) = partition_failures(
+        dataset.failures().filter(|e| !e.is_empty()).collect(),
+        cfg.classifier.failure_fraction,
+    );
     successes.shuffle(&mut rng);
     let n_val = if successes.len() >= 4 {
         ((cfg.validation_fraction * successes.len() as f32).round() as usize)
@@ -70,6 +77,7 @@ pub(crate) fn split<'a>(
         train = train.len(),
         validation = val.len(),
         failures = failures.len(),
+        classifier_failures = classifier_failures.len(),
         classes = spec.classes.len(),
         slots = spec.slots.len(),
         nodes = spec.max_objects,
@@ -90,8 +98,64 @@ pub(crate) fn split<'a>(
             train,
             val,
             failures,
+            classifier_failures,
             spec,
         },
         rng,
     ))
+}
+
+/// `fraction` of `failures`, spread evenly over their order (failure `i` is taken when
+/// `⌊(i+1)·fraction⌋` steps up), and the rest. No RNG, so the seeded stream and every
+/// model trained with `fraction` 0 stay as they were.
+fn partition_failures<'a>(
+    failures: Vec<&'a Episode>,
+    fraction: f32,
+) -> (Vec<&'a Episode>, Vec<&'a Episode>) {
+    let taken = |i: usize| ((i + 1) as f32 * fraction).floor() > (i as f32 * fraction).floor();
+    let (mut picked, mut rest) = (vec![], vec![]);
+    for (i, e) in failures.into_iter().enumerate() {
+        if taken(i) {
+            picked.push(e);
+        } else {
+            rest.push(e);
+        }
+    }
+    (picked, rest)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::Episode;
+
+    fn episodes(n: usize) -> Vec<Episode> {
+        (0..n)
+            .map(|i| Episode {
+                id: format!("fail-{i}"),
+                source: "failures.jsonl".into(),
+                success: false,
+                frames: vec![],
+            })
+            .collect()
+    }
+
+    fn ids(eps: &[&Episode]) -> Vec<String> {
+        eps.iter().map(|e| e.id.clone()).collect()
+    }
+
+    #[test]
+    fn failures_are_partitioned_evenly_and_completely() {
+        let eps = episodes(7);
+        let all: Vec<&Episode> = eps.iter().collect();
+        let (none, every) = partition_failures(all.clone(), 0.0);
+        assert!(none.is_empty());
+        assert_eq!(every.len(), 7);
+        let (half, other) = partition_failures(all.clone(), 0.5);
+        assert_eq!(ids(&half), ["fail-1", "fail-3", "fail-5"]);
+        assert_eq!(ids(&other), ["fail-0", "fail-2", "fail-4", "fail-6"]);
+        let (whole, left) = partition_failures(all, 1.0);
+        assert_eq!(whole.len(), 7);
+        assert!(left.is_empty());
+    }
 }
