@@ -80,7 +80,10 @@ mod tests {
             .collect();
         let logits = |c: &GoalClassifier, x: Vec<f32>| -> Vec<f32> {
             let x = Tensor::<2>::from_data(TensorData::new(x, [2, 3]), &dev);
-            c.forward(x).into_data().to_vec().expect("logits")
+            c.forward(x)
+                .into_data()
+                .try_to_vec::<f32>()
+                .expect("logits")
         };
         let expected = logits(&c, standardised);
         let folded = c.fold_standardisation(&mean, &std);

@@ -108,10 +108,7 @@ pub(crate) fn split<'a>(
 /// `fraction` of `failures`, spread evenly over their order (failure `i` is taken when
 /// `⌊(i+1)·fraction⌋` steps up), and the rest. No RNG, so the seeded stream and every
 /// model trained with `fraction` 0 stay as they were.
-fn partition_failures<'a>(
-    failures: Vec<&'a Episode>,
-    fraction: f32,
-) -> (Vec<&'a Episode>, Vec<&'a Episode>) {
+fn partition_failures<T>(failures: Vec<T>, fraction: f32) -> (Vec<T>, Vec<T>) {
     let taken = |i: usize| ((i + 1) as f32 * fraction).floor() > (i as f32 * fraction).floor();
     let (mut picked, mut rest) = (vec![], vec![]);
     for (i, e) in failures.into_iter().enumerate() {
