@@ -60,23 +60,18 @@ pub(super) fn classifier_examples(
             out.push((z.clone(), labels(z.len())));
         }
     }
+    let negative = |z: Vec<Vec<f32>>| -> Labelled {
+        let n = z.len();
+        (z, vec![false; n])
+    };
     for (_, (frames, from)) in displaced_goals(train, cfg, rng) {
-        let z = embed(&frames)[from..].to_vec();
-        out.push((z.clone(), vec![false; z.len()]));
+        out.push(negative(embed(&frames)[from..].to_vec()));
     }
     for failure in stage.classifier_failures {
-        let frames: Vec<&[ObjectBox]> = failure
-            .frames
-            .iter()
-            .map(|f| f.objects.as_slice())
-            .collect();
-        let z = probe.embed_frames(&frames);
-        let n = z.len();
-        out.push((z, vec![false; n]));
+        out.push(negative(probe.embed_trajectory(failure)));
         for _ in 0..cfg.augment.classifier_copies {
             let noise = detection_noise(&cfg.augment, rng);
-            let z = embed(&noisy_frames(failure, &noise));
-            out.push((z.clone(), vec![false; z.len()]));
+            out.push(negative(embed(&noisy_frames(failure, &noise))));
         }
     }
     out
