@@ -16,7 +16,10 @@ the runs wrote.
 
 ``docs/rl-results.json``: ``{ENV: {REWARD: {"success": mean, "success_std": s, "steps": n,
 "seeds": [...]}}}`` — the last evaluation of each seed's run, mean and std over seeds
-(entries of other tasks already in the file are kept).
+(entries of other tasks already in the file are kept). Each finished run's ``summary.json``
+and ``evals.csv`` are kept in ``--archive`` (``docs/rl-runs``, committed), and the results
+and plots count every seed there: a seed run in another session (whose ``OUT`` is gone)
+still counts, so ``--seeds 1`` adds seed 1 to a committed seed 0.
 
 The grid is :mod:`gordon_client.ray.grid`'s, run in turn on this machine (the same runs as
 Ray tasks: ``python -m gordon_client.ray.grid --config grid.json --address auto``).
@@ -45,6 +48,10 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=200_000)
     p.add_argument("--out", type=pathlib.Path, default=ROOT / "work" / "rl")
     p.add_argument("--models", type=pathlib.Path, default=ROOT / "models")
+    p.add_argument(
+        "--archive", type=pathlib.Path, default=ROOT / "docs" / "rl-runs",
+        help="finished runs' summary.json and evals.csv, kept (committed) after OUT is gone; results count every seed here",
+    )  # fmt: skip
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--gradient-steps", type=int, default=2)
     p.add_argument("--max-episode-steps", type=int, default=50)
@@ -60,14 +67,24 @@ def main() -> int:
         rewards=a.rewards,
         server="set below" if "learned" in a.rewards else None,
         args=[
-            "--num-envs", str(a.num_envs), "--gradient-steps", str(a.gradient_steps),
-            "--max-episode-steps", str(a.max_episode_steps), "--eval-every", str(a.eval_every),
-            "--checkpoint-every", str(a.checkpoint_every), "--no-progress",
+            "--num-envs",
+            str(a.num_envs),
+            "--gradient-steps",
+            str(a.gradient_steps),
+            "--max-episode-steps",
+            str(a.max_episode_steps),
+            "--eval-every",
+            str(a.eval_every),
+            "--checkpoint-every",
+            str(a.checkpoint_every),
+            "--no-progress",
         ],  # fmt: skip
         retries=0,
+        archive=a.archive.resolve(),
     )
     if a.summarise:
-        report(grid, collect(grid), ROOT / "docs" / "rl-results.json", ROOT / "docs")
+        collect(grid)
+        report(grid, ROOT / "docs" / "rl-results.json", ROOT / "docs")
         return 0
     if "learned" in a.rewards:
         missing = [t for t in a.tasks if not (a.models / grid.task(t)).is_dir()]
@@ -75,8 +92,8 @@ def main() -> int:
             raise SystemExit(f"no bundle for {missing} in {a.models}: run bash scripts/train-maniskill-models.sh {' '.join(missing)}")
     with serve(a.models) if "learned" in a.rewards else contextlib.nullcontext() as server:
         grid.server = server.target if server is not None else None
-        summary = run_grid(grid, "none")
-    report(grid, summary, ROOT / "docs" / "rl-results.json", ROOT / "docs")
+        run_grid(grid, "none")
+    report(grid, ROOT / "docs" / "rl-results.json", ROOT / "docs")
     log("done")
     return 0
 

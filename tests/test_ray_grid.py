@@ -77,7 +77,8 @@ def no_ray_env(tmp_path) -> dict:
 
 
 def test_a_grid_runs_in_turn_without_ray_and_a_rerun_runs_nothing(tmp_path, server):
-    config, out = write_grid(tmp_path, server, steps=300)
+    archive = tmp_path / "archive"
+    config, out = write_grid(tmp_path, server, steps=300, archive=str(archive))
     env = no_ray_env(tmp_path)
     check = subprocess.run([sys.executable, "-c", "import ray"], env=env, capture_output=True, text=True)
     assert check.returncode != 0 and "ray is not installed here" in check.stderr
@@ -103,6 +104,19 @@ def test_a_grid_runs_in_turn_without_ray_and_a_rerun_runs_nothing(tmp_path, serv
     again = json.loads((out / "grid-summary.json").read_text())["runs"]
     assert [r["attempts"] for r in again] == [0, 0, 0, 0]
     assert frames_on(server) == frames
+
+    # Each finished run's record is in the archive, and outlives OUT: a grid of seed 0 alone
+    # over an empty OUT counts the archived seed 1 too (results and the merged file).
+    for r in runs:
+        kept = archive / ENV.replace("/", "_") / r["reward"] / f"seed{r['seed']}"
+        assert [p.name for p in kept.iterdir()] == ["summary.json"]  # the stub trainer runs no evaluations
+        assert json.loads((kept / "summary.json").read_text())["env_steps"] == 300
+    cfg = json.loads(config.read_text())
+    config.write_text(json.dumps({**cfg, "seeds": [0], "out": str(tmp_path / "elsewhere")}))
+    (tmp_path / "rl-results.json").unlink()
+    finished(grid(config, "none", "--summarise", "--results", str(tmp_path / "rl-results.json"), env=env))
+    merged = json.loads((tmp_path / "rl-results.json").read_text())
+    assert merged == summary["results"], (merged, summary["results"])
 
 
 def test_ray_tasks_run_the_grid_and_a_killed_run_resumes_from_its_checkpoint(tmp_path, server):

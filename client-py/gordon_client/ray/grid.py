@@ -8,7 +8,8 @@ on this machine without Ray.
     {"out": "runs/grid", "envs": ["PushCube-v1"], "rewards": ["learned", "env"],
      "seeds": [0, 1], "steps": 200000, "server": "ipv4:10.0.0.5:50051,10.0.0.6:50051",
      "args": ["--num-envs", "8", "--gradient-steps", "2", "--eval-every", "10000"],
-     "retries": 2, "cpus_per_run": 2, "tasks": {"gordon/StubPlace1-v0": "stub-place1"}}
+     "retries": 2, "cpus_per_run": 2, "tasks": {"gordon/StubPlace1-v0": "stub-place1"},
+     "archive": "docs/rl-runs"}
 
 One run per (env, seed, reward) in ``OUT/<env>/<reward>/seed<k>`` (``/`` in an env id
 becomes ``_``): ``python -m gordon_client.maniskill.train_sac`` for a ManiSkill3 id,
@@ -18,7 +19,11 @@ run that fails (killed, its node lost) is started again up to ``retries`` times 
 resumes where its last checkpoint left it; a run whose ``summary.json`` is at ``steps`` is
 not run again, so rerunning the command after a cut-off finishes the grid. With Ray each
 run is a task of ``cpus_per_run`` CPUs (Ray also retries a task whose worker dies);
-``--address none`` runs the same runs in turn, without importing Ray.
+``--address none`` runs the same runs in turn, without importing Ray. With ``archive``,
+each finished run's ``summary.json`` and ``evals.csv`` are copied to
+``ARCHIVE/<env>/<reward>/seed<k>`` (small, meant to be committed; checkpoints stay in OUT),
+and the results and plots count every archived seed finished at ``steps`` besides the
+grid's own: seeds run on different machines or sessions add up.
 
 ``OUT/grid-summary.json``, rewritten as runs finish: ``runs`` (one entry per run: status,
 attempts, env steps, where it resumed, success, frames scored) and ``results`` shaped
@@ -37,6 +42,7 @@ import csv
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 import time
@@ -46,6 +52,7 @@ from typing import Any
 import numpy as np
 
 REWARDS = ("learned", "env")
+ARCHIVED = ("summary.json", "evals.csv")
 
 
 def log(msg: str) -> None:
@@ -65,6 +72,10 @@ class Grid:
     cpus_per_run: float = 1.0
     tasks: dict[str, str] = field(default_factory=dict)
     trainer: str | None = None
+    # Where finished runs' records (summary.json, evals.csv) are kept after OUT is gone,
+    # e.g. committed: results and plots take every archived seed at ``steps`` with the
+    # grid's own, so seeds measured on different machines add up.
+    archive: pathlib.Path | None = None
 
     @classmethod
     def load(cls, path: pathlib.Path) -> Grid:
@@ -75,7 +86,8 @@ class Grid:
         missing = [k for k in ("out", "envs", "seeds", "steps") if k not in raw]
         if missing:
             raise ValueError(f"{path}: missing grid fields {missing}")
-        grid = cls(**{**raw, "out": pathlib.Path(raw["out"]).resolve(), "args": [str(x) for x in raw.get("args", [])]})
+        archive = pathlib.Path(raw["archive"]).resolve() if raw.get("archive") else None
+        grid = cls(**{**raw, "out": pathlib.Path(raw["out"]).resolve(), "args": [str(x) for x in raw.get("args", [])], "archive": archive})
         grid.check()
         return grid
 
@@ -93,6 +105,31 @@ class Grid:
             for seed in self.seeds
             for reward in self.rewards
         ]
+
+    def recorded(self) -> list[Run]:
+        """The runs whose results count: the grid's own and every archived seed of its envs
+        and rewards finished at ``steps``, each read from OUT where it finished there, else
+        from the archive."""
+        runs = []
+        for env in self.envs:
+            for reward in self.rewards:
+                seeds = set(self.seeds) | set(self.archived_seeds(env, reward))
+                for seed in sorted(seeds):
+                    d = run_dir(self.out, env, reward, seed)
+                    if self.archive is not None and summary_of(d) is None and seed in self.archived_seeds(env, reward):
+                        d = run_dir(self.archive, env, reward, seed)
+                    runs.append(Run(env, reward, seed, d))
+        return runs
+
+    def archived_seeds(self, env: str, reward: str) -> list[int]:
+        if self.archive is None:
+            return []
+        seeds = []
+        for d in (self.archive / env.replace("/", "_") / reward).glob("seed*"):
+            done = summary_of(d)
+            if done is not None and done["env_steps"] == self.steps and d.name[4:].isdigit():
+                seeds.append(int(d.name[4:]))
+        return sorted(seeds)
 
     def task(self, env_id: str) -> str:
         if env_id in self.tasks:
@@ -137,6 +174,17 @@ def summary_of(run_dir: pathlib.Path) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def archive_run(run: Run, archive: pathlib.Path) -> pathlib.Path:
+    """A finished run's record, its ``summary.json`` and ``evals.csv``, copied to
+    ``archive`` (small files, meant to be committed; the checkpoints stay in OUT)."""
+    dest = run_dir(archive, run.env, run.reward, run.seed)
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in ARCHIVED:
+        if (run.dir / name).is_file():
+            shutil.copyfile(run.dir / name, dest / name)
+    return dest
+
+
 def evals(run_dir: pathlib.Path) -> list[dict[str, float]]:
     """The run's evaluations (``evals.csv``), oldest first; [] when it ran none."""
     path = run_dir / "evals.csv"
@@ -174,26 +222,37 @@ def execute(cmd: list[str], run: Run, steps: int, retries: int) -> dict[str, Any
 def outcome(run: Run, done: dict[str, Any]) -> dict[str, Any]:
     """A finished run's entry of the grid summary, from its ``summary.json``."""
     last = evals(run.dir)
-    success = last[-1]["success"] if last else done.get("recent_success", 0.0)
+    final = last[-1] if last else done.get("eval")
+    success = final["success"] if final else done.get("recent_success", 0.0)
     return {
         "status": "done",
         "env_steps": int(done["env_steps"]),
         "resumed_at": done.get("resumed_at"),
         "success": float(success),
-        "success_from": "eval" if last else "training episodes",
+        "success_from": "eval" if final else "training episodes",
         "frames_scored": int(done.get("frames_scored", 0)),
     }
 
 
-def collect(grid: Grid) -> dict[str, Any]:
-    """The summary of what the runs wrote, running nothing (a run without its
-    ``summary.json`` is reported as not run)."""
+def recorded(grid: Grid) -> list[dict[str, Any]]:
+    """The grid summary's entries of what the recorded runs wrote, running nothing (a run
+    without its ``summary.json`` is reported as not run)."""
     runs = []
-    for run in grid.runs():
+    for run in grid.recorded():
         entry = run.entry()
         done = summary_of(run.dir)
         runs.append({**entry, **outcome(run, done)} if done is not None else {**entry, "status": "not run", "rc": None})
-    return write_summary(grid, runs)
+    return runs
+
+
+def collect(grid: Grid) -> dict[str, Any]:
+    """The summary of what the runs wrote (with the archived seeds), running nothing; runs
+    finished in OUT are kept in the archive on the way."""
+    for run in grid.runs():
+        done = summary_of(run.dir)
+        if done is not None and done["env_steps"] == grid.steps:
+            keep(grid, run, {"status": "done"})
+    return write_summary(grid, recorded(grid))
 
 
 def results_of(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
@@ -233,6 +292,7 @@ def run_grid(grid: Grid, address: str = "none", num_cpus: int = 2) -> dict[str, 
         for run, cmd in todo:
             log(f"{run.env} {run.reward} seed {run.seed}")
             runs.append(execute(cmd, run, grid.steps, grid.retries))
+            keep(grid, run, runs[-1])
             log(f"{run.env} {run.reward} seed {run.seed}: {runs[-1]['status']}")
             write_summary(grid, runs)
         return write_summary(grid, runs)
@@ -250,12 +310,19 @@ def run_grid(grid: Grid, address: str = "none", num_cpus: int = 2) -> dict[str, 
             k = pending.pop(ready[0])
             run, result = todo[k][0], ray.get(ready[0])
             ended[k] = result
+            keep(grid, run, result)
             log(f"{run.env} {run.reward} seed {run.seed}: {result['status']} ({len(pending)} to go)")
             runs = [r for r in ended if r is not None]
             write_summary(grid, runs)
     finally:
         ray.shutdown()
     return write_summary(grid, runs)
+
+
+def keep(grid: Grid, run: Run, result: dict[str, Any]) -> None:
+    """A finished run's record into the grid's archive, if it has one."""
+    if grid.archive is not None and result["status"] == "done":
+        log(f"kept {run.env} {run.reward} seed {run.seed} in {archive_run(run, grid.archive)}")
 
 
 def merge_results(path: pathlib.Path, results: dict[str, dict[str, dict[str, Any]]]) -> None:
@@ -277,7 +344,8 @@ def plot(grid: Grid, env_id: str, out_dir: pathlib.Path) -> pathlib.Path | None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     drew = False
     for reward in grid.rewards:
-        curves = [c for c in (evals(run_dir(grid.out, env_id, reward, s)) for s in grid.seeds) if c]
+        dirs = [r.dir for r in grid.recorded() if r.env == env_id and r.reward == reward]
+        curves = [c for c in map(evals, dirs) if c]
         if not curves:
             continue
         n = min(len(c) for c in curves)
@@ -312,15 +380,18 @@ def table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
-def report(grid: Grid, summary: dict[str, Any], results_file: pathlib.Path | None, plots: pathlib.Path | None) -> None:
-    if results_file is not None and summary["results"]:
-        merge_results(results_file, summary["results"])
+def report(grid: Grid, results_file: pathlib.Path | None, plots: pathlib.Path | None) -> None:
+    """Results (mean ± std over every recorded seed) merged into ``results_file``, the plots
+    and the Markdown table on stdout."""
+    results = results_of(recorded(grid))
+    if results_file is not None and results:
+        merge_results(results_file, results)
         log(f"merged into {results_file}")
     if plots is not None:
         for env_id in grid.envs:
             if (png := plot(grid, env_id, plots)) is not None:
                 log(f"wrote {png}")
-    print(table(summary["results"]), flush=True)
+    print(table(results), flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -339,7 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, json.JSONDecodeError) as e:
         p.error(str(e))
     summary = collect(grid) if a.summarise else run_grid(grid, a.address, a.num_cpus)
-    report(grid, summary, a.results, a.plots)
+    report(grid, a.results, a.plots)
     if a.summarise:
         return 0
     failed = [r for r in summary["runs"] if r["status"] != "done"]
