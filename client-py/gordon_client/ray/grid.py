@@ -344,7 +344,7 @@ def plot(grid: Grid, env_id: str, out_dir: pathlib.Path) -> pathlib.Path | None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     drew = False
     for reward in grid.rewards:
-        dirs = [r.dir for r in grid.recorded() if r.env == env_id and r.reward == reward]
+        dirs = [r.dir for r in grid.recorded() if r.env == env_id and r.reward == reward and summary_of(r.dir) is not None]
         curves = [c for c in map(evals, dirs) if c]
         if not curves:
             continue
@@ -353,7 +353,9 @@ def plot(grid: Grid, env_id: str, out_dir: pathlib.Path) -> pathlib.Path | None:
         for ax, key in zip(axes, ("success", "env_return"), strict=True):
             y = np.array([[r[key] for r in c[:n]] for c in curves])
             m, s = y.mean(0), y.std(0)
-            ax.plot(x, m, label=f"{reward} ({len(curves)} seeds)")
+            # A restored record (its evals.csv lost) counts in the results but has no curve.
+            seeds = f"{len(curves)} seeds" if len(curves) == len(dirs) else f"curves of {len(curves)} of {len(dirs)} seeds"
+            ax.plot(x, m, label=f"{reward} ({seeds})")
             ax.fill_between(x, m - s, m + s, alpha=0.2)
         drew = True
     if not drew:
