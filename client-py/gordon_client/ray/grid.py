@@ -113,10 +113,10 @@ class Grid:
         runs = []
         for env in self.envs:
             for reward in self.rewards:
-                seeds = set(self.seeds) | set(self.archived_seeds(env, reward))
-                for seed in sorted(seeds):
+                archived = set(self.archived_seeds(env, reward))
+                for seed in sorted(set(self.seeds) | archived):
                     d = run_dir(self.out, env, reward, seed)
-                    if self.archive is not None and summary_of(d) is None and seed in self.archived_seeds(env, reward):
+                    if self.archive is not None and seed in archived and summary_of(d) is None:
                         d = run_dir(self.archive, env, reward, seed)
                     runs.append(Run(env, reward, seed, d))
         return runs
@@ -234,7 +234,7 @@ def outcome(run: Run, done: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def recorded(grid: Grid) -> list[dict[str, Any]]:
+def recorded_entries(grid: Grid) -> list[dict[str, Any]]:
     """The grid summary's entries of what the recorded runs wrote, running nothing (a run
     without its ``summary.json`` is reported as not run)."""
     runs = []
@@ -251,8 +251,8 @@ def collect(grid: Grid) -> dict[str, Any]:
     for run in grid.runs():
         done = summary_of(run.dir)
         if done is not None and done["env_steps"] == grid.steps:
-            keep(grid, run, {"status": "done"})
-    return write_summary(grid, recorded(grid))
+            keep(grid, run)
+    return write_summary(grid, recorded_entries(grid))
 
 
 def results_of(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
@@ -292,7 +292,8 @@ def run_grid(grid: Grid, address: str = "none", num_cpus: int = 2) -> dict[str, 
         for run, cmd in todo:
             log(f"{run.env} {run.reward} seed {run.seed}")
             runs.append(execute(cmd, run, grid.steps, grid.retries))
-            keep(grid, run, runs[-1])
+            if runs[-1]["status"] == "done":
+                keep(grid, run)
             log(f"{run.env} {run.reward} seed {run.seed}: {runs[-1]['status']}")
             write_summary(grid, runs)
         return write_summary(grid, runs)
@@ -310,7 +311,8 @@ def run_grid(grid: Grid, address: str = "none", num_cpus: int = 2) -> dict[str, 
             k = pending.pop(ready[0])
             run, result = todo[k][0], ray.get(ready[0])
             ended[k] = result
-            keep(grid, run, result)
+            if result["status"] == "done":
+                keep(grid, run)
             log(f"{run.env} {run.reward} seed {run.seed}: {result['status']} ({len(pending)} to go)")
             runs = [r for r in ended if r is not None]
             write_summary(grid, runs)
@@ -319,9 +321,9 @@ def run_grid(grid: Grid, address: str = "none", num_cpus: int = 2) -> dict[str, 
     return write_summary(grid, runs)
 
 
-def keep(grid: Grid, run: Run, result: dict[str, Any]) -> None:
+def keep(grid: Grid, run: Run) -> None:
     """A finished run's record into the grid's archive, if it has one."""
-    if grid.archive is not None and result["status"] == "done":
+    if grid.archive is not None:
         log(f"kept {run.env} {run.reward} seed {run.seed} in {archive_run(run, grid.archive)}")
 
 
@@ -385,7 +387,7 @@ def table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
 def report(grid: Grid, results_file: pathlib.Path | None, plots: pathlib.Path | None) -> None:
     """Results (mean ± std over every recorded seed) merged into ``results_file``, the plots
     and the Markdown table on stdout."""
-    results = results_of(recorded(grid))
+    results = results_of(recorded_entries(grid))
     if results_file is not None and results:
         merge_results(results_file, results)
         log(f"merged into {results_file}")
