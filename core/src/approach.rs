@@ -11,6 +11,15 @@
 //! `d` the centre distance of the two boxes; the last factor (applied in `crate::reward`)
 //! fades the term out as the task gets done, so a finished task is paid the same wherever
 //! the effector went after it.
+//!
+//! With `grip` on, the effector is the midpoint of two robot nodes (a gripper's fingers,
+//! found in the demos: ManiSkill3's own dense rewards measure from that point, the TCP) and
+//! the term also pays for closing them on the object, since with the robot masked nothing
+//! else does until the object lifts (BENCHMARKS, PickCube): with `r` the reach part above
+//! (in [0, 1]) and `q = clamp(|g − g_closed| / (g_open − g_closed), 0, 1)` for the fingers'
+//! centre gap `g`, `a = −w · (r + 1 − (1 − q)(1 − r)) / 2 · min(s·‖z − z_g‖, 1)`: a grip
+//! counts only as far as the fingers are at the object, and fully closed on nothing (a
+//! gap far below the object's width) counts as open.
 
 use serde::{Deserialize, Serialize};
 
@@ -26,6 +35,8 @@ pub struct ApproachSettings {
     /// An object has started to move once its centre is this far (m) from where it was at
     /// the start of the segment.
     pub onset: f32,
+    /// Measure from the fingers' midpoint and pay for closing them (module docs).
+    pub grip: bool,
 }
 
 impl Default for ApproachSettings {
@@ -33,6 +44,7 @@ impl Default for ApproachSettings {
         Self {
             weight: 0.0,
             onset: 0.01,
+            grip: false,
         }
     }
 }
@@ -71,17 +83,74 @@ pub struct Approach {
     pub start: f32,
     /// `w`.
     pub weight: f32,
+    /// The grip part; none: the reach part alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grip: Option<Grip>,
+}
+
+/// The fingers' centre gaps (m) the grip part runs between.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Grip {
+    /// Median gap at the stage's segment starts.
+    pub open: f32,
+    /// Median gap when the object started to move; `|open − closed|` > the onset.
+    pub closed: f32,
 }
 
 impl Approach {
-    /// The reach part of the term for an effector–object distance (before the fading
-    /// factor); an absent object (`NaN`) costs all of `w`.
-    pub fn term(&self, distance: f32) -> f32 {
+    /// The term for an effector–object distance and the fingers' gap (before the fading
+    /// factor; the gap is read only with a grip part); an absent object or finger (`NaN`)
+    /// costs all of `w`.
+    pub fn term(&self, distance: f32, gap: f32) -> f32 {
         if distance.is_nan() {
             return -self.weight;
         }
-        let left = (distance - self.contact) / (self.start - self.contact);
-        -self.weight * left.clamp(0.0, 1.0)
+        let reach = ((distance - self.contact) / (self.start - self.contact)).clamp(0.0, 1.0);
+        let Some(g) = self.grip else {
+            return -self.weight * reach;
+        };
+        if gap.is_nan() {
+            return -self.weight;
+        }
+        let open = ((gap - g.closed).abs() / (g.open - g.closed).abs()).clamp(0.0, 1.0);
+        -self.weight * (reach + 1.0 - (1.0 - open) * (1.0 - reach)) / 2.0
+    }
+}
+
+/// What the term measures from: one robot node, or the midpoint of a gripper's two.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Effector<'a> {
+    Node(&'a str),
+    Grip(&'a [String; 2]),
+}
+
+impl Effector<'_> {
+    /// The effector's distance to `object` and (with a grip) the fingers' centre gap, in a
+    /// frame's `objects`; `None` when the frame lacks an effector node.
+    pub fn measure(&self, objects: &[ObjectBox], object: &ObjectBox) -> Option<(f32, f32)> {
+        let node = |id: &str| objects.iter().find(|o| o.robot && o.id == id);
+        match self {
+            Effector::Node(id) => Some((centre_distance(node(id)?, object), f32::NAN)),
+            Effector::Grip([a, b]) => {
+                let (a, b) = (node(a)?, node(b)?);
+                let mid: Vec<f32> = a
+                    .center
+                    .iter()
+                    .zip(&b.center)
+                    .map(|(x, y)| (x + y) / 2.0)
+                    .collect();
+                Some((l2(&mid, &object.center), centre_distance(a, b)))
+            }
+        }
+    }
+
+    /// The robot node ids a frame must carry.
+    pub fn nodes(&self) -> Vec<&str> {
+        match self {
+            Effector::Node(id) => vec![id],
+            Effector::Grip([a, b]) => vec![a, b],
+        }
     }
 }
 
@@ -101,13 +170,66 @@ mod tests {
             contact: 0.04,
             start: 0.24,
             weight: 0.5,
+            grip: None,
         };
-        assert_eq!(a.term(0.5), -0.5);
-        assert_eq!(a.term(0.24), -0.5);
-        assert!((a.term(0.14) + 0.25).abs() < 1e-6);
-        assert_eq!(a.term(0.04), 0.0);
-        assert_eq!(a.term(0.0), 0.0);
-        assert_eq!(a.term(f32::NAN), -0.5);
+        let nan = f32::NAN;
+        assert_eq!(a.term(0.5, nan), -0.5);
+        assert_eq!(a.term(0.24, nan), -0.5);
+        assert!((a.term(0.14, nan) + 0.25).abs() < 1e-6);
+        assert_eq!(a.term(0.04, 0.1), 0.0);
+        assert_eq!(a.term(0.0, nan), 0.0);
+        assert_eq!(a.term(nan, nan), -0.5);
+    }
+
+    #[test]
+    fn the_grip_part_pays_for_closing_only_at_the_object() {
+        let a = Approach {
+            object: "cube".into(),
+            contact: 0.02,
+            start: 0.22,
+            weight: 1.0,
+            grip: Some(Grip {
+                open: 0.106,
+                closed: 0.064,
+            }),
+        };
+        // Far away: all of w, open or closed.
+        assert_eq!(a.term(0.3, 0.106), -1.0);
+        assert_eq!(a.term(0.3, 0.064), -1.0);
+        // At the object: open costs half, closed on it nothing.
+        assert!((a.term(0.02, 0.106) + 0.5).abs() < 1e-6);
+        assert_eq!(a.term(0.02, 0.064), 0.0);
+        // Closed on nothing (gap far below the object's width) counts as open.
+        assert!((a.term(0.02, 0.0) + 0.5).abs() < 1e-6);
+        // Half way there, half closed: reach 0.5, open 0.5 -> (0.5 + 1 - 0.25) / 2.
+        assert!((a.term(0.12, 0.085) + 0.625).abs() < 1e-6);
+        // A lost finger costs all of w.
+        assert_eq!(a.term(0.02, f32::NAN), -1.0);
+    }
+
+    #[test]
+    fn a_grip_effector_measures_from_the_fingers_midpoint() {
+        let b = |id: &str, robot, c: [f32; 3]| ObjectBox {
+            id: id.into(),
+            class: "c".into(),
+            robot,
+            center: c.to_vec(),
+            half_extents: vec![0.01; 3],
+            orientation: vec![],
+        };
+        let objects = vec![
+            b("l", true, [0.0, 0.05, 0.1]),
+            b("r", true, [0.0, -0.05, 0.1]),
+            b("cube", false, [0.0, 0.0, 0.0]),
+        ];
+        let fingers = ["l".to_string(), "r".to_string()];
+        let (d, g) = Effector::Grip(&fingers)
+            .measure(&objects, &objects[2])
+            .unwrap();
+        assert!((d - 0.1).abs() < 1e-6 && (g - 0.1).abs() < 1e-6);
+        let (d, g) = Effector::Node("l").measure(&objects, &objects[2]).unwrap();
+        assert!((d - 0.05f32.hypot(0.1)).abs() < 1e-6 && g.is_nan());
+        assert!(Effector::Node("x").measure(&objects, &objects[2]).is_none());
     }
 
     #[test]
@@ -120,6 +242,7 @@ mod tests {
         let bad = ApproachSettings {
             weight: 1.0,
             onset: 0.0,
+            grip: true,
         };
         assert!(bad.validate().unwrap_err().contains("approach.onset"));
         assert!(ApproachSettings::default().validate().is_ok());

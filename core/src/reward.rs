@@ -155,7 +155,7 @@ impl RewardModel {
             .as_ref()
             .and_then(|a| Some((a, self.scene.slot(&a.object).filter(|_| w > 0)?)));
         (0..batch.len).map(move |row| match term {
-            Some((a, slot)) => a.term(batch.reach[row * w + slot]),
+            Some((a, slot)) => a.term(batch.reach[row * w + slot], batch.gap[row]),
             None => 0.0,
         })
     }

@@ -120,6 +120,10 @@ pub struct SceneSpec {
     /// must carry it. Absent when no stage has the term.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub effector: Option<String>,
+    /// With the approach term's grip part: the gripper's two finger nodes, whose midpoint
+    /// the term measures from instead of `effector` (every frame must carry both).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grip: Option<[String; 2]>,
     #[serde(skip)]
     class_index: HashMap<String, usize>,
     #[serde(skip)]
@@ -144,11 +148,21 @@ impl SceneSpec {
             scale,
             graph: GraphFeatures::default(),
             effector: None,
+            grip: None,
             class_index: HashMap::new(),
             slot_index: HashMap::new(),
         };
         s.reindex();
         s
+    }
+
+    /// What the approach term measures from: the grip when there is one, else the effector.
+    pub fn effector_point(&self) -> Option<approach::Effector<'_>> {
+        match (&self.grip, &self.effector) {
+            (Some(g), _) => Some(approach::Effector::Grip(g)),
+            (None, Some(e)) => Some(approach::Effector::Node(e)),
+            (None, None) => None,
+        }
     }
 
     /// Rebuilds the lookup tables (after deserialising).
@@ -260,8 +274,8 @@ impl SceneSpec {
             ));
         }
         validate_objects(objects, Some(self.box_dim))?;
-        if let Some(e) = &self.effector {
-            if !objects.iter().any(|o| o.robot && &o.id == e) {
+        for e in self.effector_point().iter().flat_map(|e| e.nodes()) {
+            if !objects.iter().any(|o| o.robot && o.id == e) {
                 return Err(FieldError::new(
                     "objects",
                     format!(
@@ -329,11 +343,13 @@ pub struct GraphBatch {
     pub slots: Vec<i64>,
     /// Robot objects left out and the others packed to the front (see [`Self::compact`]).
     pub compact: bool,
-    /// `[B, S]` centre distance from the spec's effector to each reconstruction slot's
-    /// object (`NaN` where the frame lacks it); `S` = [`Self::reach_width`], 0 without an
+    /// `[B, S]` centre distance from the spec's effector (or its grip's midpoint) to each
+    /// reconstruction slot's object (`NaN` where the frame lacks it); `S` = [`Self::reach_width`], 0 without an
     /// effector. Read by the approach term, never by the encoder.
     pub reach: Vec<f32>,
     pub reach_width: usize,
+    /// `[B]` the grip's finger gap (`NaN` without a grip); read by the approach term.
+    pub gap: Vec<f32>,
 }
 
 impl GraphBatch {
@@ -342,7 +358,7 @@ impl GraphBatch {
             nodes: spec.max_objects,
             box_dim: spec.box_dim,
             edge_width: spec.edge_width(),
-            reach_width: if spec.effector.is_some() {
+            reach_width: if spec.effector_point().is_some() {
                 spec.slots.len()
             } else {
                 0
@@ -372,6 +388,7 @@ impl GraphBatch {
         self.pool_weight.clear();
         self.slots.clear();
         self.reach.clear();
+        self.gap.clear();
     }
 
     /// Appends one checked frame (`spec.check` passed). `active[i]` is object i's activity.
@@ -448,19 +465,18 @@ impl GraphBatch {
         self.len += 1;
     }
 
-    /// The frame's row of [`Self::reach`].
+    /// The frame's row of [`Self::reach`] and its [`Self::gap`].
     fn push_reach(&mut self, spec: &SceneSpec, objects: &[ObjectBox]) {
         let base = self.reach.len();
         self.reach.resize(base + self.reach_width, f32::NAN);
-        let Some(e) = spec.effector.as_ref() else {
-            return;
-        };
-        let Some(effector) = objects.iter().find(|o| o.robot && &o.id == e) else {
+        self.gap.push(f32::NAN);
+        let Some(effector) = spec.effector_point() else {
             return;
         };
         for o in objects.iter().filter(|o| !o.robot) {
-            if let Some(s) = spec.slot(&o.id) {
-                self.reach[base + s] = approach::centre_distance(effector, o);
+            if let (Some(s), Some((d, gap))) = (spec.slot(&o.id), effector.measure(objects, o)) {
+                self.reach[base + s] = d;
+                self.gap[self.len] = gap;
             }
         }
     }
@@ -837,5 +853,37 @@ mod tests {
         assert_eq!(b.pool_weight, vec![2.0, 0.0]);
         assert!(b.geometry[4..].iter().all(|v| *v == 0.0));
         assert!(b.edges.iter().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn a_grip_spec_measures_from_the_fingers_midpoint_and_needs_both_fingers() {
+        let frame = |with_right: bool| {
+            let mut o = vec![
+                obj("cube", "cube", false, &[0.0, 0.0, 0.02], &[0.02; 3]),
+                obj("l", "finger", true, &[0.0, 0.04, 0.05], &[0.01; 3]),
+                obj("r", "finger", true, &[0.0, -0.04, 0.05], &[0.01; 3]),
+            ];
+            if !with_right {
+                o.pop();
+            }
+            o
+        };
+        let mut spec = SceneSpec::fit(3, [frame(true)].iter().map(|f| f.as_slice()));
+        spec.grip = Some(["l".into(), "r".into()]);
+        spec.check(&frame(true)).unwrap();
+        let err = spec.check(&frame(false)).unwrap_err();
+        assert!(err.reason.contains("'r'"), "{err}");
+        let mut b = GraphBatch::new(&spec);
+        b.push(&spec, &frame(true), &[false; 3], 2.0);
+        let slot = spec.slot("cube").unwrap();
+        assert!((b.reach[slot] - 0.03).abs() < 1e-6, "{:?}", b.reach);
+        assert!((b.gap[0] - 0.08).abs() < 1e-6, "{:?}", b.gap);
+        b.clear();
+        assert!(b.reach.is_empty() && b.gap.is_empty());
+        // Without an effector: no reach columns, a NaN gap per row.
+        spec.grip = None;
+        let mut b = GraphBatch::new(&spec);
+        b.push(&spec, &frame(true), &[false; 3], 2.0);
+        assert!(b.reach.is_empty() && b.gap.len() == 1 && b.gap[0].is_nan());
     }
 }

@@ -487,6 +487,7 @@ fn score_fast_matches_score_with_the_approach_term() {
         contact: 0.2,
         start: 1.5,
         weight: 0.5,
+        grip: None,
     };
     let mut rm = reward_model_with(m, Some(approach.clone()));
     let mut rng = ChaCha8Rng::seed_from_u64(7);
@@ -507,11 +508,12 @@ fn score_fast_matches_score_with_the_approach_term() {
         let d = b.reach[row * b.reach_width + slot];
         let fade = (rm.params.distance_scale * w.distance).clamp(0.0, 1.0);
         assert!(
-            (w.approach - approach.term(d) * fade).abs() <= TOL,
+            (w.approach - approach.term(d, f32::NAN) * fade).abs() <= TOL,
             "row {row}"
         );
         assert!((g.approach - w.approach).abs() <= TOL, "row {row}");
-        partial += usize::from(approach.term(d) > -0.5 && approach.term(d) < 0.0);
+        partial +=
+            usize::from(approach.term(d, f32::NAN) > -0.5 && approach.term(d, f32::NAN) < 0.0);
         absent += usize::from(d.is_nan());
         faded += usize::from(fade < 1.0);
     }

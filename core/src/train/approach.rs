@@ -1,11 +1,12 @@
 //! Fitting the approach term (`crate::approach`) from the demos: which robot node is the
-//! effector, which object each stage moves first, and the distances at its start and at
-//! the moment that object starts to move.
+//! effector (or which two are the gripper's fingers), which object each stage moves first,
+//! and the distances (and finger gaps) at its start and at the moment that object starts to
+//! move.
 
 use std::collections::BTreeMap;
 
 use super::Segment;
-use crate::approach::{centre_distance, Approach, ApproachSettings};
+use crate::approach::{centre_distance, Approach, ApproachSettings, Effector, Grip};
 use crate::dataset::Episode;
 use crate::object::ObjectBox;
 
@@ -37,6 +38,21 @@ fn median(mut v: Vec<f32>) -> f32 {
 /// moment it starts to move: the hand or a finger. `None` when no demo has a robot node or
 /// a moving object.
 pub(crate) fn fit_effector(demos: &[&Episode], onset: f32) -> Option<String> {
+    nearest_robot_nodes(demos, onset).into_iter().next()
+}
+
+/// The two robot nodes closest to the object that moves first, at the moment it starts to
+/// move: a gripper's fingers. `None` with fewer than two robot nodes or no moving object.
+pub(crate) fn fit_grip(demos: &[&Episode], onset: f32) -> Option<[String; 2]> {
+    let mut near = nearest_robot_nodes(demos, onset).into_iter();
+    let (a, b) = (near.next()?, near.next()?);
+    // In id order, so the bundle does not depend on which finger was nearer.
+    Some(if a <= b { [a, b] } else { [b, a] })
+}
+
+/// Robot node ids by their median distance (over the demos) to the object that moves first,
+/// at the moment it starts to move, nearest first; only nodes every counted demo has.
+fn nearest_robot_nodes(demos: &[&Episode], onset: f32) -> Vec<String> {
     let mut near: BTreeMap<&str, Vec<f32>> = BTreeMap::new();
     for ep in demos.iter().filter(|e| !e.is_empty()) {
         let Some((t, i)) = first_motion(&Segment::whole(ep), onset) else {
@@ -49,38 +65,42 @@ pub(crate) fn fit_effector(demos: &[&Episode], onset: f32) -> Option<String> {
                 .push(centre_distance(r, &objects[i]));
         }
     }
-    // Only nodes every counted demo has; ties go to the first id in order.
-    let most = near.values().map(Vec::len).max()?;
-    near.into_iter()
+    // Only nodes every counted demo has; ties go to the first id in order (a stable sort).
+    let most = near.values().map(Vec::len).max().unwrap_or(0);
+    let mut nodes: Vec<(&str, f32)> = near
+        .into_iter()
         .filter(|(_, d)| d.len() == most)
         .map(|(id, d)| (id, median(d)))
-        .min_by(|a, b| a.1.total_cmp(&b.1))
-        .map(|(id, _)| id.to_string())
+        .collect();
+    nodes.sort_by(|a, b| a.1.total_cmp(&b.1));
+    nodes.into_iter().map(|(id, _)| id.to_string()).collect()
 }
 
 /// One stage's term: the object most of its segments move first, and the median effector
-/// distances to it at the segment starts and at its first motion. `None` when no segment
-/// moves an object, or when the effector starts no further away than at contact (a
-/// subtask that begins with the object in hand has nothing to approach).
+/// distances to it (and finger gaps) at the segment starts and at its first motion. `None`
+/// when no segment moves an object, or when the effector starts no further away than at
+/// contact (a subtask that begins with the object in hand has nothing to approach). A grip
+/// effector gets a grip part when the median gap changes by more than the onset.
 pub(crate) fn fit(
     segments: &[Segment],
-    effector: &str,
+    effector: Effector<'_>,
     settings: &ApproachSettings,
 ) -> Option<Approach> {
-    let mut firsts: BTreeMap<String, Vec<(f32, f32)>> = BTreeMap::new();
+    // Per object: (distance, gap) at the segment start and at first motion.
+    type Ends = ((f32, f32), (f32, f32));
+    let mut firsts: BTreeMap<String, Vec<Ends>> = BTreeMap::new();
     for seg in segments {
         let Some((t, i)) = first_motion(seg, settings.onset) else {
             continue;
         };
         let object = &seg.episode.frames[t].objects[i];
-        let dist = |objects: &[ObjectBox]| {
-            let e = objects.iter().find(|o| o.robot && o.id == effector)?;
+        let measure = |objects: &[ObjectBox]| {
             let o = objects.iter().find(|o| o.id == object.id)?;
-            Some(centre_distance(e, o))
+            effector.measure(objects, o)
         };
         let (Some(start), Some(contact)) = (
-            dist(&seg.episode.frames[seg.start].objects),
-            dist(&seg.episode.frames[t].objects),
+            measure(&seg.episode.frames[seg.start].objects),
+            measure(&seg.episode.frames[t].objects),
         ) else {
             continue;
         };
@@ -89,15 +109,104 @@ pub(crate) fn fit(
             .or_default()
             .push((start, contact));
     }
-    let (object, pairs) = firsts
+    let (object, ends) = firsts
         .into_iter()
         .max_by(|a, b| a.1.len().cmp(&b.1.len()).then_with(|| b.0.cmp(&a.0)))?;
-    let start = median(pairs.iter().map(|p| p.0).collect());
-    let contact = median(pairs.iter().map(|p| p.1).collect());
+    let at = |f: fn(&Ends) -> f32| median(ends.iter().map(f).collect());
+    let (start, contact) = (at(|e| e.0 .0), at(|e| e.1 .0));
+    let grip = matches!(effector, Effector::Grip(_))
+        .then(|| Grip {
+            open: at(|e| e.0 .1),
+            closed: at(|e| e.1 .1),
+        })
+        .filter(|g| (g.open - g.closed).abs() > settings.onset);
     (start > contact + settings.onset).then_some(Approach {
         object,
         contact,
         start,
         weight: settings.weight,
+        grip,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::DatasetFrame;
+
+    fn node(id: &str, robot: bool, center: [f32; 3]) -> ObjectBox {
+        ObjectBox {
+            id: id.into(),
+            class: id.into(),
+            robot,
+            center: center.to_vec(),
+            half_extents: vec![0.01; 3],
+            orientation: vec![],
+        }
+    }
+
+    /// A pick: the open fingers (gap 0.1) come down from 0.3 above the cube (frames 0–9),
+    /// close to the cube's width 0.06 (10–14), then lift it (15–19). The hand stays 0.1
+    /// above the fingers' midpoint.
+    fn pick() -> Episode {
+        let frames = (0..20)
+            .map(|t| {
+                let tf = t as f32;
+                let z = (0.3 - 0.03 * tf).max(0.0);
+                let gap = if t < 10 {
+                    0.1
+                } else {
+                    (0.1 - 0.01 * (tf - 9.0)).max(0.06)
+                };
+                let lift = (0.02 * (tf - 14.0)).max(0.0);
+                DatasetFrame {
+                    episode: "pick".into(),
+                    step: t,
+                    objects: vec![
+                        node("cube", false, [0.0, 0.0, lift]),
+                        node("hand", true, [0.0, 0.0, z + lift + 0.1]),
+                        node("left", true, [0.0, gap / 2.0, z + lift]),
+                        node("right", true, [0.0, -gap / 2.0, z + lift]),
+                    ],
+                    stages: Default::default(),
+                    success: Some(true),
+                }
+            })
+            .collect();
+        Episode {
+            id: "pick".into(),
+            source: "demos.jsonl".into(),
+            frames,
+            success: true,
+        }
+    }
+
+    #[test]
+    fn the_fingers_are_found_and_the_grip_runs_from_open_to_the_objects_width() {
+        let ep = pick();
+        assert_eq!(fit_effector(&[&ep], 0.01).as_deref(), Some("left"));
+        let fingers = fit_grip(&[&ep], 0.01).unwrap();
+        assert_eq!(fingers, ["left".to_string(), "right".to_string()]);
+        let settings = ApproachSettings {
+            weight: 0.5,
+            grip: true,
+            ..Default::default()
+        };
+        let seg = [Segment::whole(&ep)];
+        let a = fit(&seg, Effector::Grip(&fingers), &settings).unwrap();
+        assert_eq!(a.object, "cube");
+        // The midpoint sits on the cube's centre when it moves, 0.3 away at the start.
+        assert!(
+            a.contact.abs() < 1e-6 && (a.start - 0.3).abs() < 1e-6,
+            "{a:?}"
+        );
+        let g = a.grip.unwrap();
+        assert!(
+            (g.open - 0.1).abs() < 1e-6 && (g.closed - 0.06).abs() < 1e-6,
+            "{g:?}"
+        );
+        // A single-node effector has no grip part.
+        let one = fit(&seg, Effector::Node("left"), &settings).unwrap();
+        assert!(one.grip.is_none());
+    }
 }

@@ -119,9 +119,9 @@ struct Stage<'s, 'a> {
 
 /// The approach term of a stage trained on `train` (none when the config has it off).
 fn stage_approach(train: &[Segment], spec: &SceneSpec, cfg: &TrainConfig) -> Option<Approach> {
-    let effector = spec.effector.as_deref()?;
+    let effector = spec.effector_point()?;
     let fitted = approach::fit(train, effector, &cfg.approach);
-    tracing::info!(effector, approach = ?fitted, "approach term");
+    tracing::info!(?effector, approach = ?fitted, "approach term");
     fitted
 }
 

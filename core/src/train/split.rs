@@ -63,15 +63,20 @@ pub(crate) fn split<'a>(
     )
     .with_graph(cfg.graph);
     if cfg.approach.enabled() {
-        spec.effector = Some(
-            super::approach::fit_effector(&train, cfg.approach.onset).ok_or_else(|| {
-                TrainError::Data(
-                    "approach.weight > 0, but no training demo has a robot node and an object \
-                     that moves approach.onset from its start"
-                        .into(),
-                )
-            })?,
-        );
+        let none = || {
+            TrainError::Data(
+                "approach.weight > 0, but no training demo has a robot node (two with \
+                 approach.grip) and an object that moves approach.onset from its start"
+                    .into(),
+            )
+        };
+        if cfg.approach.grip {
+            spec.grip =
+                Some(super::approach::fit_grip(&train, cfg.approach.onset).ok_or_else(none)?);
+        } else {
+            spec.effector =
+                Some(super::approach::fit_effector(&train, cfg.approach.onset).ok_or_else(none)?);
+        }
     }
     tracing::info!(
         train = train.len(),
@@ -82,6 +87,7 @@ pub(crate) fn split<'a>(
         slots = spec.slots.len(),
         nodes = spec.max_objects,
         effector = ?spec.effector,
+        grip = ?spec.grip,
         "training on {dataset}"
     );
     dataset
