@@ -120,6 +120,7 @@ def test_server_scores_an_encoded_batch_like_the_dicts(server):
     )
     encoded = client.score(TASK, batch)
     assert client.frames_scored == 2 * n
+    assert dicts[0].version and client.model_versions == {dicts[0].version}
     assert [r.error for r in encoded] == [None] * n
     assert [r.reward for r in encoded] == [r.reward for r in dicts]
     assert [r.goal_prob for r in encoded] == [r.goal_prob for r in dicts]

@@ -165,6 +165,8 @@ def test_sac_rewards_come_from_the_server_and_reward_rises_on_held_out_demos(sta
         expected = summary["env_steps"] + 2 + len(episodes)
         assert summary["frames_scored"] == expected
         assert s.metric(frames_metric) == expected
+        # The run says which bundle paid it.
+        assert summary["model_versions"] == ["1"]
         # SAC's training return is the learned reward (negative distance), not the env's.
         for ep in episodes:
             assert float(ep["train_return"]) < 0 < float(ep["env_return"])

@@ -330,6 +330,9 @@ class RewardClient:
         #: Frames the service answered (scored or refused) and calls that carried them.
         self.frames_scored = 0
         self.score_calls = 0
+        #: Model versions the answers came from (each call's first and last frame: a
+        #: hot-swap changes the version between calls, never inside one).
+        self.model_versions: set[str] = set()
         opts = [
             ("grpc.enable_retries", 1),
             ("grpc.service_config", _SERVICE_CONFIG),
@@ -370,6 +373,8 @@ class RewardClient:
     def _record(self, task: str, req: ScoreRequestLike, resp: pb.ScoreResponse) -> None:
         self.frames_scored += len(resp.results)
         self.score_calls += 1
+        if resp.results:
+            self.model_versions.update((resp.results[0].version, resp.results[-1].version))
         if self.resume:
             self._episodes.record(task, req.frames, resp.results)
 

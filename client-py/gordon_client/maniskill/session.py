@@ -34,6 +34,12 @@ class WorkerSession:
     def frames_scored(self) -> int:
         return self.client.frames_scored if self.client is not None else 0
 
+    @property
+    def model_versions(self) -> list[str]:
+        """The served model versions the rewards came from, in order (none without a
+        server; a refused frame answers with an empty version)."""
+        return sorted(v for v in self.client.model_versions if v) if self.client is not None else []
+
     def wrap(self, env: Any, **kwargs: Any) -> Any:
         """``env`` with the service's reward (:class:`~gordon_client.wrappers.LearnedReward`,
         or :class:`~gordon_client.wrappers.LearnedRewardVector` for a vector env; ``kwargs``

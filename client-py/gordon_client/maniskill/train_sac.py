@@ -157,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             "wall_s": round(wall, 1),
             "env_steps_per_s": round((model.num_timesteps - done_before) / wall, 1) if wall > 0 else None,
             "frames_scored": session.frames_scored,
+            "model_versions": session.model_versions,
             "recent_success": float(np.mean([e["success"] for e in recent])) if recent else 0.0,
             "recent_env_return": float(np.mean([e["env_return"] for e in recent])) if recent else 0.0,
             "eval": evaluator.latest if evaluator is not None else None,
