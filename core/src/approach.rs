@@ -126,23 +126,27 @@ pub enum Effector<'a> {
 }
 
 impl Effector<'_> {
-    /// The effector's distance to `object` and (with a grip) the fingers' centre gap, in a
-    /// frame's `objects`; `None` when the frame lacks an effector node.
-    pub fn measure(&self, objects: &[ObjectBox], object: &ObjectBox) -> Option<(f32, f32)> {
+    /// Where the effector is in a frame (a 2D centre padded with `z = 0`) and, with a grip,
+    /// the fingers' centre gap (`NaN` for one node); `None` when the frame lacks a node.
+    pub fn locate(&self, objects: &[ObjectBox]) -> Option<([f32; 3], f32)> {
         let node = |id: &str| objects.iter().find(|o| o.robot && o.id == id);
         match self {
-            Effector::Node(id) => Some((centre_distance(node(id)?, object), f32::NAN)),
+            Effector::Node(id) => Some((padded(&node(id)?.center), f32::NAN)),
             Effector::Grip([a, b]) => {
                 let (a, b) = (node(a)?, node(b)?);
-                let mid: Vec<f32> = a
-                    .center
-                    .iter()
-                    .zip(&b.center)
-                    .map(|(x, y)| (x + y) / 2.0)
-                    .collect();
-                Some((l2(&mid, &object.center), centre_distance(a, b)))
+                let (pa, pb) = (padded(&a.center), padded(&b.center));
+                Some((
+                    std::array::from_fn(|k| (pa[k] + pb[k]) / 2.0),
+                    centre_distance(a, b),
+                ))
             }
         }
+    }
+
+    /// The effector's distance to `object` and the gap of [`Self::locate`].
+    pub fn measure(&self, objects: &[ObjectBox], object: &ObjectBox) -> Option<(f32, f32)> {
+        let (at, gap) = self.locate(objects)?;
+        Some((l2(&at, &padded(&object.center)), gap))
     }
 
     /// The robot node ids a frame must carry.
@@ -152,6 +156,11 @@ impl Effector<'_> {
             Effector::Grip([a, b]) => vec![a, b],
         }
     }
+}
+
+/// A 2D or 3D centre as 3D (`z = 0` for 2D; distances are the same).
+fn padded(c: &[f32]) -> [f32; 3] {
+    std::array::from_fn(|k| c.get(k).copied().unwrap_or(0.0))
 }
 
 /// Centre distance of two boxes.

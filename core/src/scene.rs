@@ -344,8 +344,9 @@ pub struct GraphBatch {
     /// Robot objects left out and the others packed to the front (see [`Self::compact`]).
     pub compact: bool,
     /// `[B, S]` centre distance from the spec's effector (or its grip's midpoint) to each
-    /// reconstruction slot's object (`NaN` where the frame lacks it); `S` = [`Self::reach_width`], 0 without an
-    /// effector. Read by the approach term, never by the encoder.
+    /// reconstruction slot's object (`NaN` where the frame lacks it); `S` =
+    /// [`Self::reach_width`], 0 without an effector. Read by the approach term, never by
+    /// the encoder.
     pub reach: Vec<f32>,
     pub reach_width: usize,
     /// `[B]` the grip's finger gap (`NaN` without a grip); read by the approach term.
@@ -469,14 +470,14 @@ impl GraphBatch {
     fn push_reach(&mut self, spec: &SceneSpec, objects: &[ObjectBox]) {
         let base = self.reach.len();
         self.reach.resize(base + self.reach_width, f32::NAN);
-        self.gap.push(f32::NAN);
-        let Some(effector) = spec.effector_point() else {
+        let located = spec.effector_point().and_then(|e| e.locate(objects));
+        self.gap.push(located.map_or(f32::NAN, |(_, gap)| gap));
+        let Some((at, _)) = located else {
             return;
         };
         for o in objects.iter().filter(|o| !o.robot) {
-            if let (Some(s), Some((d, gap))) = (spec.slot(&o.id), effector.measure(objects, o)) {
-                self.reach[base + s] = d;
-                self.gap[self.len] = gap;
+            if let Some(s) = spec.slot(&o.id) {
+                self.reach[base + s] = geometry::l2(&at[..o.center.len()], &o.center);
             }
         }
     }
