@@ -9,8 +9,9 @@ Per task, each stage resumable (skipped when its output exists):
    200000…;
 3. negatives a learning policy would produce (``gordon_client.maniskill.negatives``, every
    kind that applies to the task), 8 per kind, seeds 500000…;
-4. ``gordon train`` with ``models/maniskill.train.json`` (PushCube-v1 and PickCube-v1:
-   ``models/maniskill-progress.train.json``) → ``models/<task>/<version>/``;
+4. ``gordon train`` with ``models/maniskill.train.json`` (PushCube-v1:
+   ``models/maniskill-progress.train.json``; PickCube-v1: ``models/maniskill-grip.train.json``,
+   the same with the approach term's grip part) → ``models/<task>/<version>/``;
 5. ``gordon eval --model … --negatives …`` (ours, robot included, GraphIRL-style, or the
    ``--variants`` asked for; clean and with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``.
 
@@ -36,7 +37,12 @@ GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" /
 CONFIG = ROOT / "models" / "maniskill.train.json"
 # Where the target is a region (PushCube's 10 cm disc), the displaced-goal encoder term;
 # on StackCube it flattens the reward's rise over the demo (BENCHMARKS), so it is per task.
-TASK_CONFIGS = {t: ROOT / "models" / "maniskill-progress.train.json" for t in ("PushCube-v1", "PickCube-v1")}
+# PickCube adds the approach term's grip part: without it the masked reward pays nothing
+# for the grasp; on PushCube, at w = 1, SAC's success fell after 10^5 steps (BENCHMARKS).
+TASK_CONFIGS = {
+    "PushCube-v1": ROOT / "models" / "maniskill-progress.train.json",
+    "PickCube-v1": ROOT / "models" / "maniskill-grip.train.json",
+}
 TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
 CONFIG_COPY = "train-config.json"
 VARIANTS = ["ours", "robot", "graphirl"]
