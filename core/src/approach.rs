@@ -125,7 +125,7 @@ pub enum Effector<'a> {
     Grip(&'a [String; 2]),
 }
 
-impl Effector<'_> {
+impl<'a> Effector<'a> {
     /// Where the effector is in a frame (a 2D centre padded with `z = 0`) and, with a grip,
     /// the fingers' centre gap (`NaN` for one node); `None` when the frame lacks a node.
     pub fn locate(&self, objects: &[ObjectBox]) -> Option<([f32; 3], f32)> {
@@ -146,16 +146,23 @@ impl Effector<'_> {
     /// The effector's distance to `object` and the gap of [`Self::locate`].
     pub fn measure(&self, objects: &[ObjectBox], object: &ObjectBox) -> Option<(f32, f32)> {
         let (at, gap) = self.locate(objects)?;
-        Some((l2(&at, &padded(&object.center)), gap))
+        Some((distance_from(&at, object), gap))
     }
 
-    /// The robot node ids a frame must carry.
-    pub fn nodes(&self) -> Vec<&str> {
-        match self {
-            Effector::Node(id) => vec![id],
-            Effector::Grip([a, b]) => vec![a, b],
-        }
+    /// The robot node ids a frame must carry (no allocation: every served frame is checked).
+    pub fn nodes(self) -> impl Iterator<Item = &'a str> {
+        let (first, second) = match self {
+            Effector::Node(id) => (id, None),
+            Effector::Grip([a, b]) => (a.as_str(), Some(b.as_str())),
+        };
+        std::iter::once(first).chain(second)
     }
+}
+
+/// Centre distance from a point of [`Effector::locate`] to `object`: the one formula training
+/// and serving share.
+pub fn distance_from(at: &[f32; 3], object: &ObjectBox) -> f32 {
+    l2(&at[..object.center.len()], &object.center)
 }
 
 /// A 2D or 3D centre as 3D (`z = 0` for 2D; distances are the same).

@@ -274,7 +274,7 @@ impl SceneSpec {
             ));
         }
         validate_objects(objects, Some(self.box_dim))?;
-        for e in self.effector_point().iter().flat_map(|e| e.nodes()) {
+        for e in self.effector_point().into_iter().flat_map(|e| e.nodes()) {
             if !objects.iter().any(|o| o.robot && o.id == e) {
                 return Err(FieldError::new(
                     "objects",
@@ -477,7 +477,7 @@ impl GraphBatch {
         };
         for o in objects.iter().filter(|o| !o.robot) {
             if let Some(s) = spec.slot(&o.id) {
-                self.reach[base + s] = geometry::l2(&at[..o.center.len()], &o.center);
+                self.reach[base + s] = approach::distance_from(&at, o);
             }
         }
     }
