@@ -8,6 +8,11 @@
 //! `√a`: σ = 1 cm of centre noise is far above `τ·diag` for small `τ`, so noisy detections
 //! need both a larger `τ` and averaging. Per object the state is a ring of its last
 //! `k + a` centres, allocated once.
+//!
+//! With `filter_centres` the graph reads each non-robot object's centre as that same mean
+//! `c̄_t` ([`EpisodeActivity::filtered`]): a detector's jitter reaches the encoder divided by
+//! `√a`, at the cost of `(a − 1) / 2` frames of lag while an object moves (none at rest,
+//! where the goal is judged). Off (the paper), the graph reads the detections as they are.
 
 use std::collections::HashMap;
 
@@ -29,6 +34,9 @@ pub struct ActivityConfig {
     /// Centres averaged at each end of the comparison (1 = the paper's criterion).
     #[serde(default = "one")]
     pub average: usize,
+    /// The graph reads each non-robot centre as the mean of its last `average` centres.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub filter_centres: bool,
 }
 
 fn one() -> usize {
@@ -43,6 +51,7 @@ impl Default for ActivityConfig {
             smoothing: 3,
             alpha: 2.0,
             average: 1,
+            filter_centres: false,
         }
     }
 }
@@ -59,6 +68,8 @@ struct Track {
     /// Consecutive frames the criterion held.
     run: usize,
     active: bool,
+    /// `c̄_t` of the last observed frame.
+    mean: [f32; 3],
 }
 
 impl Track {
@@ -71,6 +82,7 @@ impl Track {
             seen: 0,
             run: 0,
             active: false,
+            mean: [0.0; 3],
         }
     }
 
@@ -97,6 +109,7 @@ impl Track {
         self.seen += 1;
         let (k, a) = (self.window, self.average);
         let now = self.mean_ending_at(t);
+        self.mean = now;
         let stepped =
             t > 0 && dist(now, self.mean_ending_at(t - 1)) / diag.max(1e-9) > cfg.threshold;
         // c̄_{t−k}; before k frames of history, the mean of the first a frames.
@@ -188,6 +201,38 @@ impl EpisodeActivity {
         }
     }
 
+    /// The last observed frame `objects` as the graph reads it: with `filter_centres`, a
+    /// copy in `scratch` with every non-robot centre replaced by its track's mean `c̄_t`;
+    /// else `objects` itself. `scratch`'s allocations are reused from frame to frame.
+    pub fn filtered<'o>(
+        &self,
+        objects: &'o [ObjectBox],
+        scratch: &'o mut Vec<ObjectBox>,
+    ) -> &'o [ObjectBox] {
+        if !self.cfg.filter_centres {
+            return objects;
+        }
+        scratch.truncate(objects.len());
+        for (o, s) in scratch.iter_mut().zip(objects) {
+            o.id.clone_from(&s.id);
+            o.class.clone_from(&s.class);
+            o.robot = s.robot;
+            o.center.clone_from(&s.center);
+            o.half_extents.clone_from(&s.half_extents);
+            o.orientation.clone_from(&s.orientation);
+        }
+        let have = scratch.len();
+        scratch.extend_from_slice(&objects[have..]);
+        for o in scratch.iter_mut().filter(|o| !o.robot) {
+            if let Some(track) = self.tracks.get(&o.id) {
+                for (c, m) in o.center.iter_mut().zip(track.mean) {
+                    *c = m;
+                }
+            }
+        }
+        scratch
+    }
+
     /// Activity flags for a whole trajectory (training and evaluation use the same code
     /// path as the server).
     pub fn for_trajectory<'a>(
@@ -236,6 +281,7 @@ mod tests {
             smoothing,
             alpha: 2.0,
             average: 1,
+            filter_centres: false,
         }
     }
 
@@ -338,6 +384,39 @@ mod tests {
             seen.push(ep.moving());
         }
         assert_eq!(seen, vec![false, false, true, true, false, false]);
+    }
+
+    #[test]
+    fn filtered_centres_are_the_means_of_the_last_frames_and_robots_stay_raw() {
+        let cfg = ActivityConfig {
+            average: 3,
+            filter_centres: true,
+            ..cfg(5, 0.3, 3)
+        };
+        let mut ep = EpisodeActivity::new(cfg);
+        let (mut flags, mut scratch) = (Vec::new(), Vec::new());
+        let xs = [0.0f32, 0.3, 0.9, 1.2, 2.4];
+        for (t, x) in xs.iter().enumerate() {
+            let mut frame = block(*x);
+            frame.push(ObjectBox {
+                id: "arm".into(),
+                robot: true,
+                ..frame[0].clone()
+            });
+            ep.observe(&frame, &mut flags);
+            let seen = ep.filtered(&frame, &mut scratch);
+            let last = &xs[t.saturating_sub(2)..=t];
+            let mean = last.iter().sum::<f32>() / last.len() as f32;
+            assert!((seen[0].center[0] - mean).abs() < 1e-6, "t={t}: {seen:?}");
+            assert_eq!(seen[0].center.len(), 2);
+            assert_eq!((&seen[0].id, &seen[0].half_extents), (&frame[0].id, &frame[0].half_extents));
+            assert_eq!(seen[1], frame[1], "a robot node is read as detected");
+        }
+        // Off: the frame itself, not a copy.
+        let mut off = EpisodeActivity::new(ActivityConfig { filter_centres: false, ..cfg });
+        let frame = block(1.0);
+        off.observe(&frame, &mut flags);
+        assert!(std::ptr::eq(off.filtered(&frame, &mut scratch), frame.as_slice()));
     }
 
     #[test]

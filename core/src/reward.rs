@@ -5,7 +5,7 @@ use std::ops::{Mul, Neg};
 use burn::tensor::activation::sigmoid;
 use burn::tensor::Device;
 
-use crate::activity::{ActivityConfig, EpisodeActivity};
+use crate::activity::ActivityConfig;
 use crate::approach::Approach;
 use crate::dataset::ObjectBox;
 use crate::fast::{self, FastClassifier, FastEncoder};
@@ -243,11 +243,8 @@ impl RewardModel {
 
     /// Graphs of a whole trajectory, activity computed in order as the server would.
     fn trajectory_batch(&self, frames: &[&[ObjectBox]]) -> GraphBatch {
-        let activity = EpisodeActivity::for_trajectory(self.activity, frames.iter().copied());
         let mut batch = GraphBatch::new(&self.scene);
-        for (objects, active) in frames.iter().zip(&activity) {
-            batch.push(&self.scene, objects, active, self.activity.alpha);
-        }
+        batch.push_trajectory(&self.scene, self.activity, frames);
         batch
     }
 

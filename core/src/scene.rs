@@ -15,6 +15,7 @@ use std::collections::HashMap;
 
 use serde::{Deserialize, Serialize};
 
+use crate::activity::{ActivityConfig, EpisodeActivity};
 use crate::approach;
 use crate::geometry::{self, OrientedBox};
 pub use crate::object::{clip, validate_objects, FieldError, ObjectBox, UNIT_TOLERANCE};
@@ -464,6 +465,23 @@ impl GraphBatch {
         }
         self.push_reach(spec, objects);
         self.len += 1;
+    }
+
+    /// Appends every frame of a trajectory in order, activity (and the centre filter)
+    /// computed as the server computes them frame by frame.
+    pub fn push_trajectory(
+        &mut self,
+        spec: &SceneSpec,
+        activity: ActivityConfig,
+        frames: &[&[ObjectBox]],
+    ) {
+        let mut episode = EpisodeActivity::new(activity);
+        let (mut flags, mut scratch) = (Vec::new(), Vec::new());
+        for objects in frames {
+            episode.observe(objects, &mut flags);
+            let seen = episode.filtered(objects, &mut scratch);
+            self.push(spec, seen, &flags, activity.alpha);
+        }
     }
 
     /// The frame's row of [`Self::reach`] and its [`Self::gap`].

@@ -314,3 +314,77 @@ fn a_batch_of_requests_scores_exactly_like_one_request_at_a_time() {
     let out = s.score_batch(&[&a, &bad, &b]);
     assert!(out[0].is_ok() && out[1].is_err() && out[2].is_ok());
 }
+
+/// The frames' objects as the core reads them.
+fn boxes(frames: &[proto::Frame]) -> Vec<Vec<gordon_core::ObjectBox>> {
+    frames
+        .iter()
+        .map(|f| {
+            f.objects
+                .iter()
+                .map(|o| gordon_core::ObjectBox {
+                    id: o.id.clone(),
+                    class: o.class.clone(),
+                    robot: o.robot,
+                    center: o.center.clone(),
+                    half_extents: o.half_extents.clone(),
+                    orientation: o.orientation.clone(),
+                })
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn a_served_episode_with_filtered_centres_scores_like_its_trajectory_offline() {
+    // stub-place1 with the centre filter over 4 frames; the block's detections jitter.
+    let dir = root("filter");
+    let path = dir.join("stub-place1/1/manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["activity"]["average"] = 4.into();
+    m["activity"]["filter_centres"] = true.into();
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    let mut frames = scene_frames("f", 30);
+    for (i, f) in frames.iter_mut().enumerate() {
+        f.objects[1].center[0] += if i % 2 == 0 { 0.02 } else { -0.02 };
+    }
+    let serve = |root: &Path| {
+        let reg = ModelRegistry::new(root);
+        reg.load_root();
+        let s = Scorer::new(
+            Arc::new(reg),
+            Limits::default(),
+            EpisodeLimits::default(),
+            Arc::new(Metrics::default()),
+        );
+        let req = proto::ScoreRequest {
+            task: "stub-place1".into(),
+            sequence: 0,
+            frames: frames.clone(),
+        };
+        let resp = s.score(&ScoreJob::from(req)).unwrap();
+        assert!(resp.results.iter().all(|r| r.error.is_none()));
+        resp.results.iter().map(|r| r.reward).collect::<Vec<f32>>()
+    };
+    let served = serve(&dir);
+    let bundle =
+        gordon_core::Bundle::load(&dir.join("stub-place1/1"), &gordon_core::device::inference())
+            .unwrap();
+    let model = &bundle.model;
+    assert!(model.activity.filter_centres);
+    let objects = boxes(&frames);
+    let refs: Vec<&[gordon_core::ObjectBox]> = objects.iter().map(Vec::as_slice).collect();
+    let mut batch = gordon_core::GraphBatch::new(&model.scene);
+    batch.push_trajectory(&model.scene, model.activity, &refs);
+    let mut scores = Vec::new();
+    model.score_fast(&batch, &mut Default::default(), &mut scores);
+    let offline: Vec<f32> = scores.iter().map(|s| s.reward).collect();
+    assert_eq!(served, offline, "served and offline differ");
+    // The filter is what the graph read: the unfiltered bundle scores these frames otherwise.
+    let raw = serve(&bundled());
+    assert!(
+        served.iter().zip(&raw).skip(1).any(|(a, b)| a != b),
+        "the filter changed no reward"
+    );
+}

@@ -17,7 +17,6 @@ use super::progress::{
     embedding_distance, segments_progress, DisplacedRows, ProgressPairs, SegmentProgress,
 };
 use super::{Segment, Stage};
-use crate::activity::EpisodeActivity;
 use crate::augment::noisy_frames;
 use crate::bundle::reload_into;
 use crate::config::{AugmentSettings, TrainConfig};
@@ -85,11 +84,8 @@ fn training_batch(spec: &SceneSpec, cfg: &TrainConfig) -> GraphBatch {
 
 /// Graphs of every frame of a trajectory, with activity over the whole of it.
 fn trajectory_graphs(frames: &[&[ObjectBox]], spec: &SceneSpec, cfg: &TrainConfig) -> GraphBatch {
-    let activity = EpisodeActivity::for_trajectory(cfg.activity, frames.iter().copied());
     let mut graphs = training_batch(spec, cfg);
-    for (objects, active) in frames.iter().zip(&activity) {
-        graphs.push(spec, objects, active, cfg.activity.alpha);
-    }
+    graphs.push_trajectory(spec, cfg.activity, frames);
     graphs
 }
 

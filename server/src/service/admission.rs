@@ -19,6 +19,9 @@ pub struct Admitted {
     pub before: Option<Progress>,
     /// No non-robot object moved since the episode's previous frame.
     pub at_rest: bool,
+    /// The graph reads the admission's `filtered` objects, not the request's (the model's
+    /// centre filter is on).
+    pub filtered: bool,
 }
 
 /// Checks a frame against its model and its episode's state (ids, scene, subtask, step
@@ -91,6 +94,9 @@ pub struct Admission<'a> {
     pub limits: &'a Limits,
     /// Reused activity flags.
     pub flags: &'a mut Vec<bool>,
+    /// Reused objects of the last admitted frame as its graph reads them, when its model
+    /// filters centres.
+    pub filtered: &'a mut Vec<ObjectBox>,
     pub now: Instant,
 }
 
@@ -131,6 +137,10 @@ impl Admission<'_> {
         state.last_seen = self.now;
         state.activity.observe(objects, self.flags);
         let at_rest = !state.activity.moving();
+        let filtered = state.activity.config().filter_centres;
+        if filtered {
+            state.activity.filtered(objects, self.filtered);
+        }
         let model = state.model.clone();
         if frame.end {
             self.episodes.remove(task, &frame.episode_id);
@@ -139,6 +149,7 @@ impl Admission<'_> {
             model,
             before,
             at_rest,
+            filtered,
         })
     }
 

@@ -12,6 +12,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use gordon_core::scene::{clip, FieldError};
+use gordon_core::ObjectBox;
 
 use super::admission::{check_frame, error_reason, Admission, Admitted};
 use super::episodes::{EpisodeLimits, EpisodeState, EpisodeStore, Progress};
@@ -44,13 +45,16 @@ impl<'a> AdmittedBatch<'a> {
 
     /// Adds an accepted frame's graph to its model's batch.
     /// `flags`: the activity flags its admission left.
+    /// `objects`: the frame's objects as its graph reads them.
+    #[allow(clippy::too_many_arguments)]
     fn push(
         &mut self,
         req: usize,
         frame: usize,
-        job: &'a ScoreJob,
+        task: &'a str,
         f: &'a FrameRequest,
         a: Admitted,
+        objects: &[ObjectBox],
         flags: &[bool],
     ) {
         let b = match self
@@ -69,16 +73,11 @@ impl<'a> AdmittedBatch<'a> {
             }
         };
         let ModelBatch { model: m, graphs } = &mut self.models[b];
-        graphs.push(
-            &m.model.scene,
-            job.objects(f),
-            flags,
-            m.model.activity.alpha,
-        );
+        graphs.push(&m.model.scene, objects, flags, m.model.activity.alpha);
         self.pending.push(Pending {
             req,
             frame,
-            task: &job.task,
+            task,
             request: f,
             batch: b,
             row: graphs.len - 1,
@@ -263,12 +262,13 @@ impl Scorer {
                 }
             })
             .collect();
-        let mut flags = Vec::new();
+        let (mut flags, mut filtered) = (Vec::new(), Vec::new());
         let mut episodes = self.lock()?;
         let mut admission = Admission {
             episodes: &mut episodes,
             limits: &self.limits,
             flags: &mut flags,
+            filtered: &mut filtered,
             now: Instant::now(),
         };
         for (r, job) in jobs.iter().enumerate() {
@@ -279,7 +279,14 @@ impl Scorer {
                     Ok((f, a))
                 });
                 match admitted {
-                    Ok((f, a)) => batch.push(r, i, job, f, a, admission.flags),
+                    Ok((f, a)) => {
+                        let objects = if a.filtered {
+                            admission.filtered.as_slice()
+                        } else {
+                            job.objects(f)
+                        };
+                        batch.push(r, i, &job.task, f, a, objects, admission.flags)
+                    }
                     Err(e) => batch.refuse(r, i, &job.task, e),
                 }
             }
