@@ -9,10 +9,11 @@
 //! need both a larger `τ` and averaging. Per object the state is a ring of its last
 //! `k + a` centres, allocated once.
 //!
-//! With `filter_centres` the graph reads each non-robot object's centre as that same mean
-//! `c̄_t` ([`EpisodeActivity::filtered`]): a detector's jitter reaches the encoder divided by
-//! `√a`, at the cost of `(a − 1) / 2` frames of lag while an object moves (none at rest,
-//! where the goal is judged). Off (the paper), the graph reads the detections as they are.
+//! With `filter_frames = f ≥ 2` the graph reads each non-robot object's centre as the mean
+//! of its last `f` detected centres ([`EpisodeActivity::filtered`]): a detector's jitter
+//! reaches the encoder divided by `√f`, at the cost of `(f − 1) / 2` frames of lag while an
+//! object moves (none at rest, where the goal is judged). Off (0 or 1, the paper), the graph
+//! reads the detections as they are.
 
 use std::collections::HashMap;
 
@@ -34,13 +35,42 @@ pub struct ActivityConfig {
     /// Centres averaged at each end of the comparison (1 = the paper's criterion).
     #[serde(default = "one")]
     pub average: usize,
-    /// The graph reads each non-robot centre as the mean of its last `average` centres.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub filter_centres: bool,
+    /// The graph reads each non-robot centre as the mean of its last `filter_frames`
+    /// centres (0 or 1: as detected).
+    #[serde(default, skip_serializing_if = "is_off")]
+    pub filter_frames: usize,
 }
 
 fn one() -> usize {
     1
+}
+
+fn is_off(frames: &usize) -> bool {
+    *frames <= 1
+}
+
+/// The longest centre filter: a served episode keeps this many centres per object.
+pub const MAX_FILTER_FRAMES: usize = 64;
+
+impl ActivityConfig {
+    /// Whether the graph reads filtered centres.
+    pub fn filters(&self) -> bool {
+        self.filter_frames > 1
+    }
+
+    /// The settings a config file or a bundle may hold.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.average == 0 {
+            return Err("activity.average must be >= 1".into());
+        }
+        if self.filter_frames > MAX_FILTER_FRAMES {
+            return Err(format!(
+                "activity.filter_frames must be at most {MAX_FILTER_FRAMES} (got {})",
+                self.filter_frames
+            ));
+        }
+        Ok(())
+    }
 }
 
 impl Default for ActivityConfig {
@@ -51,7 +81,7 @@ impl Default for ActivityConfig {
             smoothing: 3,
             alpha: 2.0,
             average: 1,
-            filter_centres: false,
+            filter_frames: 0,
         }
     }
 }
@@ -59,7 +89,8 @@ impl Default for ActivityConfig {
 /// History of one object id.
 #[derive(Debug, Clone)]
 struct Track {
-    /// The last `k + a` centres (`k` the window, `a` the averaging length).
+    /// The last `max(k + a, f)` centres (`k` the window, `a` the averaging length, `f` the
+    /// filter's).
     ring: Box<[[f32; 3]]>,
     window: usize,
     average: usize,
@@ -68,27 +99,30 @@ struct Track {
     /// Consecutive frames the criterion held.
     run: usize,
     active: bool,
-    /// `c̄_t` of the last observed frame.
-    mean: [f32; 3],
 }
 
 impl Track {
-    fn new(window: usize, average: usize) -> Self {
-        let (window, average) = (window.max(1), average.max(1));
+    fn new(cfg: &ActivityConfig) -> Self {
+        let (window, average) = (cfg.window.max(1), cfg.average.max(1));
+        let len = (window + average).max(cfg.filter_frames);
         Self {
-            ring: vec![[0.0; 3]; window + average].into_boxed_slice(),
+            ring: vec![[0.0; 3]; len].into_boxed_slice(),
             window,
             average,
             seen: 0,
             run: 0,
             active: false,
-            mean: [0.0; 3],
         }
     }
 
     /// Mean of the `a` centres ending at frame `t` (fewer at the start of the episode).
     fn mean_ending_at(&self, t: usize) -> [f32; 3] {
-        let from = (t + 1).saturating_sub(self.average);
+        self.mean_of(t, self.average)
+    }
+
+    /// Mean of the `n` centres ending at frame `t` (fewer at the start of the episode).
+    fn mean_of(&self, t: usize, n: usize) -> [f32; 3] {
+        let from = (t + 1).saturating_sub(n.max(1));
         let mut m = [0.0f32; 3];
         for f in from..=t {
             let c = self.ring[f % self.ring.len()];
@@ -109,7 +143,6 @@ impl Track {
         self.seen += 1;
         let (k, a) = (self.window, self.average);
         let now = self.mean_ending_at(t);
-        self.mean = now;
         let stepped =
             t > 0 && dist(now, self.mean_ending_at(t - 1)) / diag.max(1e-9) > cfg.threshold;
         // c̄_{t−k}; before k frames of history, the mean of the first a frames.
@@ -187,13 +220,12 @@ impl EpisodeActivity {
                 h2 += o.half_extents[k] * o.half_extents[k];
             }
             let diag = 2.0 * h2.sqrt();
-            let (window, average) = (self.cfg.window, self.cfg.average);
             let track = match self.tracks.get_mut(&o.id) {
                 Some(t) => t,
                 None => self
                     .tracks
                     .entry(o.id.clone())
-                    .or_insert_with(|| Track::new(window, average)),
+                    .or_insert_with(|| Track::new(&self.cfg)),
             };
             let (active, stepped) = track.observe(&self.cfg, c, diag);
             self.moving |= stepped;
@@ -201,15 +233,15 @@ impl EpisodeActivity {
         }
     }
 
-    /// The last observed frame `objects` as the graph reads it: with `filter_centres`, a
-    /// copy in `scratch` with every non-robot centre replaced by its track's mean `c̄_t`;
-    /// else `objects` itself. `scratch`'s allocations are reused from frame to frame.
+    /// The last observed frame `objects` as the graph reads it: with the filter on, a copy
+    /// in `scratch` with every non-robot centre replaced by the mean of its track's last
+    /// `filter_frames` centres; else `objects` itself. `scratch`'s allocations are reused from frame to frame.
     pub fn filtered<'o>(
         &self,
         objects: &'o [ObjectBox],
         scratch: &'o mut Vec<ObjectBox>,
     ) -> &'o [ObjectBox] {
-        if !self.cfg.filter_centres {
+        if !self.cfg.filters() {
             return objects;
         }
         scratch.truncate(objects.len());
@@ -224,8 +256,9 @@ impl EpisodeActivity {
         let have = scratch.len();
         scratch.extend_from_slice(&objects[have..]);
         for o in scratch.iter_mut().filter(|o| !o.robot) {
-            if let Some(track) = self.tracks.get(&o.id) {
-                for (c, m) in o.center.iter_mut().zip(track.mean) {
+            if let Some(track) = self.tracks.get(&o.id).filter(|t| t.seen > 0) {
+                let mean = track.mean_of(track.seen - 1, self.cfg.filter_frames);
+                for (c, m) in o.center.iter_mut().zip(mean) {
                     *c = m;
                 }
             }
@@ -281,7 +314,7 @@ mod tests {
             smoothing,
             alpha: 2.0,
             average: 1,
-            filter_centres: false,
+            filter_frames: 0,
         }
     }
 
@@ -389,8 +422,8 @@ mod tests {
     #[test]
     fn filtered_centres_are_the_means_of_the_last_frames_and_robots_stay_raw() {
         let cfg = ActivityConfig {
-            average: 3,
-            filter_centres: true,
+            average: 2,
+            filter_frames: 3,
             ..cfg(5, 0.3, 3)
         };
         let mut ep = EpisodeActivity::new(cfg);
@@ -413,7 +446,10 @@ mod tests {
             assert_eq!(seen[1], frame[1], "a robot node is read as detected");
         }
         // Off: the frame itself, not a copy.
-        let mut off = EpisodeActivity::new(ActivityConfig { filter_centres: false, ..cfg });
+        let mut off = EpisodeActivity::new(ActivityConfig {
+            filter_frames: 1,
+            ..cfg
+        });
         let frame = block(1.0);
         off.observe(&frame, &mut flags);
         assert!(std::ptr::eq(off.filtered(&frame, &mut scratch), frame.as_slice()));

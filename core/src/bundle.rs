@@ -213,6 +213,7 @@ fn check_manifest(manifest: &Manifest) -> Result<(), String> {
     if manifest.classifier.embedding != manifest.encoder.embedding {
         return Err("classifier.embedding differs from encoder.embedding".into());
     }
+    manifest.activity.validate()?;
     for (i, st) in manifest.subtasks.iter().enumerate() {
         let simple = !st.dir.is_empty()
             && st

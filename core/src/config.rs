@@ -328,9 +328,7 @@ impl TrainConfig {
         if !(0.0..=1.0).contains(&self.classifier.failure_fraction) {
             return Err("classifier.failure_fraction must be in [0, 1]".into());
         }
-        if self.activity.average == 0 {
-            return Err("activity.average must be >= 1".into());
-        }
+        self.activity.validate()?;
         self.approach.validate()
     }
 }
@@ -338,6 +336,17 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_centre_filter_is_bounded() {
+        let at = |f: usize| {
+            let text = format!(r#"{{"activity": {{"window": 40, "threshold": 0.3, "smoothing": 3, "alpha": 2.0, "filter_frames": {f}}}}}"#);
+            TrainConfig::from_json(&text).unwrap().validate()
+        };
+        assert!(at(3).is_ok() && at(crate::activity::MAX_FILTER_FRAMES).is_ok());
+        let e = at(crate::activity::MAX_FILTER_FRAMES + 1).unwrap_err();
+        assert!(e.contains("activity.filter_frames"), "{e}");
+    }
 
     #[test]
     fn partial_file_overrides_defaults() {

@@ -342,8 +342,7 @@ fn a_served_episode_with_filtered_centres_scores_like_its_trajectory_offline() {
     let path = dir.join("stub-place1/1/manifest.json");
     let mut m: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    m["activity"]["average"] = 4.into();
-    m["activity"]["filter_centres"] = true.into();
+    m["activity"]["filter_frames"] = 4.into();
     std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
     let mut frames = scene_frames("f", 30);
     for (i, f) in frames.iter_mut().enumerate() {
@@ -372,7 +371,7 @@ fn a_served_episode_with_filtered_centres_scores_like_its_trajectory_offline() {
         gordon_core::Bundle::load(&dir.join("stub-place1/1"), &gordon_core::device::inference())
             .unwrap();
     let model = &bundle.model;
-    assert!(model.activity.filter_centres);
+    assert!(model.activity.filters());
     let objects = boxes(&frames);
     let refs: Vec<&[gordon_core::ObjectBox]> = objects.iter().map(Vec::as_slice).collect();
     let mut batch = gordon_core::GraphBatch::new(&model.scene);

@@ -26,6 +26,7 @@ use crate::bundle::{
     goal_head, Bundle, BundleError, DiscoveryRecord, GoalHead, Manifest, Progression, StageWeights,
     SubtaskManifest, FORMAT_VERSION,
 };
+use crate::activity::ActivityConfig;
 use crate::config::{SubtaskMode, TrainConfig};
 use crate::dataset::{Dataset, Episode};
 use crate::device;
@@ -285,13 +286,23 @@ pub fn train(
     progress: bool,
 ) -> Result<TrainOutcome, TrainError> {
     let started = Instant::now();
+    // The centre filter is the served model's: every part of training (encoder, goal,
+    // classifier, τ_c, discovery) reads the detections as they are, so the noise
+    // augmentation is the raw detector's; the bundle records the filter on.
+    let raw = TrainConfig {
+        activity: ActivityConfig {
+            filter_frames: 0,
+            ..cfg.activity
+        },
+        ..cfg.clone()
+    };
     let FullFit {
         split,
         mut rng,
         full,
-    } = fit_full(dataset, cfg, "full", progress)?;
+    } = fit_full(dataset, &raw, "full", progress)?;
     let (discovery, subtask_fits) = if cfg.subtasks == SubtaskMode::Auto {
-        let s = fit_subtasks(&split, &full, cfg, &mut rng, progress);
+        let s = fit_subtasks(&split, &full, &raw, &mut rng, progress);
         (Some(s.record), s.fits)
     } else {
         (None, Vec::new())

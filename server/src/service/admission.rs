@@ -137,7 +137,7 @@ impl Admission<'_> {
         state.last_seen = self.now;
         state.activity.observe(objects, self.flags);
         let at_rest = !state.activity.moving();
-        let filtered = state.activity.config().filter_centres;
+        let filtered = state.activity.config().filters();
         if filtered {
             state.activity.filtered(objects, self.filtered);
         }
