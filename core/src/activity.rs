@@ -442,7 +442,10 @@ mod tests {
             let mean = last.iter().sum::<f32>() / last.len() as f32;
             assert!((seen[0].center[0] - mean).abs() < 1e-6, "t={t}: {seen:?}");
             assert_eq!(seen[0].center.len(), 2);
-            assert_eq!((&seen[0].id, &seen[0].half_extents), (&frame[0].id, &frame[0].half_extents));
+            assert_eq!(
+                (&seen[0].id, &seen[0].half_extents),
+                (&frame[0].id, &frame[0].half_extents)
+            );
             assert_eq!(seen[1], frame[1], "a robot node is read as detected");
         }
         // Off: the frame itself, not a copy.
@@ -452,7 +455,10 @@ mod tests {
         });
         let frame = block(1.0);
         off.observe(&frame, &mut flags);
-        assert!(std::ptr::eq(off.filtered(&frame, &mut scratch), frame.as_slice()));
+        assert!(std::ptr::eq(
+            off.filtered(&frame, &mut scratch),
+            frame.as_slice()
+        ));
     }
 
     #[test]

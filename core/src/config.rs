@@ -340,7 +340,9 @@ mod tests {
     #[test]
     fn the_centre_filter_is_bounded() {
         let at = |f: usize| {
-            let text = format!(r#"{{"activity": {{"window": 40, "threshold": 0.3, "smoothing": 3, "alpha": 2.0, "filter_frames": {f}}}}}"#);
+            let text = format!(
+                r#"{{"activity": {{"window": 40, "threshold": 0.3, "smoothing": 3, "alpha": 2.0, "filter_frames": {f}}}}}"#
+            );
             TrainConfig::from_json(&text).unwrap().validate()
         };
         assert!(at(3).is_ok() && at(crate::activity::MAX_FILTER_FRAMES).is_ok());

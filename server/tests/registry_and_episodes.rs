@@ -367,9 +367,11 @@ fn a_served_episode_with_filtered_centres_scores_like_its_trajectory_offline() {
         resp.results.iter().map(|r| r.reward).collect::<Vec<f32>>()
     };
     let served = serve(&dir);
-    let bundle =
-        gordon_core::Bundle::load(&dir.join("stub-place1/1"), &gordon_core::device::inference())
-            .unwrap();
+    let bundle = gordon_core::Bundle::load(
+        &dir.join("stub-place1/1"),
+        &gordon_core::device::inference(),
+    )
+    .unwrap();
     let model = &bundle.model;
     assert!(model.activity.filters());
     let objects = boxes(&frames);

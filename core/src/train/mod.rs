@@ -21,12 +21,12 @@ use std::time::Instant;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
+use crate::activity::ActivityConfig;
 use crate::approach::Approach;
 use crate::bundle::{
     goal_head, Bundle, BundleError, DiscoveryRecord, GoalHead, Manifest, Progression, StageWeights,
     SubtaskManifest, FORMAT_VERSION,
 };
-use crate::activity::ActivityConfig;
 use crate::config::{SubtaskMode, TrainConfig};
 use crate::dataset::{Dataset, Episode};
 use crate::device;
