@@ -53,6 +53,11 @@ fn is_off(frames: &usize) -> bool {
 pub const MAX_FILTER_FRAMES: usize = 64;
 
 impl ActivityConfig {
+    /// Centres each object's track keeps: `max(k + a, f)`.
+    pub fn ring_len(&self) -> usize {
+        (self.window.max(1) + self.average.max(1)).max(self.filter_frames)
+    }
+
     /// Whether the graph reads filtered centres.
     pub fn filters(&self) -> bool {
         self.filter_frames > 1
@@ -104,9 +109,8 @@ struct Track {
 impl Track {
     fn new(cfg: &ActivityConfig) -> Self {
         let (window, average) = (cfg.window.max(1), cfg.average.max(1));
-        let len = (window + average).max(cfg.filter_frames);
         Self {
-            ring: vec![[0.0; 3]; len].into_boxed_slice(),
+            ring: vec![[0.0; 3]; cfg.ring_len()].into_boxed_slice(),
             window,
             average,
             seen: 0,
@@ -235,7 +239,8 @@ impl EpisodeActivity {
 
     /// The last observed frame `objects` as the graph reads it: with the filter on, a copy
     /// in `scratch` with every non-robot centre replaced by the mean of its track's last
-    /// `filter_frames` centres; else `objects` itself. `scratch`'s allocations are reused from frame to frame.
+    /// `filter_frames` centres; else `objects` itself. `scratch`'s allocations are reused from
+    /// frame to frame.
     pub fn filtered<'o>(
         &self,
         objects: &'o [ObjectBox],
@@ -246,12 +251,7 @@ impl EpisodeActivity {
         }
         scratch.truncate(objects.len());
         for (o, s) in scratch.iter_mut().zip(objects) {
-            o.id.clone_from(&s.id);
-            o.class.clone_from(&s.class);
-            o.robot = s.robot;
-            o.center.clone_from(&s.center);
-            o.half_extents.clone_from(&s.half_extents);
-            o.orientation.clone_from(&s.orientation);
+            o.clone_from(s);
         }
         let have = scratch.len();
         scratch.extend_from_slice(&objects[have..]);

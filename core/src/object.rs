@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 /// One detected object: a box with a class and a robot flag. Axis-aligned unless it has an
 /// orientation; then `center` is the box's centre and `half_extents` its own half sizes,
 /// along the axes of its frame.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, PartialEq, Default, Serialize, Deserialize)]
 pub struct ObjectBox {
     pub id: String,
     pub class: String,
@@ -23,6 +23,33 @@ pub struct ObjectBox {
     /// bundles without orientations read and write as before.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub orientation: Vec<f32>,
+}
+
+impl Clone for ObjectBox {
+    fn clone(&self) -> Self {
+        let mut o = Self::default();
+        o.clone_from(self);
+        o
+    }
+
+    /// Field by field, so a reused box keeps its allocations (the server's filtered frames,
+    /// `EpisodeActivity::filtered`); the destructuring names every field.
+    fn clone_from(&mut self, source: &Self) {
+        let Self {
+            id,
+            class,
+            robot,
+            center,
+            half_extents,
+            orientation,
+        } = source;
+        self.id.clone_from(id);
+        self.class.clone_from(class);
+        self.robot = *robot;
+        self.center.clone_from(center);
+        self.half_extents.clone_from(half_extents);
+        self.orientation.clone_from(orientation);
+    }
 }
 
 /// A frame's problem, naming the offending field (`objects[3].center[1]`).

@@ -249,19 +249,21 @@ fn scene_frames(episode: &str, n: usize) -> Vec<proto::Frame> {
         .collect()
 }
 
+/// A scorer over every bundle in `root`, with the default limits.
+fn scorer(root: &Path) -> Scorer {
+    let reg = ModelRegistry::new(root);
+    reg.load_root();
+    Scorer::new(
+        Arc::new(reg),
+        Limits::default(),
+        EpisodeLimits::default(),
+        Arc::new(Metrics::default()),
+    )
+}
+
 #[test]
 fn a_batch_of_requests_scores_exactly_like_one_request_at_a_time() {
-    let limits = Limits::default();
-    let make = || {
-        let reg = ModelRegistry::new(&bundled());
-        reg.load_root();
-        Scorer::new(
-            Arc::new(reg),
-            limits.clone(),
-            EpisodeLimits::default(),
-            Arc::new(Metrics::default()),
-        )
-    };
+    let make = || scorer(&bundled());
     let classes = make().describe("stub-place1").unwrap().classes;
     assert!(
         classes.iter().any(|c| c == "red_block") && classes.iter().any(|c| c == "gripper"),
@@ -315,26 +317,6 @@ fn a_batch_of_requests_scores_exactly_like_one_request_at_a_time() {
     assert!(out[0].is_ok() && out[1].is_err() && out[2].is_ok());
 }
 
-/// The frames' objects as the core reads them.
-fn boxes(frames: &[proto::Frame]) -> Vec<Vec<gordon_core::ObjectBox>> {
-    frames
-        .iter()
-        .map(|f| {
-            f.objects
-                .iter()
-                .map(|o| gordon_core::ObjectBox {
-                    id: o.id.clone(),
-                    class: o.class.clone(),
-                    robot: o.robot,
-                    center: o.center.clone(),
-                    half_extents: o.half_extents.clone(),
-                    orientation: o.orientation.clone(),
-                })
-                .collect()
-        })
-        .collect()
-}
-
 #[test]
 fn a_served_episode_with_filtered_centres_scores_like_its_trajectory_offline() {
     // stub-place1 with the centre filter over 4 frames; the block's detections jitter.
@@ -348,21 +330,13 @@ fn a_served_episode_with_filtered_centres_scores_like_its_trajectory_offline() {
     for (i, f) in frames.iter_mut().enumerate() {
         f.objects[1].center[0] += if i % 2 == 0 { 0.02 } else { -0.02 };
     }
+    let job = ScoreJob::from(proto::ScoreRequest {
+        task: "stub-place1".into(),
+        sequence: 0,
+        frames,
+    });
     let serve = |root: &Path| {
-        let reg = ModelRegistry::new(root);
-        reg.load_root();
-        let s = Scorer::new(
-            Arc::new(reg),
-            Limits::default(),
-            EpisodeLimits::default(),
-            Arc::new(Metrics::default()),
-        );
-        let req = proto::ScoreRequest {
-            task: "stub-place1".into(),
-            sequence: 0,
-            frames: frames.clone(),
-        };
-        let resp = s.score(&ScoreJob::from(req)).unwrap();
+        let resp = scorer(root).score(&job).unwrap();
         assert!(resp.results.iter().all(|r| r.error.is_none()));
         resp.results.iter().map(|r| r.reward).collect::<Vec<f32>>()
     };
@@ -374,8 +348,12 @@ fn a_served_episode_with_filtered_centres_scores_like_its_trajectory_offline() {
     .unwrap();
     let model = &bundle.model;
     assert!(model.activity.filters());
-    let objects = boxes(&frames);
-    let refs: Vec<&[gordon_core::ObjectBox]> = objects.iter().map(Vec::as_slice).collect();
+    // The objects as the server's request edge converted them.
+    let refs: Vec<&[gordon_core::ObjectBox]> = job
+        .frames()
+        .iter()
+        .map(|f| job.objects(f.as_ref().unwrap()))
+        .collect();
     let mut batch = gordon_core::GraphBatch::new(&model.scene);
     batch.push_trajectory(&model.scene, model.activity, &refs);
     let mut scores = Vec::new();

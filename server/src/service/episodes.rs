@@ -47,9 +47,7 @@ impl EpisodeState {
 /// Fixed per-episode charge: one ring of centres per object slot plus map and
 /// id overhead, for the model's largest scene.
 pub fn episode_bytes(model: &LoadedModel) -> usize {
-    let a = &model.model.activity;
-    let ring = (a.window.max(1) + a.average.max(1)).max(a.filter_frames);
-    let per_object = ring * 12 + 128;
+    let per_object = model.model.activity.ring_len() * 12 + 128;
     // Up to two tracks per object slot (see the id budget in scoring) and a 256-byte id.
     768 + 2 * model.model.scene.max_objects * per_object
 }
