@@ -46,12 +46,17 @@ TASK_CONFIGS = {
 TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
 CONFIG_COPY = "train-config.json"
 VARIANTS = ["ours", "robot", "graphirl"]
-KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal"
+KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal,hover"
 TRAIN_SEED, FRESH_SEED, NEGATIVE_SEED = 0, 200_000, 500_000
 
 
 def negatives(env_id: str, out: pathlib.Path, episodes: int) -> pathlib.Path:
-    if not (out / "negatives.json").exists():
+    """Records the negative kinds the directory's summary lacks (all of them the first
+    time; a kind added to KINDS later is recorded alone, beside the others)."""
+    summary = out / "negatives.json"
+    done = json.loads(summary.read_text()).get("kinds", {}) if summary.exists() else {}
+    missing = [k for k in KINDS.split(",") if k not in done]
+    if missing:
         run(
             PY,
             "-m",
@@ -59,7 +64,7 @@ def negatives(env_id: str, out: pathlib.Path, episodes: int) -> pathlib.Path:
             "--env",
             env_id,
             "--kinds",
-            KINDS,
+            ",".join(missing),
             "--episodes",
             episodes,
             "--seed",

@@ -16,7 +16,9 @@ from conftest import read_episodes
 pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
 
 ENV = "StackCube-v1"
-KINDS = ["wrong_order", "lift_hold", "arm_only", "misplaced"]
+FIRST = ["wrong_order", "lift_hold", "arm_only", "misplaced"]
+LATER = ["hover"]  # recorded by a second run into the same directory
+KINDS = FIRST + LATER
 SEED = 500_000
 H = 0.02  # StackCube's cube half size
 
@@ -33,9 +35,10 @@ def negatives(tmp_path_factory) -> dict:
 
     torch.set_num_threads(1)
     base = tmp_path_factory.mktemp("negatives")
-    negatives.main(
-        ["--env", ENV, "--kinds", ",".join(KINDS), "--episodes", "2", "--seed", str(SEED), "--out", str(base / "neg"), "--no-progress"]
-    )
+    for kinds in (FIRST, LATER):
+        negatives.main(
+            ["--env", ENV, "--kinds", ",".join(kinds), "--episodes", "2", "--seed", str(SEED), "--out", str(base / "neg"), "--no-progress"]
+        )
     collect.collect(ENV, 1, base / "demos", seed=0, progress=False)
     return {
         "kinds": {k: read_episodes(base / "neg" / f"{k}.jsonl") for k in KINDS},
@@ -46,7 +49,9 @@ def negatives(tmp_path_factory) -> dict:
 
 
 def test_every_kind_made_and_summarised(negatives):
+    """Including the kinds of the first run: the second one adds to the summary."""
     summary = negatives["summary"]
+    assert sorted(summary["kinds"]) == sorted(KINDS)
     for kind in KINDS:
         eps = negatives["kinds"][kind]
         assert sorted(eps) == [f"{kind}-{SEED + i:06d}" for i in range(2)], (kind, summary["kinds"][kind])
@@ -115,6 +120,19 @@ def test_misplaced_puts_cube_a_on_the_table_beside_b(negatives):
         assert 0.07 <= np.linalg.norm((a - b)[:2]) <= 0.13, ep
         assert not last["stages"]["is_cubeA_grasped"], ep
         assert np.linalg.norm(a - center(frames[0], "cubeA")) > 0.03, ep  # it was moved
+
+
+def test_hover_holds_cube_a_grasped_just_above_b(negatives):
+    from gordon_client.maniskill.negatives import HOVER_RANGE
+
+    for ep, frames in negatives["kinds"]["hover"].items():
+        last = frames[-1]
+        assert last["stages"]["is_cubeA_grasped"], ep
+        a, b = center(last, "cubeA"), center(last, "cubeB")
+        assert np.linalg.norm((a - b)[:2]) < 0.015, ep
+        # above where a stack rests it, by the range (grasp slip: a few mm)
+        assert HOVER_RANGE[0] - 0.003 <= (a - b)[2] - 2 * H <= HOVER_RANGE[1] + 0.005, (ep, a - b)
+        assert not last["stages"]["is_cubeA_on_cubeB"], ep
 
 
 def test_a_wrong_goal_carry_is_kept_clear_of_the_goal():

@@ -1,6 +1,6 @@
 //! Training-time views of demos (issue "a reward whose optimum is the task"): demos seen
-//! through detection noise, and goal frames with the manipulated object displaced, which
-//! the goal classifier learns are not the goal. Seeded from the trainer's RNG.
+//! through detection noise, and goal frames with the manipulated object displaced or
+//! raised, which the goal classifier learns are not the goal. Seeded from the trainer's RNG.
 
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -150,6 +150,36 @@ pub fn displaced(
         .collect()
 }
 
+/// Frames `0..=end` of `ep` with object `id` raised by `by` from frame `from` on: a goal
+/// arrangement with that object held above where it rests. `None` for 2D boxes (no
+/// height to raise).
+pub fn raised(
+    ep: &Episode,
+    end: usize,
+    from: usize,
+    id: &str,
+    by: f32,
+) -> Option<Vec<Vec<ObjectBox>>> {
+    let goal = ep.frames[end].objects.iter().find(|o| o.id == id)?;
+    if goal.center.len() < 3 {
+        return None;
+    }
+    let frames = ep.frames[..=end]
+        .iter()
+        .enumerate()
+        .map(|(t, f)| {
+            let mut objects = f.objects.clone();
+            if t >= from {
+                for o in objects.iter_mut().filter(|o| o.id == id) {
+                    o.center[2] += by;
+                }
+            }
+            objects
+        })
+        .collect();
+    Some(frames)
+}
+
 #[cfg(test)]
 mod tests {
     use rand::SeedableRng;
@@ -237,6 +267,34 @@ mod tests {
             "one offset for every displaced frame"
         );
         assert_eq!(out[3][1], ep.frames[3].objects[1], "other objects stay");
+    }
+
+    #[test]
+    fn raising_lifts_one_object_in_place_from_a_frame_on() {
+        let mut ep = episode(&[0.0, 0.2, 0.5, 0.5]);
+        let out = raised(&ep, 3, 2, "a", 0.02).unwrap();
+        assert_eq!(out.len(), 4);
+        assert_eq!(
+            out[1], ep.frames[1].objects,
+            "frames before `from` are untouched"
+        );
+        for t in 2..4 {
+            let (a, b) = (&out[t][0].center, &ep.frames[t].objects[0].center);
+            assert_eq!((a[0], a[1]), (b[0], b[1]), "no horizontal move");
+            assert!((a[2] - b[2] - 0.02).abs() < 1e-7, "{a:?}");
+            assert_eq!(out[t][1], ep.frames[t].objects[1], "other objects stay");
+            assert_eq!(out[t][2], ep.frames[t].objects[2], "robots stay");
+        }
+        assert!(raised(&ep, 3, 2, "nobody", 0.02).is_none());
+        for f in &mut ep.frames {
+            for o in &mut f.objects {
+                o.center.truncate(2);
+            }
+        }
+        assert!(
+            raised(&ep, 3, 2, "a", 0.02).is_none(),
+            "2D boxes have no height"
+        );
     }
 
     #[test]

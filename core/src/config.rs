@@ -126,6 +126,21 @@ pub struct AugmentSettings {
     /// with the object off target ranks *between* demo frames instead of being pushed away
     /// from every frame (0: none).
     pub progress_displaced: usize,
+    /// Per training demo, copies of its goal frames with one manipulated object raised in
+    /// place by `raise_min..raise_max` (dataset units), as goal-classifier negatives (0:
+    /// none). Where success rests the object on its place (PushCube's disc, a stack), the
+    /// same place held in the air is not the goal; the displaced copies never show it, as
+    /// they always move the object 5 cm or more sideways, and SAC found that hole.
+    pub raised_copies: usize,
+    pub raise_min: f32,
+    pub raise_max: f32,
+    /// Raised goal frames per encoder step pushed from their own goal frame's embedding by
+    /// the displaced-goal hinge's `encoder_margin` and `encoder_weight` (0: off; needs
+    /// `raised_copies`). Why: the classifier reads the frozen embedding, and what no demo
+    /// varies (PushCube's cube never leaves the table) TCC and reconstruction need not
+    /// encode: with raised copies for the classifier alone its false positives on a held
+    /// cube rose (0.75 → 1.00 of `hover` episodes).
+    pub encoder_raised: usize,
 }
 
 impl Default for AugmentSettings {
@@ -148,6 +163,10 @@ impl Default for AugmentSettings {
             progress_margin: 1.0,
             progress_weight: 1.0,
             progress_displaced: 0,
+            raised_copies: 0,
+            raise_min: 0.008,
+            raise_max: 0.03,
+            encoder_raised: 0,
         }
     }
 }
@@ -313,6 +332,12 @@ impl TrainConfig {
                 "augment: need 0 <= displace_min <= displace_max and displace_lift >= 0".into(),
             );
         }
+        if !(0.0 < a.raise_min && a.raise_min <= a.raise_max) {
+            return Err("augment: need 0 < raise_min <= raise_max".into());
+        }
+        if a.encoder_raised > 0 && a.raised_copies == 0 {
+            return Err("augment.encoder_raised needs raised_copies >= 1".into());
+        }
         if !(a.encoder_margin >= 0.0 && a.encoder_weight >= 0.0) {
             return Err("augment: encoder_margin and encoder_weight must be >= 0".into());
         }
@@ -348,6 +373,25 @@ mod tests {
         assert!(at(3).is_ok() && at(crate::activity::MAX_FILTER_FRAMES).is_ok());
         let e = at(crate::activity::MAX_FILTER_FRAMES + 1).unwrap_err();
         assert!(e.contains("activity.filter_frames"), "{e}");
+    }
+
+    #[test]
+    fn raised_copies_need_a_positive_range_and_feed_the_encoder_only_when_made() {
+        let at = |augment: &str| {
+            TrainConfig::from_json(&format!(r#"{{"augment": {{{augment}}}}}"#))
+                .unwrap()
+                .validate()
+        };
+        assert!(at(r#""raised_copies": 3, "encoder_raised": 8"#).is_ok());
+        let e = at(r#""encoder_raised": 8"#).unwrap_err();
+        assert!(e.contains("encoder_raised"), "{e}");
+        for range in [
+            r#""raise_min": 0.0"#,
+            r#""raise_min": 0.04, "raise_max": 0.03"#,
+        ] {
+            let e = at(range).unwrap_err();
+            assert!(e.contains("raise_min"), "{range}: {e}");
+        }
     }
 
     #[test]

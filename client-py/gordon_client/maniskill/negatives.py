@@ -24,6 +24,10 @@ Kinds:
   carried in the air to a point 12 cm from ``goal_site``; PushCube: pushed to a point 12 cm
   from the goal region's centre, off to a side (90–150° from the push direction), outside
   its 10 cm radius). An episode whose path passes through the goal is dropped.
+- ``hover`` (tasks whose success rests the object on a place: StackCube on cubeB, PushCube
+  on the goal disc): the object grasped, carried over that place and held 1–3 cm above
+  where it would rest (:data:`HOVER_RANGE`). What a policy paid for the goal's look but not
+  its physics learns: SAC on PushCube held the cube 0.8–2.4 cm above the disc.
 
 Episode ``i`` of a kind uses seed ``seed + i`` and has id ``<kind>-<seed:06d>``. Every
 episode is padded, holding the last action (the arm still), to ``--length`` frames (default:
@@ -54,7 +58,7 @@ from ..collect import write_jsonl
 from .collect import DemoRecorder, attempt, interrupted, make_demo_env, solutions
 from .scene import SceneExtractor
 
-KINDS = ("wrong_order", "misplaced", "lift_hold", "arm_only", "interrupted", "wrong_goal")
+KINDS = ("wrong_order", "misplaced", "lift_hold", "arm_only", "interrupted", "wrong_goal", "hover")
 
 #: Mean frames of a successful solution demo (reset frame included), measured with
 #: collect.py's recorder over seeds 500000–500002 (``--length auto`` measures again).
@@ -112,13 +116,16 @@ class Task:
     #: How misplaced/wrong_goal move the object: "table" (put down beside the target),
     #: "push" (PushCube), "air" (PickCube), "insert" (brought beside the insertion pose).
     style: str = "table"
+    #: Where ``hover`` holds the object: "target" (on top of ``target``), "goal" (the goal
+    #: marker on the table); None: the task's success does not rest it on one place.
+    hover: str | None = None
 
 
 TASK_SPECS = {
-    "StackCube-v1": Task("cubeA", "cubeB", [("cubeB", "cubeA")]),
+    "StackCube-v1": Task("cubeA", "cubeB", [("cubeB", "cubeA")], hover="target"),
     "StackPyramid-v1": Task("cubeC", "cubeB", [("cubeC", "cubeA"), ("cubeA", "cubeC")]),
     "PickCube-v1": Task("cube", goal="goal_site", lift=0.05, style="air"),
-    "PushCube-v1": Task("obj", goal="goal_region", lift=0.05, style="push"),
+    "PushCube-v1": Task("obj", goal="goal_region", lift=0.05, style="push", hover="goal"),
     "PegInsertionSide-v1": Task("peg", "box_with_hole", style="insert"),
     "PlugCharger-v1": Task("charger", "receptacle", lift=0.05, style="insert"),
 }
@@ -133,6 +140,8 @@ def kind_applies(env_id: str, kind: str) -> str:
         return "the task has no order or roles among its objects"
     if kind == "wrong_goal" and spec.goal is None:
         return "the task has no goal marker"
+    if kind == "hover" and spec.hover is None:
+        return "the task's success does not rest the object on one place"
     if kind == "interrupted" and env_id not in solutions():
         return "no motion-planning solution to interrupt"
     return ""
@@ -412,6 +421,42 @@ def wrong_goal(s: Script, spec: Task, i: int) -> None:
     raise Skip("no reachable point 12 cm from the goal")
 
 
+#: How far above its resting place (m) ``hover`` holds the object: from above the success
+#: tolerance of the table tasks (PushCube: within 5 mm of the table) to 3 cm.
+HOVER_RANGE = (0.01, 0.03)
+#: How far (m) from the place's centre ``hover`` holds the object, horizontally.
+HOVER_OFFSET = {"target": 0.005, "goal": 0.05}
+#: Longest straight carry (m) in one plan.
+HOVER_LEG = 0.08
+
+
+def _rest_place(s: Script, spec: Task) -> np.ndarray:
+    """Where the task's success rests the object's centre (the middle of that place)."""
+    m = spec.mover
+    if spec.hover == "target":
+        h = float(_np(s.u.cube_half_size)[2])
+        return s.pos(_named(spec.target, "target")) + np.array([0.0, 0.0, 2 * h])
+    goal = _np(s.actor(_named(spec.goal, "goal")).pose.p)
+    return np.array([goal[0], goal[1], _table_z(s, m)])
+
+
+def hover(s: Script, spec: Task, i: int) -> None:
+    m = spec.mover
+    s.pick(m)
+    s.shift(np.array([0, 0, spec.lift]), f"lift {m}")
+    place = _rest_place(s, spec)
+    # On the robot's side of the place: PushCube's goal lies up to 0.3 m out, at the edge of
+    # a top-down grasp's reach.
+    a, r = s.rng.uniform(np.pi / 2, 3 * np.pi / 2), s.rng.uniform(0, HOVER_OFFSET[cast(str, spec.hover)])
+    above = place + np.array([r * np.cos(a), r * np.sin(a), s.rng.uniform(*HOVER_RANGE)])
+    over = np.array([above[0], above[1], max(s.pos(m)[2], above[2] + 0.03)])
+    start = s.pos(m)
+    legs = max(1, int(np.ceil(np.linalg.norm(over - start) / HOVER_LEG)))
+    for k in range(1, legs + 1):  # short screw motions: one long one exceeds MAX_PLAN_STEPS
+        s.carry_to(m, start + (over - start) * k / legs, f"carry {m} over its place")
+    s.carry_to(m, above, f"hold {m} above its place")
+
+
 def push_plans(s: Script, name: str, to: np.ndarray) -> list[Any] | None:
     """Plans that push the object (gripper closed, TCP at its centre height) along a
     straight line until its centre is at ``to`` (xy): above the start behind it, down,
@@ -505,6 +550,14 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
     elif kind in ("misplaced", "wrong_goal") and spec.style == "push":
         if np.linalg.norm(s.pos(spec.mover)[:2] - s.start[spec.mover][:2]) < 0.03:
             return "the cube was hardly pushed"
+    elif kind == "hover":
+        if not bool(_np(u.agent.is_grasping(s.actor(spec.mover)))[0]):
+            return f"{spec.mover} not grasped at the end"
+        off = s.pos(spec.mover) - _rest_place(s, spec)
+        if np.linalg.norm(off[:2]) > HOVER_OFFSET[cast(str, spec.hover)] + 0.01:
+            return f"{spec.mover} {np.linalg.norm(off[:2]):.3f} m off its place"
+        if not HOVER_RANGE[0] - 0.003 <= off[2] <= HOVER_RANGE[1] + 0.005:
+            return f"{spec.mover} {off[2]:.3f} m above its place"
     elif kind == "wrong_goal":
         if any(fr["success"] or fr["stages"].get("is_obj_placed") for fr in frames):
             return "passed through the goal"
@@ -542,6 +595,7 @@ def episode(env: DemoRecorder, env_id: str, kind: str, seed: int, i: int, length
             "misplaced": misplaced,
             "lift_hold": lift_hold,
             "wrong_goal": wrong_goal,
+            "hover": hover,
         }.get(kind, arm_only)
         try:
             fn(s, spec, i, length) if kind == "arm_only" else fn(s, spec, i)
@@ -571,6 +625,8 @@ def generate(
         with contextlib.redirect_stdout(io.StringIO()):
             length = measure_length(env, env_id)
     summary: dict[str, Any] = {"env": env_id, "seed": seed, "episodes_per_kind": episodes, "length": length, "kinds": {}}
+    earlier = _earlier_summary(out / "negatives.json", summary)
+    summary["kinds"] = {k: v for k, v in earlier.get("kinds", {}).items() if k not in kinds}
     for kind in kinds:
         why = kind_applies(env_id, kind)
         if why:
@@ -603,10 +659,21 @@ def generate(
         if skipped or succeeded:
             print(f"{env_id} {kind}: {len(made)}/{episodes} made; dropped: {skipped}, succeeded {succeeded}", file=sys.stderr)
     env.close()
-    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    summary["seconds"] = round(time.perf_counter() - t0 + earlier.get("seconds", 0.0), 1)
     summary["out"] = str(out)
     (out / "negatives.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _earlier_summary(path: pathlib.Path, now: dict[str, Any]) -> dict[str, Any]:
+    """The summary of an earlier run into the same directory, when it used the same env,
+    seed, episodes and length (its other kinds are kept: kinds can be added later); {}
+    otherwise."""
+    if not path.exists():
+        return {}
+    old = json.loads(path.read_text())
+    same = all(old.get(k) == now[k] for k in ("env", "seed", "episodes_per_kind", "length"))
+    return old if same else {}
 
 
 def main(argv: list[str] | None = None) -> int:

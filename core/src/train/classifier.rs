@@ -1,5 +1,5 @@
 //! The goal classifier on frozen embeddings (DESIGN 2.5): its examples (training segments,
-//! their noisy copies, displaced-goal negatives) and class-balanced BCE training.
+//! their noisy copies, displaced- and raised-goal negatives) and class-balanced BCE training.
 
 use burn::module::Module;
 use burn::optim::GradientsParams;
@@ -9,7 +9,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::{goal_frames, slice, Segment, Stage};
-use crate::augment::{displaced, manipulated, noisy_frames, Displacement};
+use crate::augment::{displaced, manipulated, noisy_frames, raised, Displacement};
 use crate::bundle::reload_into;
 use crate::config::{AugmentSettings, TrainConfig};
 use crate::dataset::ObjectBox;
@@ -67,6 +67,9 @@ pub(super) fn classifier_examples(
     for (_, (frames, from)) in displaced_goals(train, cfg, rng) {
         out.push(negative(embed(&frames)[from..].to_vec()));
     }
+    for (_, (frames, from)) in raised_goals(train, cfg, rng) {
+        out.push(negative(embed(&frames)[from..].to_vec()));
+    }
     for failure in stage.classifier_failures {
         out.push(negative(probe.embed_trajectory(failure)));
         for _ in 0..cfg.augment.classifier_copies {
@@ -105,6 +108,32 @@ pub(super) fn displaced_goals(
                 k,
                 (displaced(seg.episode, seg.end, from, id, how, rng), from),
             ));
+        }
+    }
+    out
+}
+
+/// `augment.raised_copies` raised-goal trajectories per segment (the segment's index, its
+/// frames up to the segment's end, and the first raised frame): its goal frames with one
+/// manipulated object held `raise_min..raise_max` above where it rests. No RNG draw when
+/// off.
+pub(super) fn raised_goals(
+    segs: &[Segment],
+    cfg: &TrainConfig,
+    rng: &mut ChaCha8Rng,
+) -> Vec<(usize, Negative)> {
+    let a = &cfg.augment;
+    let mut out = Vec::new();
+    for _ in 0..a.raised_copies {
+        for (k, seg) in segs.iter().enumerate() {
+            let moved = manipulated(seg.episode, seg.start, seg.end, a.manipulated_move);
+            if moved.is_empty() {
+                continue;
+            }
+            let id = &moved[rng.random_range(0..moved.len())];
+            let by = a.raise_min + (a.raise_max - a.raise_min) * rng.random::<f32>();
+            let from = seg.end + 1 - goal_frames(seg.len(), cfg.classifier.goal_fraction);
+            out.extend(raised(seg.episode, seg.end, from, id, by).map(|f| (k, (f, from))));
         }
     }
     out

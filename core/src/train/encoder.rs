@@ -12,7 +12,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use super::classifier::{detection_noise, displaced_goals};
+use super::classifier::{detection_noise, displaced_goals, raised_goals, Negative};
 use super::progress::{
     embedding_distance, segments_progress, DisplacedRows, ProgressPairs, SegmentProgress,
 };
@@ -62,6 +62,9 @@ pub struct LossLog {
     /// The progress-ordering term (`augment.encoder_progress`), when on; not in `loss`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub progress: Option<f32>,
+    /// The raised-goal term (`augment.encoder_raised`), when on; not in `loss`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub raised: Option<f32>,
 }
 
 /// The trained encoder (on the inference device, the bytes the bundle will hold) and what
@@ -275,30 +278,52 @@ impl<'s, 'a> Sampler<'s, 'a> {
     }
 }
 
-/// Goal frames of the training segments, displaced copies of them (one manipulated object
-/// moved elsewhere, `augment::displaced`) and the segments' first frames, row for row;
-/// `batch` holds each step's picks.
+/// Goal frames of the training segments, edited copies of them (one manipulated object
+/// moved elsewhere, `augment::displaced`, or raised in place, `augment::raised`) and the
+/// segments' first frames, row for row; `batch` holds each step's picks; `per_step` rows
+/// a step.
 struct DisplacedGoals {
     goals: GraphBatch,
     displaced: GraphBatch,
     starts: GraphBatch,
     batch: GraphBatch,
+    per_step: usize,
 }
 
 impl DisplacedGoals {
-    /// `None` when the term is off (then no RNG draw) or no segment moved an object.
-    fn new(stage: &Stage, sampler: &Sampler, rng: &mut ChaCha8Rng) -> Option<Self> {
+    /// The displaced-goal hinge: `None` when the term is off (then no RNG draw) or no
+    /// segment moved an object.
+    fn displaced(stage: &Stage, sampler: &Sampler, rng: &mut ChaCha8Rng) -> Option<Self> {
+        let cfg = stage.cfg;
+        let k = cfg.augment.encoder_displaced;
+        (k > 0).then(|| Self::new(stage, sampler, k, displaced_goals(stage.train, cfg, rng)))?
+    }
+
+    /// The raised-goal hinge (`augment.encoder_raised` rows a step, from
+    /// `augment.raised_copies` copies): what the demos never vary (PushCube's cube always
+    /// on the table) TCC and reconstruction need not encode, so a cube held above the
+    /// disc embeds as the goal unless this term says otherwise.
+    fn raised(stage: &Stage, sampler: &Sampler, rng: &mut ChaCha8Rng) -> Option<Self> {
+        let cfg = stage.cfg;
+        let k = cfg.augment.encoder_raised;
+        (k > 0).then(|| Self::new(stage, sampler, k, raised_goals(stage.train, cfg, rng)))?
+    }
+
+    fn new(
+        stage: &Stage,
+        sampler: &Sampler,
+        per_step: usize,
+        copies: Vec<(usize, Negative)>,
+    ) -> Option<Self> {
         let (spec, cfg) = (stage.spec, stage.cfg);
-        if cfg.augment.encoder_displaced == 0 {
-            return None;
-        }
         let mut pool = Self {
             goals: training_batch(spec, cfg),
             displaced: training_batch(spec, cfg),
             starts: training_batch(spec, cfg),
             batch: training_batch(spec, cfg),
+            per_step,
         };
-        for (k, (frames, _)) in displaced_goals(stage.train, cfg, rng) {
+        for (k, (frames, _)) in copies {
             let (p, seg) = &sampler.prepared[k];
             let views: Vec<&[ObjectBox]> = frames.iter().map(Vec::as_slice).collect();
             pool.displaced
@@ -309,7 +334,7 @@ impl DisplacedGoals {
         (pool.goals.len > 0).then_some(pool)
     }
 
-    /// Hinge on embedding distances: a displaced goal at least `margin` × the start's
+    /// Hinge on embedding distances: an edited goal at least `margin` × the start's
     /// distance from its goal frame (the start distance is a unit, not trained).
     fn loss(
         &mut self,
@@ -318,8 +343,7 @@ impl DisplacedGoals {
         rng: &mut ChaCha8Rng,
         dev: &Device,
     ) -> Tensor<1> {
-        let k = cfg.augment.encoder_displaced;
-        let picks: Vec<usize> = (0..k)
+        let picks: Vec<usize> = (0..self.per_step)
             .map(|_| rng.random_range(0..self.goals.len))
             .collect();
         self.batch.clear();
@@ -422,18 +446,18 @@ struct LossMeans {
     sum: [f32; LOSS_TERMS],
     displaced: Option<f32>,
     progress: Option<f32>,
+    raised: Option<f32>,
     n: usize,
 }
 
 impl LossMeans {
-    fn add(&mut self, scalars: &[f32], displaced: Option<f32>, progress: Option<f32>) {
+    /// `terms`: the displaced-goal, progress and raised-goal terms, those that are on.
+    fn add(&mut self, scalars: &[f32], terms: [Option<f32>; 3]) {
         for (a, v) in self.sum.iter_mut().zip(scalars) {
             *a += v;
         }
-        for (mean, term) in [
-            (&mut self.displaced, displaced),
-            (&mut self.progress, progress),
-        ] {
+        let means = [&mut self.displaced, &mut self.progress, &mut self.raised];
+        for (mean, term) in means.into_iter().zip(terms) {
             if let Some(d) = term {
                 *mean.get_or_insert(0.0) += d;
             }
@@ -455,6 +479,7 @@ impl LossMeans {
             cls: m(6),
             displaced: self.displaced.map(|d| d / self.n as f32),
             progress: self.progress.map(|d| d / self.n as f32),
+            raised: self.raised.map(|d| d / self.n as f32),
         };
         *self = Self::default();
         log
@@ -474,6 +499,7 @@ fn report_losses(label: &str, log: &LossLog, bar: &ProgressBar) {
         cls = log.cls,
         displaced = log.displaced,
         progress = log.progress,
+        raised = log.raised,
         "train"
     );
     bar.set_message(format!(
@@ -483,7 +509,8 @@ fn report_losses(label: &str, log: &LossLog, bar: &ProgressBar) {
 }
 
 /// Trains the encoder (TCC + reconstruction, plus the displaced-goal hinge when
-/// `augment.encoder_displaced` > 0 and the progress ordering when `encoder_progress` > 0) on the stage's segments for `stage.steps` steps. Activity always runs over the whole episode, as on the server.
+/// `augment.encoder_displaced` > 0, the progress ordering when `encoder_progress` > 0 and
+/// the raised-goal hinge when `encoder_raised` > 0) on the stage's segments for `stage.steps` steps. Activity always runs over the whole episode, as on the server.
 pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncoder {
     let started = Instant::now();
     let (spec, cfg) = (stage.spec, stage.cfg);
@@ -495,7 +522,7 @@ pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncod
     let bar = progress_bar(stage.label, stage.steps, stage.progress);
     let (mut losses, mut means) = (Vec::new(), LossMeans::default());
     let mut batch = training_batch(spec, cfg);
-    let mut pool = DisplacedGoals::new(stage, &sampler, rng);
+    let mut pool = DisplacedGoals::displaced(stage, &sampler, rng);
     let progress = if cfg.augment.encoder_progress > 0 {
         segments_progress(stage.train, cfg.augment.manipulated_move)
     } else {
@@ -503,6 +530,7 @@ pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncod
     };
     let rows = displaced_rows(stage, &progress, rng);
     let mut pairs = ProgressPairs::new(stage.train, progress, cfg, training_batch(spec, cfg), rows);
+    let mut lifted = DisplacedGoals::raised(stage, &sampler, rng);
     let demo_graphs: Vec<&GraphBatch> = sampler.prepared.iter().map(|(p, _)| &p.graphs).collect();
     for step in 1..=stage.steps {
         let targets = sampler.sample(stage, &mut batch, rng);
@@ -520,9 +548,14 @@ pub(super) fn train_encoder(stage: &Stage, rng: &mut ChaCha8Rng) -> TrainedEncod
         if let Some(d) = order {
             loss = loss + d.mul_scalar(cfg.augment.progress_weight);
         }
+        let up = lifted.as_mut().map(|p| p.loss(&model, cfg, rng, &dev));
+        let raised = up.as_ref().map(|d| d.clone().into_scalar());
+        if let Some(d) = up {
+            loss = loss + d.mul_scalar(cfg.augment.encoder_weight);
+        }
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(cfg.learning_rate, model, grads);
-        means.add(&scalars, displaced, progress);
+        means.add(&scalars, [displaced, progress, raised]);
         if step % cfg.log_every.max(1) == 0 || step == stage.steps {
             let log = means.take(step);
             report_losses(stage.label, &log, &bar);
