@@ -46,7 +46,7 @@ TASK_CONFIGS = {
 TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
 CONFIG_COPY = "train-config.json"
 VARIANTS = ["ours", "robot", "graphirl"]
-KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal,hover"
+KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal,hover,near_miss"
 TRAIN_SEED, FRESH_SEED, NEGATIVE_SEED = 0, 200_000, 500_000
 
 

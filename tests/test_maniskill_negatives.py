@@ -17,7 +17,7 @@ pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
 
 ENV = "StackCube-v1"
 FIRST = ["wrong_order", "lift_hold", "arm_only", "misplaced"]
-LATER = ["hover"]  # recorded by a second run into the same directory
+LATER = ["hover", "near_miss"]  # recorded by a second run into the same directory
 KINDS = FIRST + LATER
 SEED = 500_000
 H = 0.02  # StackCube's cube half size
@@ -133,6 +133,18 @@ def test_hover_holds_cube_a_grasped_just_above_b(negatives):
         # above where a stack rests it, by the range (grasp slip: a few mm)
         assert HOVER_RANGE[0] - 0.003 <= (a - b)[2] - 2 * H <= HOVER_RANGE[1] + 0.005, (ep, a - b)
         assert not last["stages"]["is_cubeA_on_cubeB"], ep
+
+
+def test_near_miss_puts_cube_a_down_just_beside_b(negatives):
+    from gordon_client.maniskill.negatives import NEAR_MISS
+
+    lo, hi = NEAR_MISS["table"]
+    for ep, frames in negatives["kinds"]["near_miss"].items():
+        last = frames[-1]
+        a, b = center(last, "cubeA"), center(last, "cubeB")
+        assert abs(a[2] - H) < 0.005, ep  # on the table
+        assert lo - 0.008 <= np.linalg.norm((a - b)[:2]) - 2 * H <= hi + 0.008, (ep, a - b)
+        assert not last["stages"]["is_cubeA_grasped"], ep
 
 
 def test_a_wrong_goal_carry_is_kept_clear_of_the_goal():

@@ -28,6 +28,11 @@ Kinds:
   on the goal disc): the object grasped, carried over that place and held 1–3 cm above
   where it would rest (:data:`HOVER_RANGE`). What a policy paid for the goal's look but not
   its physics learns: SAC on PushCube held the cube 0.8–2.4 cm above the disc.
+- ``near_miss``: the object brought just outside where success needs it (:data:`NEAR_MISS`):
+  PushCube: pushed straight at the goal's centre, stopping 1.5–4 cm outside the disc;
+  StackCube: cubeA put down on the table 1–3 cm from cubeB; PickCube: carried to 4–6 cm
+  from the goal (success: within 2.5 cm). Where a goal classifier's boundary is vague, SAC
+  stops there (PushCube: just outside the disc's near edge).
 
 Episode ``i`` of a kind uses seed ``seed + i`` and has id ``<kind>-<seed:06d>``. Every
 episode is padded, holding the last action (the arm still), to ``--length`` frames (default:
@@ -58,7 +63,7 @@ from ..collect import write_jsonl
 from .collect import DemoRecorder, attempt, interrupted, make_demo_env, solutions
 from .scene import SceneExtractor
 
-KINDS = ("wrong_order", "misplaced", "lift_hold", "arm_only", "interrupted", "wrong_goal", "hover")
+KINDS = ("wrong_order", "misplaced", "lift_hold", "arm_only", "interrupted", "wrong_goal", "hover", "near_miss")
 
 #: Mean frames of a successful solution demo (reset frame included), measured with
 #: collect.py's recorder over seeds 500000–500002 (``--length auto`` measures again).
@@ -140,6 +145,8 @@ def kind_applies(env_id: str, kind: str) -> str:
         return "the task has no order or roles among its objects"
     if kind == "wrong_goal" and spec.goal is None:
         return "the task has no goal marker"
+    if kind == "near_miss" and spec.style not in NEAR_MISS:
+        return "an insertion's near miss is the aligned, uninserted pose: interrupted covers it"
     if kind == "hover" and spec.hover is None:
         return "the task's success does not rest the object on one place"
     if kind == "interrupted" and env_id not in solutions():
@@ -387,7 +394,6 @@ def _segment_distance(x: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 
 
 def wrong_goal(s: Script, spec: Task, i: int) -> None:
-    import sapien
 
     m = spec.mover
     goal = _np(s.actor(_named(spec.goal, "goal")).pose.p)
@@ -403,22 +409,33 @@ def wrong_goal(s: Script, spec: Task, i: int) -> None:
         for plan in plans:
             s.planner.follow_path(plan)
         return
+    _carry_near(s, spec, 0.12, clearance=WRONG_GOAL_CLEARANCE)
+
+
+def _carry_near(s: Script, spec: Task, dist: float, *, clearance: float) -> None:
+    """Grasp, lift, and carry the object straight to a random point ``dist`` from the goal
+    (in the air, in the workspace) whose straight carry passes no nearer the goal than
+    ``clearance``."""
+    import sapien
+
+    m = spec.mover
+    goal = _np(s.actor(_named(spec.goal, "goal")).pose.p)
     s.pick(m)
     s.shift(np.array([0, 0, spec.lift]), f"lift {m}")
     h = _table_z(s, m)
-    for _ in range(64):  # a point 12 cm from the goal, in the air, in the workspace, reached directly
+    for _ in range(64):
         d = s.rng.normal(size=3)
-        p = goal + 0.12 * d / np.linalg.norm(d)
+        p = goal + dist * d / np.linalg.norm(d)
         if p[2] < h + 0.03 or abs(p[0]) > 0.2 or abs(p[1]) > 0.3:
             continue
-        if _segment_distance(goal, s.pos(m), p) < WRONG_GOAL_CLEARANCE:
-            continue  # the straight carry would pass through the goal: not a wrong goal
+        if _segment_distance(goal, s.pos(m), p) < clearance:
+            continue  # the straight carry would pass through the goal
         t = s.tcp()
         plan = s.move(sapien.Pose(np.asarray(t.p) + p - s.pos(m), t.q), "carry beside the goal", dry_run=True)
         if plan is not None:
             s.planner.follow_path(plan)
             return
-    raise Skip("no reachable point 12 cm from the goal")
+    raise Skip(f"no reachable point {dist:.3f} m from the goal")
 
 
 #: How far above its resting place (m) ``hover`` holds the object: from above the success
@@ -455,6 +472,35 @@ def hover(s: Script, spec: Task, i: int) -> None:
     for k in range(1, legs + 1):  # short screw motions: one long one exceeds MAX_PLAN_STEPS
         s.carry_to(m, start + (over - start) * k / legs, f"carry {m} over its place")
     s.carry_to(m, above, f"hold {m} above its place")
+
+
+#: ``near_miss`` per task style: how far outside the success region the object ends (m):
+#: PushCube beyond the 10 cm disc's edge, StackCube the gap between the cubes' faces,
+#: PickCube beyond the 2.5 cm success radius (centre distances 4–6 cm).
+NEAR_MISS = {"push": (0.015, 0.04), "table": (0.01, 0.03), "air": (0.015, 0.035)}
+#: PushCube's goal radius and PickCube's success radius (ManiSkill3's values).
+PUSH_RADIUS, PICK_RADIUS = 0.1, 0.025
+
+
+def near_miss(s: Script, spec: Task, i: int) -> None:
+    m = spec.mover
+    lo, hi = NEAR_MISS[spec.style]
+    if spec.style == "push":  # straight at the centre, stopping short of the disc
+        goal, start = _np(s.actor(_named(spec.goal, "goal")).pose.p), s.pos(m)
+        u = (goal - start) * np.array([1, 1, 0])
+        u /= np.linalg.norm(u)
+        push(s, m, goal - (PUSH_RADIUS + s.rng.uniform(lo, hi)) * u, "push to short of the disc")
+        return
+    if spec.style == "air":
+        _carry_near(s, spec, PICK_RADIUS + s.rng.uniform(lo, hi), clearance=PICK_RADIUS + 0.005)
+        return
+    target = s.pos(_named(spec.target, "target"))
+    h = float(_np(s.u.cube_half_size)[2])
+    s.pick(m)
+    s.shift(np.array([0, 0, spec.lift]), f"lift {m}")
+    spot = s.table_spot(target, 2 * h + s.rng.uniform(lo, hi), m, away=[*s.others(m, _named(spec.target, "target"))], min_away=0.07)
+    spot[2] = _table_z(s, m)
+    s.place(m, spot, f"put {m} down beside {spec.target}")
 
 
 def push_plans(s: Script, name: str, to: np.ndarray) -> list[Any] | None:
@@ -550,6 +596,22 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
     elif kind in ("misplaced", "wrong_goal") and spec.style == "push":
         if np.linalg.norm(s.pos(spec.mover)[:2] - s.start[spec.mover][:2]) < 0.03:
             return "the cube was hardly pushed"
+    elif kind == "near_miss":
+        if any(fr["success"] for fr in frames):
+            return "passed through the goal"
+        lo, hi = NEAR_MISS[spec.style]
+        if spec.style == "table":
+            gap = float(np.linalg.norm((s.pos(spec.mover) - s.pos(_named(spec.target, "target")))[:2])) - 2 * float(
+                _np(u.cube_half_size)[0]
+            )
+            if bool(_np(u.agent.is_grasping(s.actor(spec.mover)))[0]) or abs(s.pos(spec.mover)[2] - s.start[spec.mover][2]) > 0.01:
+                return f"{spec.mover} not put down on the table"
+        else:
+            radius = PUSH_RADIUS if spec.style == "push" else PICK_RADIUS
+            off = s.pos(spec.mover) - _np(s.actor(_named(spec.goal, "goal")).pose.p)
+            gap = float(np.linalg.norm(off[:2] if spec.style == "push" else off)) - radius
+        if not lo - 0.008 <= gap <= hi + 0.008:
+            return f"{spec.mover} ended {gap:.3f} m outside"
     elif kind == "hover":
         if not bool(_np(u.agent.is_grasping(s.actor(spec.mover)))[0]):
             return f"{spec.mover} not grasped at the end"
@@ -596,6 +658,7 @@ def episode(env: DemoRecorder, env_id: str, kind: str, seed: int, i: int, length
             "lift_hold": lift_hold,
             "wrong_goal": wrong_goal,
             "hover": hover,
+            "near_miss": near_miss,
         }.get(kind, arm_only)
         try:
             fn(s, spec, i, length) if kind == "arm_only" else fn(s, spec, i)
