@@ -315,3 +315,74 @@ fn the_approach_term_rises_while_the_finger_reaches_and_every_frame_must_carry_t
     assert_eq!(err.field, "objects");
     assert!(err.reason.contains("'finger'"), "{err}");
 }
+
+/// A success whose cube is then lifted `lift` in place over its last frames (from 26 on),
+/// as a policy holding it above the disc would leave it.
+fn push_then_lift(name: &str, lift: f32, rng: &mut ChaCha8Rng) -> String {
+    push(name, 0.09, false, rng)
+        .lines()
+        .map(|line| {
+            let mut frame: serde_json::Value = serde_json::from_str(line).unwrap();
+            if frame["step"].as_u64().unwrap() >= 26 {
+                let z = &mut frame["objects"][1]["center"][2];
+                *z = json!(z.as_f64().unwrap() + f64::from(lift));
+            }
+            frame.to_string()
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+#[test]
+fn the_raised_goal_term_makes_the_embedding_see_a_cube_held_above_its_place() {
+    let _one = one_at_a_time();
+    let (train, successes, _) = region_data();
+    let mut fresh = ChaCha8Rng::seed_from_u64(600_000);
+    let held = dataset(
+        &(0..6)
+            .map(|i| push_then_lift(&format!("held-{i}"), 0.02, &mut fresh))
+            .collect::<Vec<_>>(),
+    );
+    // Fraction of (success, held) pairs whose success ends nearer the goal embedding, and
+    // the mean end-distance gap.
+    let separation = |augment: serde_json::Value| {
+        let (model, report) = train_model(&train, &config_with(augment), "t", false).unwrap();
+        let term: Vec<Option<f32>> = report.losses.iter().map(|l| l.raised).collect();
+        let (ok, up) = (
+            end_distances(&model, &successes),
+            end_distances(&model, &held),
+        );
+        let pairs = ok.iter().flat_map(|a| up.iter().map(move |b| (a, b)));
+        let n = (ok.len() * up.len()) as f32;
+        let wins = pairs.clone().filter(|(a, b)| a < b).count() as f32 / n;
+        let gap = pairs.map(|(a, b)| b - a).sum::<f32>() / n;
+        (wins, gap, term)
+    };
+    let off = separation(json!({"raised_copies": 2}));
+    let on = separation(json!({"raised_copies": 2, "encoder_raised": 8}));
+    assert!(
+        off.2.iter().all(Option::is_none),
+        "off, yet logged: {:?}",
+        off.2
+    );
+    let term: Vec<f32> =
+        on.2.iter()
+            .map(|d| d.expect("on: logged every time"))
+            .collect();
+    assert!(
+        term.last() <= term.first(),
+        "the hinge is not being minimised: {term:?}"
+    );
+    assert!(
+        on.0 >= 0.95,
+        "with the term, the held cube still wins: {:?} (off {:?})",
+        on.0,
+        off.0
+    );
+    assert!(
+        on.1 > off.1,
+        "the term did not widen the gap: on {}, off {}",
+        on.1,
+        off.1
+    );
+}
