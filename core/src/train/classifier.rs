@@ -81,8 +81,9 @@ pub(super) fn classifier_examples(
 }
 
 /// `augment.displaced_copies` displaced-goal trajectories per segment (the segment's index,
-/// its frames up to the segment's end, and the first displaced frame): its goal frames
-/// with one manipulated object moved elsewhere.
+/// its frames up to the segment's end, and the first displaced frame): its goal frames (or
+/// its last `augment.displace_window` of frames, if more) with one manipulated object moved
+/// elsewhere.
 pub(super) fn displaced_goals(
     segs: &[Segment],
     cfg: &TrainConfig,
@@ -103,7 +104,10 @@ pub(super) fn displaced_goals(
                 continue;
             }
             let id = &moved[rng.random_range(0..moved.len())];
-            let from = seg.end + 1 - goal_frames(seg.len(), cfg.classifier.goal_fraction);
+            let window = goal_frames(seg.len(), cfg.classifier.goal_fraction)
+                .max((a.displace_window * seg.len() as f32).ceil() as usize)
+                .min(seg.len());
+            let from = seg.end + 1 - window;
             out.push((
                 k,
                 (displaced(seg.episode, seg.end, from, id, how, rng), from),
@@ -224,4 +228,75 @@ fn standardise(xs: &mut [f32], d: usize) -> (Vec<f32>, Vec<f32>) {
         }
     }
     (mean, std)
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+
+    use super::*;
+    use crate::dataset::{DatasetFrame, Episode};
+
+    /// `n` frames: cube `a` slides from x = 0 to 1 (the manipulated object), `b` stays.
+    fn episode(n: usize) -> Episode {
+        let boxed = |id: &str, x: f32| ObjectBox {
+            id: id.into(),
+            class: id.into(),
+            robot: false,
+            center: vec![x, 0.0, 0.02],
+            half_extents: vec![0.02; 3],
+            orientation: vec![],
+        };
+        let frames = (0..n)
+            .map(|t| DatasetFrame {
+                episode: "e".into(),
+                step: t as u64,
+                objects: vec![boxed("a", t as f32 / (n - 1) as f32), boxed("b", 2.0)],
+                stages: Default::default(),
+                success: None,
+            })
+            .collect();
+        Episode {
+            id: "e".into(),
+            source: Default::default(),
+            frames,
+            success: true,
+        }
+    }
+
+    #[test]
+    fn edited_goals_start_at_the_goal_frames_or_the_displace_window() {
+        let ep = episode(20);
+        let segs = [Segment::whole(&ep)];
+        let mut cfg = TrainConfig::default();
+        cfg.classifier.goal_fraction = 0.1; // 2 goal frames
+        cfg.augment.displaced_copies = 1;
+        let from = |cfg: &TrainConfig| {
+            let out = displaced_goals(&segs, cfg, &mut ChaCha8Rng::seed_from_u64(0));
+            assert_eq!(out.len(), 1);
+            out[0].1 .1
+        };
+        assert_eq!(from(&cfg), 18);
+        cfg.augment.displace_window = 0.5;
+        assert_eq!(from(&cfg), 10, "the window is wider than the goal frames");
+        cfg.augment.displace_window = 0.05;
+        assert_eq!(from(&cfg), 18, "never fewer than the goal frames");
+
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        assert!(raised_goals(&segs, &cfg, &mut rng).is_empty(), "off");
+        cfg.augment.raised_copies = 2;
+        let raised = raised_goals(&segs, &cfg, &mut rng);
+        assert_eq!(raised.len(), 2);
+        for (k, (frames, from)) in raised {
+            assert_eq!((k, from), (0, 18));
+            let lift = frames[19][0].center[2] - ep.frames[19].objects[0].center[2];
+            let (lo, hi) = (cfg.augment.raise_min, cfg.augment.raise_max);
+            assert!((lo - 1e-6..=hi + 1e-6).contains(&lift), "{lift}");
+            assert_eq!(
+                frames[17][0], ep.frames[17].objects[0],
+                "before the goal frames"
+            );
+            assert_eq!(frames[19][1], ep.frames[19].objects[1], "b stays");
+        }
+    }
 }
