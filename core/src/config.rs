@@ -401,6 +401,9 @@ mod tests {
             let e = at(range).unwrap_err();
             assert!(e.contains("raise_min"), "{range}: {e}");
         }
+        assert!(at(r#""displace_window": 0.3"#).is_ok());
+        let e = at(r#""displace_window": 1.5"#).unwrap_err();
+        assert!(e.contains("displace_window"), "{e}");
     }
 
     #[test]
