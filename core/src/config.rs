@@ -103,11 +103,6 @@ pub struct AugmentSettings {
     /// object ended, in a uniform direction; on region targets (PushCube's disc) that step
     /// may land inside the region, a success labelled as a negative.
     pub displace_away: bool,
-    /// Displace the object over the segment's last `displace_window` of frames instead of
-    /// its goal frames alone, when that is more (0: the goal frames). Why: a goal frame's
-    /// object is at rest, and StackCube's classifier fired on cubeA being *lowered* beside
-    /// cubeB, a moving object no static displaced copy shows.
-    pub displace_window: f32,
     /// Displaced goal frames per encoder step whose embeddings are pushed away from their
     /// own goal frame's (0: off, the paper's objective). TCC alone learns what changes
     /// over a demo; where the object only moves in a few frames (PushCube's push) the
@@ -161,7 +156,6 @@ impl Default for AugmentSettings {
             displace_lift: 0.1,
             manipulated_move: 0.02,
             displace_away: false,
-            displace_window: 0.0,
             encoder_displaced: 0,
             encoder_margin: 0.5,
             encoder_weight: 1.0,
@@ -338,9 +332,6 @@ impl TrainConfig {
                 "augment: need 0 <= displace_min <= displace_max and displace_lift >= 0".into(),
             );
         }
-        if !(0.0..=1.0).contains(&a.displace_window) {
-            return Err("augment.displace_window must be in [0, 1]".into());
-        }
         if !(0.0 < a.raise_min && a.raise_min <= a.raise_max) {
             return Err("augment: need 0 < raise_min <= raise_max".into());
         }
@@ -401,9 +392,6 @@ mod tests {
             let e = at(range).unwrap_err();
             assert!(e.contains("raise_min"), "{range}: {e}");
         }
-        assert!(at(r#""displace_window": 0.3"#).is_ok());
-        let e = at(r#""displace_window": 1.5"#).unwrap_err();
-        assert!(e.contains("displace_window"), "{e}");
     }
 
     #[test]

@@ -81,9 +81,8 @@ pub(super) fn classifier_examples(
 }
 
 /// `augment.displaced_copies` displaced-goal trajectories per segment (the segment's index,
-/// its frames up to the segment's end, and the first displaced frame): its goal frames (or
-/// its last `augment.displace_window` of frames, if more) with one manipulated object moved
-/// elsewhere.
+/// its frames up to the segment's end, and the first displaced frame): its goal frames
+/// with one manipulated object moved elsewhere.
 pub(super) fn displaced_goals(
     segs: &[Segment],
     cfg: &TrainConfig,
@@ -104,10 +103,7 @@ pub(super) fn displaced_goals(
                 continue;
             }
             let id = &moved[rng.random_range(0..moved.len())];
-            let window = goal_frames(seg.len(), cfg.classifier.goal_fraction)
-                .max((a.displace_window * seg.len() as f32).ceil() as usize)
-                .min(seg.len());
-            let from = seg.end + 1 - window;
+            let from = seg.end + 1 - goal_frames(seg.len(), cfg.classifier.goal_fraction);
             out.push((
                 k,
                 (displaced(seg.episode, seg.end, from, id, how, rng), from),
@@ -265,7 +261,7 @@ mod tests {
     }
 
     #[test]
-    fn edited_goals_start_at_the_goal_frames_or_the_displace_window() {
+    fn displaced_and_raised_goals_start_at_the_goal_frames() {
         let ep = episode(20);
         let segs = [Segment::whole(&ep)];
         let mut cfg = TrainConfig::default();
@@ -277,10 +273,6 @@ mod tests {
             out[0].1 .1
         };
         assert_eq!(from(&cfg), 18);
-        cfg.augment.displace_window = 0.5;
-        assert_eq!(from(&cfg), 10, "the window is wider than the goal frames");
-        cfg.augment.displace_window = 0.05;
-        assert_eq!(from(&cfg), 18, "never fewer than the goal frames");
 
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         assert!(raised_goals(&segs, &cfg, &mut rng).is_empty(), "off");
