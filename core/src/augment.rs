@@ -278,12 +278,12 @@ mod tests {
             out[1], ep.frames[1].objects,
             "frames before `from` are untouched"
         );
-        for t in 2..4 {
-            let (a, b) = (&out[t][0].center, &ep.frames[t].objects[0].center);
+        for (got, was) in out.iter().zip(&ep.frames).skip(2) {
+            let (a, b) = (&got[0].center, &was.objects[0].center);
             assert_eq!((a[0], a[1]), (b[0], b[1]), "no horizontal move");
             assert!((a[2] - b[2] - 0.02).abs() < 1e-7, "{a:?}");
-            assert_eq!(out[t][1], ep.frames[t].objects[1], "other objects stay");
-            assert_eq!(out[t][2], ep.frames[t].objects[2], "robots stay");
+            assert_eq!(got[1], was.objects[1], "other objects stay");
+            assert_eq!(got[2], was.objects[2], "robots stay");
         }
         assert!(raised(&ep, 3, 2, "nobody", 0.02).is_none());
         for f in &mut ep.frames {
