@@ -131,23 +131,13 @@ pub fn displaced(
         heights.last().copied().unwrap_or(0.0),
     );
     let height = lowest + rng.random::<f32>() * (goal_height + how.lift - lowest);
-    ep.frames[..=end]
-        .iter()
-        .enumerate()
-        .map(|(t, f)| {
-            let mut objects = f.objects.clone();
-            if t >= from {
-                for o in objects.iter_mut().filter(|o| o.id == id) {
-                    o.center[0] += shift[0];
-                    o.center[1] += shift[1];
-                    if let Some(z) = o.center.get_mut(2) {
-                        *z = height;
-                    }
-                }
-            }
-            objects
-        })
-        .collect()
+    edited(ep, end, from, id, |o| {
+        o.center[0] += shift[0];
+        o.center[1] += shift[1];
+        if let Some(z) = o.center.get_mut(2) {
+            *z = height;
+        }
+    })
 }
 
 /// Frames `0..=end` of `ep` with object `id` raised by `by` from frame `from` on: a goal
@@ -164,20 +154,28 @@ pub fn raised(
     if goal.center.len() < 3 {
         return None;
     }
-    let frames = ep.frames[..=end]
+    Some(edited(ep, end, from, id, |o| o.center[2] += by))
+}
+
+/// Frames `0..=end` of `ep` with `edit` applied to object `id` from frame `from` on.
+fn edited(
+    ep: &Episode,
+    end: usize,
+    from: usize,
+    id: &str,
+    edit: impl Fn(&mut ObjectBox),
+) -> Vec<Vec<ObjectBox>> {
+    ep.frames[..=end]
         .iter()
         .enumerate()
         .map(|(t, f)| {
             let mut objects = f.objects.clone();
             if t >= from {
-                for o in objects.iter_mut().filter(|o| o.id == id) {
-                    o.center[2] += by;
-                }
+                objects.iter_mut().filter(|o| o.id == id).for_each(&edit);
             }
             objects
         })
-        .collect();
-    Some(frames)
+        .collect()
 }
 
 #[cfg(test)]

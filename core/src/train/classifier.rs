@@ -95,22 +95,9 @@ pub(super) fn displaced_goals(
         lift: a.displace_lift,
         away: a.displace_away,
     };
-    let mut out = Vec::new();
-    for _ in 0..a.displaced_copies {
-        for (k, seg) in segs.iter().enumerate() {
-            let moved = manipulated(seg.episode, seg.start, seg.end, a.manipulated_move);
-            if moved.is_empty() {
-                continue;
-            }
-            let id = &moved[rng.random_range(0..moved.len())];
-            let from = seg.end + 1 - goal_frames(seg.len(), cfg.classifier.goal_fraction);
-            out.push((
-                k,
-                (displaced(seg.episode, seg.end, from, id, how, rng), from),
-            ));
-        }
-    }
-    out
+    goal_edits(segs, cfg, a.displaced_copies, rng, |seg, id, from, rng| {
+        Some(displaced(seg.episode, seg.end, from, id, how, rng))
+    })
 }
 
 /// `augment.raised_copies` raised-goal trajectories per segment (the segment's index, its
@@ -123,17 +110,33 @@ pub(super) fn raised_goals(
     rng: &mut ChaCha8Rng,
 ) -> Vec<(usize, Negative)> {
     let a = &cfg.augment;
+    goal_edits(segs, cfg, a.raised_copies, rng, |seg, id, from, rng| {
+        let by = a.raise_min + (a.raise_max - a.raise_min) * rng.random::<f32>();
+        raised(seg.episode, seg.end, from, id, by)
+    })
+}
+
+/// `copies` edited goal trajectories per segment that moved an object (the segment's
+/// index, the frames, the first edited frame): `edit` gets the segment, one of its
+/// manipulated objects drawn at random and the first goal frame; `None` makes no copy.
+fn goal_edits(
+    segs: &[Segment],
+    cfg: &TrainConfig,
+    copies: usize,
+    rng: &mut ChaCha8Rng,
+    mut edit: impl FnMut(&Segment, &str, usize, &mut ChaCha8Rng) -> Option<Vec<Vec<ObjectBox>>>,
+) -> Vec<(usize, Negative)> {
+    let a = &cfg.augment;
     let mut out = Vec::new();
-    for _ in 0..a.raised_copies {
+    for _ in 0..copies {
         for (k, seg) in segs.iter().enumerate() {
             let moved = manipulated(seg.episode, seg.start, seg.end, a.manipulated_move);
             if moved.is_empty() {
                 continue;
             }
             let id = &moved[rng.random_range(0..moved.len())];
-            let by = a.raise_min + (a.raise_max - a.raise_min) * rng.random::<f32>();
             let from = seg.end + 1 - goal_frames(seg.len(), cfg.classifier.goal_fraction);
-            out.extend(raised(seg.episode, seg.end, from, id, by).map(|f| (k, (f, from))));
+            out.extend(edit(seg, id, from, rng).map(|f| (k, (f, from))));
         }
     }
     out
