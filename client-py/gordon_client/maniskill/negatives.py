@@ -192,6 +192,9 @@ class Script:
     def pos(self, name: str) -> np.ndarray:
         return _np(self.actor(name).pose.p)
 
+    def grasped(self, name: str) -> bool:
+        return bool(_np(self.u.agent.is_grasping(self.actor(name)))[0])
+
     def tcp(self) -> Any:
         return self.u.agent.tcp.pose.sp
 
@@ -577,7 +580,7 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
         if np.linalg.norm(off[:2]) > 0.02 or abs(off[2] - 2 * h) > 0.005:
             return f"{top} did not end on {bottom}"
     elif kind == "lift_hold":
-        grasped = bool(_np(u.agent.is_grasping(s.actor(spec.mover)))[0])
+        grasped = s.grasped(spec.mover)
         if not grasped:
             return f"{spec.mover} not grasped at the end"
         if s.pos(spec.mover)[2] - s.start[spec.mover][2] < 0.6 * spec.lift:
@@ -587,7 +590,7 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
         if _moved(frames, ids) > 1e-3:
             return "an object moved more than 1 mm"
     elif kind == "misplaced" and spec.style in ("table", "air"):
-        if bool(_np(u.agent.is_grasping(s.actor(spec.mover)))[0]):
+        if s.grasped(spec.mover):
             return f"{spec.mover} still grasped"
         if abs(s.pos(spec.mover)[2] - s.start[spec.mover][2]) > 0.01:
             return f"{spec.mover} not on the table"
@@ -604,7 +607,7 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
             gap = float(np.linalg.norm((s.pos(spec.mover) - s.pos(_named(spec.target, "target")))[:2])) - 2 * float(
                 _np(u.cube_half_size)[0]
             )
-            if bool(_np(u.agent.is_grasping(s.actor(spec.mover)))[0]) or abs(s.pos(spec.mover)[2] - s.start[spec.mover][2]) > 0.01:
+            if s.grasped(spec.mover) or abs(s.pos(spec.mover)[2] - s.start[spec.mover][2]) > 0.01:
                 return f"{spec.mover} not put down on the table"
         else:
             radius = PUSH_RADIUS if spec.style == "push" else PICK_RADIUS
@@ -613,7 +616,7 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
         if not lo - 0.008 <= gap <= hi + 0.008:
             return f"{spec.mover} ended {gap:.3f} m outside"
     elif kind == "hover":
-        if not bool(_np(u.agent.is_grasping(s.actor(spec.mover)))[0]):
+        if not s.grasped(spec.mover):
             return f"{spec.mover} not grasped at the end"
         off = s.pos(spec.mover) - _rest_place(s, spec)
         if np.linalg.norm(off[:2]) > HOVER_OFFSET[cast(str, spec.hover)] + 0.01:
