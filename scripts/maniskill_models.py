@@ -23,6 +23,7 @@ trained and evaluated. Delete ``models/<task>`` to rebuild from scratch.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import pathlib
@@ -45,6 +46,9 @@ TASK_CONFIGS = {
 }
 TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
 CONFIG_COPY = "train-config.json"
+#: Beside each bundle: the digest of the demos it was trained on (a new solution or seed
+#: range makes new demos, and the bundle is then stale whatever its config says).
+DATA_COPY = "train-data.json"
 VARIANTS = ["ours", "robot", "graphirl"]
 KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal,hover,near_miss"
 TRAIN_SEED, FRESH_SEED, NEGATIVE_SEED = 0, 200_000, 500_000
@@ -80,19 +84,26 @@ def bundle(task: str) -> pathlib.Path | None:
     return versions[-1] if versions else None
 
 
-def current(model: pathlib.Path | None, config: pathlib.Path) -> bool:
-    """Whether ``model`` was trained by this script with ``config`` as it reads now (the
-    file is copied beside the bundle; the manifest holds the resolved settings)."""
-    used = None if model is None else model / CONFIG_COPY
-    return used is not None and used.exists() and json.loads(used.read_text()) == json.loads(config.read_text())
+def data_record(demos: pathlib.Path) -> dict:
+    return {"demos_sha256": hashlib.sha256((demos / "demos.jsonl").read_bytes()).hexdigest()}
+
+
+def current(model: pathlib.Path | None, config: pathlib.Path, demos: pathlib.Path) -> bool:
+    """Whether ``model`` was trained by this script on ``demos`` with ``config`` as it reads
+    now (both recorded beside the bundle; the manifest holds the resolved settings)."""
+    if model is None or not (model / CONFIG_COPY).exists() or not (model / DATA_COPY).exists():
+        return False
+    same_config = json.loads((model / CONFIG_COPY).read_text()) == json.loads(config.read_text())
+    return same_config and json.loads((model / DATA_COPY).read_text()) == data_record(demos)
 
 
 def train(task: str, demos: pathlib.Path, config: pathlib.Path) -> pathlib.Path:
     found = bundle(task)
-    if not current(found, config):
+    if not current(found, config, demos):
         out = run(GORDON, "train", "--demos", demos, "--task", task, "--out", ROOT / "models" / task, "--config", config)
         found = pathlib.Path(last_json(out)["bundle"])
         shutil.copyfile(config, found / CONFIG_COPY)
+        (found / DATA_COPY).write_text(json.dumps(data_record(demos), indent=2) + "\n")
     assert found is not None
     return found
 

@@ -137,3 +137,23 @@ def test_reset_frame_has_no_reconfigure_flag_and_no_grasp_left_over():
         assert "get_pairwise_contact_impulses" not in vars(env.unwrapped.scene)
     finally:
         env.close()
+
+
+def test_pushcube_demos_push_the_cube_well_inside_the_disc():
+    """The project's PushCube solution (solutions.py) ends the push at the disc's centre, or
+    as deep as the arm reaches, not on the disc's edge as ManiSkill3's does (8.2-9.7 cm out
+    of 10): the demos' goal is then well inside what success asks."""
+    from gordon_client.maniskill.collect import attempt, make_demo_env, solutions
+
+    env = make_demo_env("PushCube-v1")
+    ends = []
+    try:
+        for seed in range(4):
+            ok, why = attempt(env, solutions()["PushCube-v1"], seed, f"demo-{seed}")
+            assert ok, f"seed {seed}: {why}"
+            o = objects(env.frames[-1])
+            ends.append(float(np.linalg.norm(np.subtract(o["cube"]["center"][:2], o["goal_region"]["center"][:2]))))
+    finally:
+        env.close()
+    assert max(ends) <= 0.065, ends
+    assert min(ends) <= 0.01, f"a goal within reach is pushed onto its centre: {ends}"

@@ -59,9 +59,9 @@ def test_training_is_deterministic_for_a_seed(tiny):
     assert manifest["training"]["metrics"]["losses"], "per-interval loss log"
 
 
-def test_bundle_script_retrains_only_when_the_config_changed(tiny, tmp_path, monkeypatch):
-    """scripts/maniskill_models.py trains the next version when the config file changed and
-    keeps the bundle otherwise; the tolerant τ_c rule is recorded in the manifest."""
+def test_bundle_script_retrains_only_when_the_config_or_the_demos_changed(tiny, tmp_path, monkeypatch):
+    """scripts/maniskill_models.py trains the next version when the config file or the demos
+    changed and keeps the bundle otherwise; the tolerant τ_c rule is recorded in the manifest."""
     sys.path.insert(0, str(ROOT / "scripts"))
     import maniskill_models
 
@@ -78,6 +78,10 @@ def test_bundle_script_retrains_only_when_the_config_changed(tiny, tmp_path, mon
     assert second.parent == first.parent == root / "stub-place1" and second != first
     assert maniskill_models.bundle("stub-place1") == second
     assert json.loads((second / "train-config.json").read_text()) == TINY
+    # The same config on other demos (a new solution, other seeds): stale, retrained.
+    others = collect(tmp_path / "other-demos", episodes=8, failures=3, seed=8)
+    third = maniskill_models.train("stub-place1", others, cfg)
+    assert third != second and maniskill_models.train("stub-place1", others, cfg) == third
 
 
 def test_tampered_bundle_is_refused_and_the_others_serve(tiny, tmp_path):

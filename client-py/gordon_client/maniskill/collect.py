@@ -1,4 +1,5 @@
-"""Demonstrations from ManiSkill3's motion-planning solutions, in the trainer's format.
+"""Demonstrations from motion-planning solutions (ManiSkill3's, or :mod:`.solutions`), in the
+trainer's format.
 
     python -m gordon_client.maniskill.collect --env StackCube-v1 --episodes 25 --out demos/stackcube
 
@@ -35,6 +36,7 @@ from tqdm import tqdm
 from ..collect import write_jsonl
 from .envs import TASKS, current_extractor
 from .scene import SceneExtractor
+from .solutions import OVERRIDES
 from .stages import stage_predicates
 
 FAILURE_SEED_OFFSET = 1_000_000
@@ -95,9 +97,11 @@ class DemoRecorder(gym.Wrapper):
 
 
 def solutions() -> dict[str, Any]:
+    """The motion-planning solution per task: ManiSkill3's, or the project's own where
+    ManiSkill3's ends short of the task (:mod:`.solutions`)."""
     from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
 
-    return {k: v for k, v in MP_SOLUTIONS.items() if k in TASKS}
+    return {k: OVERRIDES.get(k, v) for k, v in MP_SOLUTIONS.items() if k in TASKS}
 
 
 def make_demo_env(env_id: str) -> DemoRecorder:

@@ -70,7 +70,7 @@ KINDS = ("wrong_order", "misplaced", "lift_hold", "arm_only", "interrupted", "wr
 DEMO_LENGTHS = {
     "StackCube-v1": 117,
     "PickCube-v1": 88,
-    "PushCube-v1": 70,
+    "PushCube-v1": 79,
     "StackPyramid-v1": 190,
     "PegInsertionSide-v1": 160,
     "PlugCharger-v1": 157,
