@@ -16,8 +16,9 @@ Per task, each stage resumable (skipped when its output exists):
    ``--variants`` asked for; clean and with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``.
 
 A task whose latest bundle was trained with the config file as it reads now (copied beside
-the bundle as ``train-config.json``) is not retrained; otherwise the next version is
-trained and evaluated. Delete ``models/<task>`` to rebuild from scratch.
+the bundle as ``train-config.json``) on the same demos (their SHA-256 in
+``train-data.json``) is not retrained; otherwise the next version is trained and
+evaluated. Delete ``models/<task>`` to rebuild from scratch.
 """
 
 from __future__ import annotations
