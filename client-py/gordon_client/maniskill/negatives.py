@@ -62,6 +62,7 @@ from tqdm import tqdm
 from ..collect import write_jsonl
 from .collect import DemoRecorder, attempt, interrupted, make_demo_env, solutions
 from .scene import SceneExtractor
+from .solutions import MAX_PLAN_STEPS
 
 KINDS = ("wrong_order", "misplaced", "lift_hold", "arm_only", "interrupted", "wrong_goal", "hover", "near_miss")
 
@@ -77,9 +78,6 @@ DEMO_LENGTHS = {
 }
 
 FINGER_LENGTH = 0.025
-#: A screw motion longer than this (control steps) is refused: through a wrist flip or a
-#: far-off joint configuration it can take thousands of steps.
-MAX_PLAN_STEPS = 100
 #: Seeds for ``--length auto`` (apart from any episode's).
 MEASURE_SEED = 3_000_000
 

@@ -20,8 +20,9 @@ import numpy as np
 #: Pushed at its centre height with the gripper closed, the cube's centre ends one
 #: half-size plus this ahead of the TCP (measured over seeds 0–9: 2.0–2.5 cm in all).
 FINGER_CONTACT = 0.002
-#: A screw plan longer than this (control steps) is refused: one that must stretch the arm
-#: to a far goal can take 800 steps and still stop short.
+#: A screw plan longer than this (control steps) is refused, here and by the negatives'
+#: scripts: through a wrist flip or a far-off joint configuration it can take thousands of
+#: steps, and one that must stretch the arm to a far goal 800 and still stop short.
 MAX_PLAN_STEPS = 100
 #: How far short of the disc's centre a push may stop when the centre is out of reach.
 SHORT_OF_CENTRE = (0.0, 0.02, 0.04, 0.06)
