@@ -20,6 +20,7 @@ use std::collections::HashMap;
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::ObjectBox;
+use crate::rest::SceneMotion;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -168,6 +169,8 @@ pub struct EpisodeActivity {
     /// Whether a non-robot object moved (by more than `τ` of its diagonal) since the
     /// previous frame, as of the last observed frame.
     moving: bool,
+    /// Every node's motion, robot included, for the rest gate.
+    motion: SceneMotion,
 }
 
 impl EpisodeActivity {
@@ -176,6 +179,7 @@ impl EpisodeActivity {
             cfg,
             tracks: HashMap::new(),
             moving: false,
+            motion: SceneMotion::default(),
         }
     }
 
@@ -185,6 +189,7 @@ impl EpisodeActivity {
             cfg,
             tracks: HashMap::with_capacity(objects),
             moving: false,
+            motion: SceneMotion::default(),
         }
     }
 
@@ -207,11 +212,17 @@ impl EpisodeActivity {
         self.moving
     }
 
+    /// The rest gate's motion `m_t` as of the last observed frame ([`crate::rest`]).
+    pub fn motion(&self) -> f32 {
+        self.motion.motion()
+    }
+
     /// Feeds one frame (objects already validated); writes each object's activity to `out`.
     /// Robot objects are reported inactive (their pooling weight is 0 regardless).
     pub fn observe(&mut self, objects: &[ObjectBox], out: &mut Vec<bool>) {
         out.clear();
         self.moving = false;
+        self.motion.observe(objects);
         for o in objects {
             if o.robot {
                 out.push(false);

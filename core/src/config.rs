@@ -9,6 +9,7 @@ use crate::activity::ActivityConfig;
 use crate::approach::ApproachSettings;
 use crate::discovery::DiscoveryConfig;
 use crate::loss::{ReconWeights, TccVariant};
+use crate::rest::RestSettings;
 use crate::scene::GraphFeatures;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -234,6 +235,8 @@ pub struct TrainConfig {
     pub compact_batches: bool,
     /// The approach term (`crate::approach`; off by default).
     pub approach: ApproachSettings,
+    /// The goal bonus's rest gate (`crate::rest`; off by default).
+    pub rest: RestSettings,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -271,6 +274,7 @@ impl Default for TrainConfig {
             subtask_steps: None,
             compact_batches: true,
             approach: ApproachSettings::default(),
+            rest: RestSettings::default(),
         }
     }
 }
@@ -354,6 +358,7 @@ impl TrainConfig {
             return Err("classifier.failure_fraction must be in [0, 1]".into());
         }
         self.activity.validate()?;
+        self.rest.validate()?;
         self.approach.validate()
     }
 }

@@ -22,6 +22,7 @@ pub mod model;
 pub mod noise;
 pub mod object;
 pub mod progression;
+pub mod rest;
 pub mod reward;
 pub mod scene;
 pub mod train;

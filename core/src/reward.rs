@@ -10,6 +10,7 @@ use crate::approach::Approach;
 use crate::dataset::ObjectBox;
 use crate::fast::{self, FastClassifier, FastEncoder};
 use crate::model::{GoalClassifier, GraphEncoder, GraphInput};
+use crate::rest::RestGate;
 use crate::scene::{GraphBatch, SceneSpec};
 
 /// The dense reward `−s·d`: distance scale `s` times the distance `d = ‖z − z_g‖` to the
@@ -37,6 +38,9 @@ pub struct RewardParams {
     /// The approach term of this stage (`crate::approach`); none: the paper's reward.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub approach: Option<Approach>,
+    /// The bonus's rest gate (`crate::rest`); none: the bonus ignores motion.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rest: Option<RestGate>,
 }
 
 /// One frame's scores.
@@ -46,6 +50,7 @@ pub struct FrameScore {
     /// `‖z − z_g‖` (unscaled).
     pub distance: f32,
     pub goal_prob: f32,
+    /// The goal fires: `goal_prob ≥ τ_c`, and with a rest gate the scene slower than `τ_r`.
     pub goal: bool,
     /// The approach term's share of `reward` (0 without one; ≤ 0): the reach part
     /// [`crate::approach::Approach::term`] times `min(s·distance, 1)`.
@@ -129,14 +134,16 @@ impl RewardModel {
     /// scoring paths). The term fades with the scaled goal distance `min(s·d, 1)` (about 1 at
     /// a demo's start, 0 at its goal), so that it pays for reaching while nothing has
     /// happened yet and never for where the effector is once the task is done (a gripper
-    /// withdrawn after the release costs nothing).
-    fn frame_score(&self, z: &[f32], goal_prob: f32, reach: f32) -> FrameScore {
+    /// withdrawn after the release costs nothing). With a rest gate the bonus shrinks with
+    /// the episode's `motion` and is gone from `τ_r` on.
+    fn frame_score(&self, z: &[f32], goal_prob: f32, reach: f32, motion: f32) -> FrameScore {
         let distance = l2(z, &self.goal_embedding);
         let approach = reach * (self.params.distance_scale * distance).clamp(0.0, 1.0);
-        let goal = goal_prob >= self.params.goal_threshold;
+        let rest = self.params.rest.map_or(1.0, |g| g.factor(motion));
+        let goal = goal_prob >= self.params.goal_threshold && rest > 0.0;
         let reward = dense_reward(self.params.distance_scale, distance)
             + approach
-            + if goal { self.params.beta } else { 0.0 };
+            + if goal { self.params.beta * rest } else { 0.0 };
         FrameScore {
             reward,
             distance,
@@ -178,7 +185,8 @@ impl RewardModel {
         flat.chunks(d)
             .zip(probs)
             .zip(self.approach_terms(batch))
-            .map(|((z, goal_prob), a)| self.frame_score(z, goal_prob, a))
+            .zip(&batch.motion)
+            .map(|(((z, goal_prob), a), &m)| self.frame_score(z, goal_prob, a, m))
             .collect()
     }
 
@@ -208,7 +216,8 @@ impl RewardModel {
             z.chunks(d)
                 .zip(&probs)
                 .zip(self.approach_terms(batch))
-                .map(|((z, &goal_prob), a)| self.frame_score(z, goal_prob, a)),
+                .zip(&batch.motion)
+                .map(|(((z, &goal_prob), a), &m)| self.frame_score(z, goal_prob, a, m)),
         );
         scratch.z = z;
         scratch.probs = probs;

@@ -352,6 +352,9 @@ pub struct GraphBatch {
     pub reach_width: usize,
     /// `[B]` the grip's finger gap (`NaN` without a grip); read by the approach term.
     pub gap: Vec<f32>,
+    /// `[B]` the episode's motion as of the frame ([`crate::rest`]; `NaN` where the graph
+    /// was built without its episode); read by the rest gate.
+    pub motion: Vec<f32>,
 }
 
 impl GraphBatch {
@@ -391,10 +394,25 @@ impl GraphBatch {
         self.slots.clear();
         self.reach.clear();
         self.gap.clear();
+        self.motion.clear();
     }
 
-    /// Appends one checked frame (`spec.check` passed). `active[i]` is object i's activity.
+    /// Appends one checked frame (`spec.check` passed) without its episode's motion.
+    /// `active[i]` is object i's activity.
     pub fn push(&mut self, spec: &SceneSpec, objects: &[ObjectBox], active: &[bool], alpha: f32) {
+        self.push_in_episode(spec, objects, active, alpha, f32::NAN);
+    }
+
+    /// [`Self::push`] with the episode's motion as of the frame
+    /// ([`EpisodeActivity::motion`]).
+    pub fn push_in_episode(
+        &mut self,
+        spec: &SceneSpec,
+        objects: &[ObjectBox],
+        active: &[bool],
+        alpha: f32,
+        motion: f32,
+    ) {
         debug_assert!(
             active.len() == objects.len() && (self.compact || objects.len() <= self.nodes)
         );
@@ -464,6 +482,7 @@ impl GraphBatch {
             }
         }
         self.push_reach(spec, objects);
+        self.motion.push(motion);
         self.len += 1;
     }
 
@@ -480,7 +499,7 @@ impl GraphBatch {
         for objects in frames {
             episode.observe(objects, &mut flags);
             let seen = episode.filtered(objects, &mut scratch);
-            self.push(spec, seen, &flags, activity.alpha);
+            self.push_in_episode(spec, seen, &flags, activity.alpha, episode.motion());
         }
     }
 
@@ -567,6 +586,8 @@ impl GraphBatch {
         self.reach_width = w;
         self.reach
             .extend_from_slice(&other.reach[row * w..(row + 1) * w]);
+        self.gap.push(other.gap[row]);
+        self.motion.push(other.motion[row]);
         self.len += 1;
     }
 }
@@ -872,6 +893,36 @@ mod tests {
         assert_eq!(b.pool_weight, vec![2.0, 0.0]);
         assert!(b.geometry[4..].iter().all(|v| *v == 0.0));
         assert!(b.edges.iter().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn a_row_copied_from_another_batch_keeps_its_reach_gap_and_motion() {
+        // The server re-scores a subset of a batch's rows after a subtask advance.
+        let frame = |x: f32| {
+            vec![
+                obj("cube", "cube", false, &[x, 0.0, 0.02], &[0.02; 3]),
+                obj("l", "finger", true, &[0.0, 0.04, 0.05], &[0.01; 3]),
+                obj("r", "finger", true, &[0.0, -0.02, 0.05], &[0.01; 3]),
+            ]
+        };
+        let mut spec = SceneSpec::fit(3, [frame(0.0)].iter().map(|f| f.as_slice()));
+        spec.grip = Some(["l".into(), "r".into()]);
+        let mut all = GraphBatch::new(&spec);
+        all.push_in_episode(&spec, &frame(0.0), &[false; 3], 2.0, 0.001);
+        all.push_in_episode(&spec, &frame(0.1), &[false; 3], 2.0, 0.002);
+        let mut sub = GraphBatch::new(&spec);
+        sub.extend_from(&all, 1);
+        let w = all.reach_width;
+        assert_eq!(sub.len, 1);
+        assert_eq!(sub.reach, all.reach[w..2 * w].to_vec());
+        assert_eq!(
+            (sub.gap.clone(), sub.motion.clone()),
+            (vec![all.gap[1]], vec![0.002])
+        );
+        assert_eq!(
+            sub.geometry,
+            all.geometry[all.geometry.len() / 2..].to_vec()
+        );
     }
 
     #[test]

@@ -14,6 +14,7 @@ use gordon_core::fast::{FastClassifier, FastEncoder, Isa, Scratch};
 use gordon_core::model::{
     GoalClassifier, GoalClassifierConfig, GraphEncoder, GraphEncoderConfig, GraphInput,
 };
+use gordon_core::rest::RestGate;
 use gordon_core::reward::{FrameScore, RewardModel, RewardParams};
 use gordon_core::scene::{EdgeSet, GraphBatch, GraphFeatures, NodePosition, SceneSpec};
 use gordon_core::{device, ObjectBox};
@@ -418,6 +419,7 @@ fn reward_model_with(m: Model, approach: Option<Approach>) -> RewardModel {
         threshold_rule: "test".into(),
         goal_fraction: 0.1,
         approach,
+        rest: None,
     };
     RewardModel::new(
         m.spec,
@@ -521,6 +523,58 @@ fn score_fast_matches_score_with_the_approach_term() {
         partial > 0 && absent > 0 && faded > 0,
         "{partial} partial, {absent} absent, {faded} faded"
     );
+}
+
+#[test]
+fn the_rest_gate_scales_the_bonus_by_the_episode_motion_on_both_paths() {
+    let mut rm = reward_model(model(3, 12, 128, 3, 4, 32, 23));
+    // Every frame's classifier fires, so the bonus is the gate's share of β.
+    rm.params.goal_threshold = 0.0;
+    let tau = 0.004;
+    rm.params.rest = Some(RestGate { threshold: tau });
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let (start, _) = frame(&mut rng, &rm.scene, 3, 2);
+    // A robot node moves 0, 1, 3, 6 mm, then the scene holds still.
+    let steps = [0.0, 0.001, 0.003, 0.006, 0.0, 0.0, 0.0, 0.0];
+    let robot = start.iter().position(|o| o.robot).unwrap();
+    let mut frames = vec![];
+    let mut cur = start;
+    for dx in steps {
+        cur[robot].center[0] += dx;
+        frames.push(cur.clone());
+    }
+    let refs: Vec<&[ObjectBox]> = frames.iter().map(|f| f.as_slice()).collect();
+    let gated = rm.score_trajectory(&refs);
+    let mut b = GraphBatch::new(&rm.scene);
+    b.push_trajectory(&rm.scene, rm.activity, &refs);
+    let mut fast = Vec::new();
+    rm.score_fast(&b, &mut Scratch::new(), &mut fast);
+    assert_scores_close(&fast, &gated);
+    // The fastest move over the last three frames, as `gordon_core::rest` defines it.
+    let motion = |t: usize| {
+        steps[t.saturating_sub(2)..=t]
+            .iter()
+            .fold(0f32, |a, &m| a.max(m))
+    };
+    for (t, s) in gated.iter().enumerate() {
+        let share = (1.0 - motion(t) / tau).clamp(0.0, 1.0);
+        let bonus = s.reward - s.dense(rm.params.distance_scale);
+        assert!(
+            (bonus - rm.params.beta * share).abs() < 1e-4,
+            "frame {t}: {bonus} vs {share}"
+        );
+        assert_eq!(s.goal, share > 0.0, "frame {t}");
+        assert!((b.motion[t] - motion(t)).abs() < 1e-6, "frame {t}");
+    }
+    // Frames 3..=5 see the 6 mm move: no bonus, no goal; the still frames after it, all of it.
+    assert!(!gated[4].goal && gated[7].goal);
+    // Without the gate the same frames all earn β.
+    rm.params.rest = None;
+    for (s, g) in rm.score_trajectory(&refs).iter().zip(&gated) {
+        assert!(
+            s.goal && (s.reward - g.dense(rm.params.distance_scale) - rm.params.beta).abs() < 1e-4
+        );
+    }
 }
 
 #[test]

@@ -173,6 +173,7 @@ fn manifest(spec: &SceneSpec, cfg: &GraphEncoderConfig) -> Manifest {
             threshold_rule: "test".into(),
             goal_fraction: 0.03,
             approach: None,
+            rest: None,
         },
         subtasks: vec![],
         discovery: None,

@@ -367,3 +367,68 @@ fn a_served_episode_with_filtered_centres_scores_like_its_trajectory_offline() {
         "the filter changed no reward"
     );
 }
+
+#[test]
+fn a_served_episode_pays_the_rest_gated_bonus_its_trajectory_gets_offline() {
+    // stub-place1 with its classifier always firing and a rest gate of 2 cm per frame; the
+    // block and the gripper move 1 cm per frame for 15 frames, then stop.
+    let dir = root("rest");
+    let path = dir.join("stub-place1/1/manifest.json");
+    let mut m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    m["reward"]["goal_threshold"] = 0.0.into();
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    let ungated = dir.join("ungated");
+    std::fs::create_dir_all(&ungated).unwrap();
+    std::fs::rename(dir.join("stub-place1"), ungated.join("stub-place1")).unwrap();
+    copy_version(&dir, "1");
+    std::fs::copy(ungated.join("stub-place1/1/manifest.json"), &path).unwrap();
+    m["reward"]["rest"] = serde_json::json!({ "threshold": 0.02 });
+    std::fs::write(&path, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    let mut frames = scene_frames("r", 24);
+    for f in frames.iter_mut().skip(15) {
+        f.objects[0].center[0] = 0.24;
+        f.objects[1].center[0] = 0.24;
+    }
+    let job = ScoreJob::from(proto::ScoreRequest {
+        task: "stub-place1".into(),
+        sequence: 0,
+        frames,
+    });
+    let serve = |root: &Path| {
+        let resp = scorer(root).score(&job).unwrap();
+        assert!(resp.results.iter().all(|r| r.error.is_none() && r.goal));
+        resp.results.iter().map(|r| r.reward).collect::<Vec<f32>>()
+    };
+    let (served, plain) = (serve(&dir), serve(&ungated));
+    let bundle = gordon_core::Bundle::load(
+        &dir.join("stub-place1/1"),
+        &gordon_core::device::inference(),
+    )
+    .unwrap();
+    let model = &bundle.model;
+    let refs: Vec<&[gordon_core::ObjectBox]> = job
+        .frames()
+        .iter()
+        .map(|f| job.objects(f.as_ref().unwrap()))
+        .collect();
+    let mut batch = gordon_core::GraphBatch::new(&model.scene);
+    batch.push_trajectory(&model.scene, model.activity, &refs);
+    let mut scores = Vec::new();
+    model.score_fast(&batch, &mut Default::default(), &mut scores);
+    let offline: Vec<f32> = scores.iter().map(|s| s.reward).collect();
+    assert_eq!(served, offline, "served and offline differ");
+    let beta = model.params.beta;
+    for (t, (s, p)) in served.iter().zip(&plain).enumerate() {
+        // Half the bonus while moving 1 cm per frame, all of it three frames after the stop.
+        let share = match t {
+            0 => 1.0,
+            1..=16 => 0.5,
+            _ => 1.0,
+        };
+        assert!(
+            (p - s - beta * (1.0 - share)).abs() < 1e-4,
+            "frame {t}: {s} vs {p}"
+        );
+    }
+}

@@ -32,6 +32,7 @@ use crate::dataset::{Dataset, Episode};
 use crate::device;
 use crate::discovery::{self, DemoSegmentation, Discovery, Method, UvdConfig};
 use crate::model::{GoalClassifier, GoalClassifierConfig, GraphEncoder};
+use crate::rest::{RestGate, SceneMotion};
 use crate::reward::{RewardModel, RewardParams};
 use crate::scene::SceneSpec;
 
@@ -116,6 +117,8 @@ struct Stage<'s, 'a> {
     progress: bool,
     /// The stage's approach term, fitted on `train` (none when off).
     approach: Option<Approach>,
+    /// The stage's rest gate, fitted on `train` (none when off).
+    rest: Option<RestGate>,
 }
 
 /// The approach term of a stage trained on `train` (none when the config has it off).
@@ -123,6 +126,24 @@ fn stage_approach(train: &[Segment], spec: &SceneSpec, cfg: &TrainConfig) -> Opt
     let effector = spec.effector_point()?;
     let fitted = approach::fit(train, effector, &cfg.approach);
     tracing::info!(?effector, approach = ?fitted, "approach term");
+    fitted
+}
+
+/// The rest gate of a stage trained on `train`: from the motion at each segment's last
+/// frame, the episode observed from its start (none when the config has it off).
+fn stage_rest(train: &[Segment], cfg: &TrainConfig) -> Option<RestGate> {
+    if !cfg.rest.enabled {
+        return None;
+    }
+    let ends = train.iter().map(|s| {
+        SceneMotion::after(
+            s.episode.frames[..=s.end]
+                .iter()
+                .map(|f| f.objects.as_slice()),
+        )
+    });
+    let fitted = RestGate::fit(ends, cfg.rest.margin);
+    tracing::info!(rest = ?fitted, "rest gate");
     fitted
 }
 
@@ -135,6 +156,7 @@ impl Stage<'_, '_> {
             threshold_rule: rule.into(),
             goal_fraction: self.cfg.classifier.goal_fraction,
             approach: self.approach.clone(),
+            rest: self.rest,
         }
     }
 
@@ -258,6 +280,7 @@ fn fit_full<'a>(
         negative_fraction: cfg.classifier.negative_fraction,
         progress,
         approach: stage_approach(&train_whole, &split.spec, cfg),
+        rest: stage_rest(&train_whole, cfg),
     };
     let full = fit_stage(&stage, &mut rng);
     Ok(FullFit { split, rng, full })
@@ -413,6 +436,7 @@ fn fit_subtask_models(
                 negative_fraction: cfg.classifier.negative_fraction,
                 progress,
                 approach: stage_approach(&tr, &split.spec, cfg),
+                rest: stage_rest(&tr, cfg),
             };
             fit_stage(&stage, rng)
         })

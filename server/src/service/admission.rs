@@ -19,6 +19,9 @@ pub struct Admitted {
     pub before: Option<Progress>,
     /// No non-robot object moved since the episode's previous frame.
     pub at_rest: bool,
+    /// The episode's motion as of this frame, for the rest gate
+    /// ([`gordon_core::rest`]).
+    pub motion: f32,
     /// The graph reads the admission's `filtered` objects, not the request's (the model's
     /// centre filter is on).
     pub filtered: bool,
@@ -137,6 +140,7 @@ impl Admission<'_> {
         state.last_seen = self.now;
         state.activity.observe(objects, self.flags);
         let at_rest = !state.activity.moving();
+        let motion = state.activity.motion();
         let filtered = state.activity.config().filters();
         if filtered {
             state.activity.filtered(objects, self.filtered);
@@ -149,6 +153,7 @@ impl Admission<'_> {
             model,
             before,
             at_rest,
+            motion,
             filtered,
         })
     }

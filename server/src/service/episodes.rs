@@ -45,11 +45,14 @@ impl EpisodeState {
 }
 
 /// Fixed per-episode charge: one ring of centres per object slot plus map and
-/// id overhead, for the model's largest scene.
+/// id overhead, for the model's largest scene, and the rest gate's previous frame.
 pub fn episode_bytes(model: &LoadedModel) -> usize {
     let per_object = model.model.activity.ring_len() * 12 + 128;
     // Up to two tracks per object slot (see the id budget in scoring) and a 256-byte id.
-    768 + 2 * model.model.scene.max_objects * per_object
+    let tracks = 2 * model.model.scene.max_objects * per_object;
+    // The rest gate keeps each node's last centre and id (`gordon_core::rest`).
+    let previous = model.model.scene.max_objects * (12 + 24 + 256);
+    768 + tracks + previous
 }
 
 /// Where an episode is in its task's subtasks (the rule is core's).

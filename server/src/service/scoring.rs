@@ -73,7 +73,13 @@ impl<'a> AdmittedBatch<'a> {
             }
         };
         let ModelBatch { model: m, graphs } = &mut self.models[b];
-        graphs.push(&m.model.scene, objects, flags, m.model.activity.alpha);
+        graphs.push_in_episode(
+            &m.model.scene,
+            objects,
+            flags,
+            m.model.activity.alpha,
+            a.motion,
+        );
         self.pending.push(Pending {
             req,
             frame,
