@@ -57,6 +57,7 @@ def main() -> int:
     p.add_argument("--max-episode-steps", type=int, default=50)
     p.add_argument("--eval-every", type=int, default=10_000)
     p.add_argument("--checkpoint-every", type=int, default=10_000)
+    p.add_argument("--ignore-terminations", action="store_true", help="train_sac's: training episodes run on after success")
     p.add_argument("--summarise", action="store_true", help="only rebuild docs/rl-results.json, the plots and the table")
     a = p.parse_args()
     grid = Grid(
@@ -70,7 +71,7 @@ def main() -> int:
             "--num-envs", str(a.num_envs), "--gradient-steps", str(a.gradient_steps),
             "--max-episode-steps", str(a.max_episode_steps), "--eval-every", str(a.eval_every),
             "--checkpoint-every", str(a.checkpoint_every), "--no-progress",
-        ],  # fmt: skip
+        ] + (["--ignore-terminations"] if a.ignore_terminations else []),  # fmt: skip
         retries=0,
         archive=a.archive.resolve(),
     )

@@ -62,11 +62,17 @@ class ManiSkillEnv(gym.Wrapper):
         *,
         start_states: np.ndarray | None = None,
         qpos_noise: float = 0.02,
+        ignore_terminations: bool = False,
     ) -> None:
         """``start_states`` (``(K, D)``, from :func:`~.starts.subtask_start_states`): every
         reset restores one of them at random and perturbs the robot's joints by
-        ``N(0, qpos_noise)`` radians (subtask training from perturbed start states)."""
+        ``N(0, qpos_noise)`` radians (subtask training from perturbed start states).
+        ``ignore_terminations``: an episode runs to its time limit even after success
+        (``terminated`` is always False; ``info["success"]`` still says it), as ManiSkill3's
+        SAC baselines train: a task that must *stay* done (PickCube's arm at rest) cannot be
+        learned when reaching it ends the episode and its reward."""
         super().__init__(env)
+        self.ignore_terminations = ignore_terminations
         self.start_states = None if start_states is None else np.asarray(start_states, dtype=np.float32)
         self.qpos_noise = qpos_noise
         self._rng = np.random.default_rng()
@@ -126,7 +132,7 @@ class ManiSkillEnv(gym.Wrapper):
         return (
             _np(obs).reshape(-1).astype(np.float32),
             info["env_reward"],
-            bool(_np(terminated).reshape(-1)[0]),
+            bool(_np(terminated).reshape(-1)[0]) and not self.ignore_terminations,
             bool(_np(truncated).reshape(-1)[0]),
             info,
         )
@@ -158,6 +164,7 @@ def make_env(
     scene_method: str | None = None,
     start_states: np.ndarray | None = None,
     qpos_noise: float = 0.02,
+    ignore_terminations: bool = False,
     **kwargs: Any,
 ) -> ManiSkillEnv:
     """One CPU ManiSkill3 env with state observations (importable for ``spawn``)."""
@@ -181,7 +188,7 @@ def make_env(
     except NotImplementedError:
         # Some tasks (StackPyramid-v1) define no dense reward: the oracle is then sparse.
         env = build("sparse")
-    return ManiSkillEnv(env, scene_method, start_states=start_states, qpos_noise=qpos_noise)
+    return ManiSkillEnv(env, scene_method, start_states=start_states, qpos_noise=qpos_noise, ignore_terminations=ignore_terminations)
 
 
 def make_vector_env(env_id: str, num_envs: int, *, same_step: bool = True, **kwargs: Any) -> AsyncVectorEnv:

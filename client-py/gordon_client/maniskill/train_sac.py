@@ -69,6 +69,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--subtask", type=int, help="train subpolicy M (needs --demos and a subtask bundle)")
     p.add_argument("--demos", type=pathlib.Path, help="demo collection (demos.jsonl + states.npz) for subtask start states")
+    p.add_argument(
+        "--ignore-terminations",
+        action="store_true",
+        help="training episodes run to --max-episode-steps after success (ManiSkill's SAC baselines; evaluation still ends on success)",
+    )
     p.add_argument("--qpos-noise", type=float, default=0.02, help="start-state perturbation of the robot's joints (rad)")
     a = p.parse_args(argv)
     if a.subtask is not None and (a.demos is None or a.reward != "learned"):
@@ -89,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         task = session.task
         env_kwargs: dict[str, Any] = {"control_mode": a.control_mode, "max_episode_steps": a.max_episode_steps}
         eval_kwargs = dict(env_kwargs)
+        env_kwargs["ignore_terminations"] = a.ignore_terminations
         if session.client is not None and a.subtask is not None:
             from .starts import subtask_start_states
 
@@ -151,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
             "reward": a.reward,
             "subtask": a.subtask,
             "seed": a.seed,
+            "ignore_terminations": a.ignore_terminations,
             "env_steps": int(model.num_timesteps),
             "resumed_at": resume.env_steps if resume is not None else None,
             "episodes": episodes.count,
