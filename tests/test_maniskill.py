@@ -239,6 +239,35 @@ def test_motion_planned_reposition_reaches_the_target_configuration():
     env.close()
 
 
+def test_ignored_terminations_let_an_episode_run_on_after_success():
+    """``ignore_terminations`` (train_sac's flag): a success no longer ends the episode, the
+    time limit does, and ``info`` still reports the success."""
+    from gordon_client.maniskill.envs import make_env
+
+    def step_on_goal(ignore: bool) -> list[tuple[bool, bool, bool]]:
+        env = make_env("PushCube-v1", max_episode_steps=3, ignore_terminations=ignore)
+        try:
+            env.reset(seed=0)
+            u = env.base
+            # The cube put down on the goal disc's centre: PushCube's success.
+            p = u.obj.pose.p.clone()
+            p[..., :2] = u.goal_region.pose.p[..., :2]
+            u.obj.set_pose(type(u.obj.pose).create_from_pq(p, u.obj.pose.q))
+            out = []
+            for _ in range(3):
+                _, _, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+                out.append((bool(info["success"]), terminated, truncated))
+            return out
+        finally:
+            env.close()
+
+    default, ignored = step_on_goal(False), step_on_goal(True)
+    assert default[0] == (True, True, False), default
+    assert [s for s, _, _ in ignored] == [True, True, True], ignored
+    assert [t for _, t, _ in ignored] == [False, False, False], ignored
+    assert ignored[-1][2], f"the time limit still ends it: {ignored}"
+
+
 def test_batched_maniskill_vector_env_is_scored_per_step(stackcube):
     """The GPU-batched path (ManiSkillVectorEnv + ManiSkillSceneVector, boxes from batched
     poses), run here on the CPU backend with one sub-env: every step and every reset is one
