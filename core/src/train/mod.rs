@@ -561,7 +561,7 @@ fn segments<'a>(ep: &'a Episode, boundaries: &[usize], m: usize) -> Vec<Segment<
 #[cfg(test)]
 mod segment_tests {
     use super::*;
-    use crate::dataset::DatasetFrame;
+    use crate::dataset::{DatasetFrame, ObjectBox};
 
     fn episode(n: usize) -> Episode {
         let frames = (0..n)
@@ -596,5 +596,68 @@ mod segment_tests {
         assert_eq!(cut(&[], 3), vec![(0, 33), (33, 66), (66, 99)]);
         // More than needed: the first m − 1 are kept (discovery sorts them by time).
         assert_eq!(cut(&[20, 40, 70], 3).len(), 3);
+    }
+}
+
+#[cfg(test)]
+mod rest_tests {
+    use super::*;
+    use crate::dataset::{DatasetFrame, ObjectBox};
+
+    /// An episode whose one node moves `steps[t]` at frame `t`.
+    fn episode(id: &str, steps: &[f32]) -> Episode {
+        let mut x = 0.0;
+        let frames = steps
+            .iter()
+            .enumerate()
+            .map(|(t, dx)| {
+                x += dx;
+                DatasetFrame {
+                    episode: id.into(),
+                    step: t as u64,
+                    objects: vec![ObjectBox {
+                        id: "arm".into(),
+                        class: "link".into(),
+                        robot: true,
+                        center: vec![x, 0.0, 0.0],
+                        half_extents: vec![0.05; 3],
+                        orientation: vec![],
+                    }],
+                    stages: Default::default(),
+                    success: None,
+                }
+            })
+            .collect();
+        Episode {
+            id: id.into(),
+            source: "mem".into(),
+            frames,
+            success: true,
+        }
+    }
+
+    #[test]
+    fn the_rest_gate_is_fitted_on_each_segments_last_frames_only_when_enabled() {
+        let (a, b) = (
+            episode("a", &[0.0, 0.01, 0.004, 0.002, 0.001, 0.0]),
+            episode("b", &[0.0, 0.02, 0.02, 0.003, 0.02]),
+        );
+        // b's segment ends at frame 3: the last three frames moved 0.02, 0.02, 0.003.
+        let segs = [
+            Segment::whole(&a),
+            Segment {
+                episode: &b,
+                start: 0,
+                end: 3,
+            },
+        ];
+        let mut cfg = TrainConfig::default();
+        assert_eq!(stage_rest(&segs, &cfg), None, "off by default");
+        cfg.rest.enabled = true;
+        cfg.rest.margin = 1.5;
+        let g = stage_rest(&segs[..1], &cfg).unwrap();
+        assert!((g.threshold - 1.5 * 0.002).abs() < 1e-7, "{g:?}");
+        let g = stage_rest(&segs, &cfg).unwrap();
+        assert!((g.threshold - 1.5 * 0.02).abs() < 1e-7, "{g:?}");
     }
 }
