@@ -169,7 +169,7 @@ pub struct EpisodeActivity {
     /// Whether a non-robot object moved (by more than `τ` of its diagonal) since the
     /// previous frame, as of the last observed frame.
     moving: bool,
-    /// Every node's motion, robot included, for the rest gate.
+    /// The robot's motion, for the rest gate.
     motion: SceneMotion,
 }
 

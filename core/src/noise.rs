@@ -19,6 +19,15 @@ pub struct DetectionNoise {
     /// Half-extent relative scale noise σ per axis (5 % in DESIGN 2.8).
     pub scale_sigma: f32,
     pub seed: u64,
+    /// Robot boxes are perturbed too (true, DESIGN 2.8's every box); false: they are as
+    /// given, as from the arm's own kinematics. Their draws are made either way, so the
+    /// other boxes' noise is the same.
+    #[serde(default = "every_box")]
+    pub robots: bool,
+}
+
+fn every_box() -> bool {
+    true
 }
 
 impl Default for DetectionNoise {
@@ -27,6 +36,7 @@ impl Default for DetectionNoise {
             center_sigma: 0.01,
             scale_sigma: 0.05,
             seed: 0,
+            robots: true,
         }
     }
 }
@@ -56,13 +66,19 @@ impl DetectionNoise {
     /// Perturbs one frame's boxes in place (centres first, then extents, object by object).
     pub fn perturb(&self, objects: &mut [ObjectBox], rng: &mut ChaCha8Rng) {
         for o in objects {
+            let keep = o.robot && !self.robots;
             for c in o.center.iter_mut() {
-                *c += self.center_sigma * standard_normal(rng) as f32;
+                let d = self.center_sigma * standard_normal(rng) as f32;
+                if !keep {
+                    *c += d;
+                }
             }
             for h in o.half_extents.iter_mut() {
                 let factor =
                     (1.0 + self.scale_sigma * standard_normal(rng) as f32).max(MIN_SCALE_FACTOR);
-                *h *= factor;
+                if !keep {
+                    *h *= factor;
+                }
             }
         }
     }
@@ -164,6 +180,7 @@ mod tests {
             center_sigma: 0.01,
             scale_sigma: 0.05,
             seed: 7,
+            robots: true,
         };
         let noisy = n.apply(&d);
         let (mut dc, mut ds) = (vec![], vec![]);
@@ -214,6 +231,7 @@ mod tests {
             center_sigma: 0.0,
             scale_sigma: 3.0,
             seed: 3,
+            robots: true,
         }
         .apply(&d);
         let h: Vec<f32> = noisy
@@ -233,5 +251,32 @@ mod tests {
             noisy.episodes[0].frames[9].objects[0].center,
             d.episodes[0].frames[9].objects[0].center
         );
+    }
+
+    #[test]
+    fn robot_boxes_can_be_left_exact_without_changing_the_others_noise() {
+        let d = dataset(2, 5);
+        let every = DetectionNoise::default().apply(&d);
+        let objects_only = DetectionNoise {
+            robots: false,
+            ..Default::default()
+        }
+        .apply(&d);
+        for ((a, b), c) in every
+            .episodes
+            .iter()
+            .zip(&objects_only.episodes)
+            .zip(&d.episodes)
+        {
+            for ((fa, fb), fc) in a.frames.iter().zip(&b.frames).zip(&c.frames) {
+                assert_eq!(fa.objects[0], fb.objects[0], "the cube's noise is the same");
+                assert_ne!(fa.objects[0], fc.objects[0], "the cube is perturbed");
+                assert_eq!(fb.objects[1], fc.objects[1], "the hand is as given");
+                assert_ne!(
+                    fa.objects[1], fc.objects[1],
+                    "by default the hand is perturbed"
+                );
+            }
+        }
     }
 }

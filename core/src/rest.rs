@@ -1,9 +1,9 @@
-//! The goal bonus's rest gate: a task whose success needs the scene at rest (PickCube's
+//! The goal bonus's rest gate: a task whose success needs the robot at rest (PickCube's
 //! `is_robot_static`) is not done while the arm still moves, yet a single frame's graph
-//! cannot show motion. So the episode tracks how far its nodes move, robot included, and
-//! the bonus shrinks with that motion:
+//! cannot show motion. So the episode tracks how far the robot's nodes move, and the bonus
+//! shrinks with that motion:
 //!
-//! `m_t = max over the last REST_FRAMES frames of (max over nodes of ‖c_t − c_{t−1}‖)`,
+//! `m_t = max over the last REST_FRAMES frames of (max over robot nodes of ‖c_t − c_{t−1}‖)`,
 //! `bonus = β · 1[σ(c) ≥ τ_c] · clamp(1 − m_t / τ_r, 0, 1)`,
 //!
 //! with `τ_r` fitted at training: the fastest the demos' final frames move (times a
@@ -11,9 +11,11 @@
 //! at the goal earns a fraction of the bonus and holding still earns all of it. Off by
 //! default (the paper's reward).
 //!
-//! The measure reads per-frame motion, which a detector's centimetre jitter swamps: with
-//! noisy robot boxes the gate closes (the bonus fails safe, to never paying). Robot boxes
-//! from the arm's own kinematics are exact.
+//! Robot nodes only: their boxes come from the arm's own kinematics, exact, where a
+//! detector's centimetre jitter on the objects would swamp a per-frame measure of a few
+//! millimetres (on PickCube's demos a robot link is the fastest node at every final frame
+//! anyway). With noisy robot boxes the gate stays shut: the bonus fails safe, to never
+//! paying.
 
 use serde::{Deserialize, Serialize};
 
@@ -77,7 +79,7 @@ impl RestGate {
             .into_iter()
             .filter(|m| m.is_finite())
             .fold(0.0f32, f32::max);
-        (fastest > 0.0).then(|| Self {
+        (fastest > 0.0).then_some(Self {
             threshold: margin * fastest,
         })
     }
@@ -101,11 +103,12 @@ fn centre(o: &ObjectBox) -> [f32; 3] {
 }
 
 impl SceneMotion {
-    /// Feeds one frame: its fastest node's move since the previous frame (nodes matched by
-    /// id; a node new to this frame has not moved).
+    /// Feeds one frame: its fastest robot node's move since the previous frame (nodes
+    /// matched by id; a node new to this frame has not moved).
     pub fn observe(&mut self, objects: &[ObjectBox]) {
+        let robots = || objects.iter().filter(|o| o.robot);
         let mut fastest = 0.0f32;
-        for (i, o) in objects.iter().enumerate() {
+        for (i, o) in robots().enumerate() {
             // Frames usually list their objects in the same order.
             let before = match self.previous.get(i) {
                 Some((id, c)) if *id == o.id => Some(c),
@@ -119,8 +122,8 @@ impl SceneMotion {
                 fastest = fastest.max(crate::geometry::l2(&centre(o), b));
             }
         }
-        self.previous.truncate(objects.len());
-        for (i, o) in objects.iter().enumerate() {
+        self.previous.truncate(robots().count());
+        for (i, o) in robots().enumerate() {
             match self.previous.get_mut(i) {
                 Some((id, c)) => {
                     id.clone_from(&o.id);
@@ -170,12 +173,21 @@ mod tests {
     }
 
     #[test]
-    fn motion_is_the_fastest_node_over_the_last_frames_robot_included() {
+    fn motion_is_the_fastest_robot_node_over_the_last_frames() {
         let mut m = SceneMotion::default();
         let mut seen = vec![];
-        // The cube is still; the arm moves 4 mm, then 1 mm, then stops.
-        for arm in [0.0, 0.004, 0.005, 0.005, 0.005, 0.005] {
-            m.observe(&frame(&[("cube", 0.1), ("arm_hand", arm)]));
+        // The arm moves 4 mm, then 1 mm, then stops; the cube (no robot node) jitters 1 cm
+        // per frame, as a detector's centre would, and counts for nothing.
+        for (t, arm) in [0.0, 0.004, 0.005, 0.005, 0.005, 0.005]
+            .into_iter()
+            .enumerate()
+        {
+            let cube = 0.1 + 0.01 * (t % 2) as f32;
+            m.observe(&frame(&[
+                ("cube", cube),
+                ("arm_link", 0.3),
+                ("arm_hand", arm),
+            ]));
             seen.push(m.motion());
         }
         let want = [0.0, 0.004, 0.004, 0.004, 0.001, 0.0];
@@ -187,8 +199,13 @@ mod tests {
     #[test]
     fn nodes_are_matched_by_id_whatever_their_order() {
         let mut m = SceneMotion::default();
-        m.observe(&frame(&[("a", 0.0), ("b", 1.0)]));
-        m.observe(&frame(&[("b", 1.0), ("a", 0.002), ("new", 5.0)]));
+        m.observe(&frame(&[("arm_a", 0.0), ("arm_b", 1.0)]));
+        m.observe(&frame(&[
+            ("arm_b", 1.0),
+            ("cube", 3.0),
+            ("arm_a", 0.002),
+            ("arm_new", 5.0),
+        ]));
         assert!((m.motion() - 0.002).abs() < 1e-6, "{}", m.motion());
     }
 

@@ -30,6 +30,7 @@ pub(super) fn detection_noise(a: &AugmentSettings, rng: &mut ChaCha8Rng) -> Dete
         center_sigma: a.center_sigma,
         scale_sigma: a.extent_sigma,
         seed: rng.random(),
+        robots: true,
     }
 }
 

@@ -561,7 +561,7 @@ fn segments<'a>(ep: &'a Episode, boundaries: &[usize], m: usize) -> Vec<Segment<
 #[cfg(test)]
 mod segment_tests {
     use super::*;
-    use crate::dataset::{DatasetFrame, ObjectBox};
+    use crate::dataset::DatasetFrame;
 
     fn episode(n: usize) -> Episode {
         let frames = (0..n)

@@ -72,6 +72,10 @@ pub struct EvalArgs {
     /// Half-extent relative scale noise σ per axis.
     #[arg(long, env = "GORDON_SCALE_SIGMA", default_value_t = 0.05)]
     scale_sigma: f32,
+    /// Perturb the robot's boxes too (true: every box, DESIGN 2.8); false: the robot's
+    /// boxes stay as recorded, as from its own kinematics (a rest-gated bonus needs them).
+    #[arg(long, env = "GORDON_NOISE_ROBOTS", default_value_t = true, action = clap::ArgAction::Set)]
+    noise_robots: bool,
     /// Hard negatives: a directory of `<kind>.jsonl` files (unsuccessful episodes, one kind
     /// of negative per file), scored against the fresh successes per variant and kind.
     #[arg(long, env = "GORDON_EVAL_NEGATIVES")]
@@ -144,6 +148,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         center_sigma: args.center_sigma,
         scale_sigma: args.scale_sigma,
         seed: args.noise_seed,
+        robots: args.noise_robots,
     };
     let variants: Vec<Variant> = args.variants.iter().map(|v| (*v).into()).collect();
     let progress = args.progress || std::io::stderr().is_terminal();
@@ -172,8 +177,17 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let r = &outcome.report;
 
     println!(
-        "validation: {} successes, {} failures; noise: centre σ {}, scale σ {}, seed {}",
-        r.val_successes, r.val_failures, noise.center_sigma, noise.scale_sigma, noise.seed
+        "validation: {} successes, {} failures; noise: centre σ {}, scale σ {}, seed {}{}",
+        r.val_successes,
+        r.val_failures,
+        noise.center_sigma,
+        noise.scale_sigma,
+        noise.seed,
+        if noise.robots {
+            ""
+        } else {
+            ", robot boxes exact"
+        }
     );
     println!(
         "{:<10} {:>10} {:>10} {:>12}",
