@@ -4,12 +4,13 @@
 //! shrinks with that motion:
 //!
 //! `m_t = max over the last REST_FRAMES frames of (max over robot nodes of ‖c_t − c_{t−1}‖)`,
-//! `bonus = β · 1[σ(c) ≥ τ_c] · clamp(1 − m_t / τ_r, 0, 1)`,
+//! `bonus = β · 1[σ(c) ≥ τ_c] · (f + (1 − f)·clamp(1 − m_t / τ_r, 0, 1))`,
 //!
 //! with `τ_r` fitted at training: the fastest the demos' final frames move (times a
-//! margin), since the demos end where the simulator counts success. A policy that hovers
-//! at the goal earns a fraction of the bonus and holding still earns all of it. Off by
-//! default (the paper's reward).
+//! margin), since the demos end where the simulator counts success, and `f` the floor: the
+//! share paid at the goal however fast the arm moves (0 by default). A policy that hovers
+//! at the goal earns a fraction of the bonus and holding still earns all of it. The
+//! frame's goal flag needs `m_t < τ_r`. Off by default (the paper's reward).
 //!
 //! Robot nodes only: their boxes come from the arm's own kinematics, exact, where a
 //! detector's centimetre jitter on the objects would swamp a per-frame measure of a few
@@ -31,6 +32,8 @@ pub struct RestSettings {
     pub enabled: bool,
     /// `τ_r` is this multiple of the fastest motion of the demos' final frames.
     pub margin: f32,
+    /// The bonus's share paid at the goal however fast the robot moves, in `[0, 1)`.
+    pub floor: f32,
 }
 
 impl Default for RestSettings {
@@ -38,6 +41,7 @@ impl Default for RestSettings {
         Self {
             enabled: false,
             margin: 1.0,
+            floor: 0.0,
         }
     }
 }
@@ -50,6 +54,9 @@ impl RestSettings {
                 self.margin
             ));
         }
+        if !(0.0..1.0).contains(&self.floor) {
+            return Err(format!("rest.floor must be in [0, 1) (got {})", self.floor));
+        }
         Ok(())
     }
 }
@@ -58,29 +65,46 @@ impl RestSettings {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RestGate {
-    /// `τ_r`: the motion (scene units per frame) at which the bonus is gone.
+    /// `τ_r`: the motion (scene units per frame) from which only the floor is paid.
     pub threshold: f32,
+    /// `f`: the share paid however fast the robot moves.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub floor: f32,
+}
+
+fn is_zero(f: &f32) -> bool {
+    *f == 0.0
 }
 
 impl RestGate {
-    /// The share of the bonus paid at motion `m` (1 at rest, 0 from `τ_r` on). An unknown
-    /// motion (NaN: a graph built without its episode) leaves the bonus whole.
+    /// Whether motion `m` counts as at rest (`m < τ_r`; an unknown motion, NaN: a graph
+    /// built without its episode, does).
+    pub fn at_rest(&self, motion: f32) -> bool {
+        motion.is_nan() || motion < self.threshold
+    }
+
+    /// The share of the bonus paid at motion `m`: 1 at rest, falling to the floor at `τ_r`.
+    /// An unknown motion leaves the bonus whole.
     pub fn factor(&self, motion: f32) -> f32 {
         if motion.is_nan() {
             return 1.0;
         }
-        (1.0 - motion / self.threshold).clamp(0.0, 1.0)
+        self.floor + (1.0 - self.floor) * (1.0 - motion / self.threshold).clamp(0.0, 1.0)
     }
 
-    /// `τ_r` from the motion at each demo's final frame: `margin` times the fastest. None
-    /// when no demo moves at its end (nothing to compare with).
-    pub fn fit(final_motions: impl IntoIterator<Item = f32>, margin: f32) -> Option<Self> {
+    /// `τ_r` from the motion at each demo's final frame: `settings.margin` times the
+    /// fastest. None when no demo moves at its end (nothing to compare with).
+    pub fn fit(
+        final_motions: impl IntoIterator<Item = f32>,
+        settings: &RestSettings,
+    ) -> Option<Self> {
         let fastest = final_motions
             .into_iter()
             .filter(|m| m.is_finite())
             .fold(0.0f32, f32::max);
         (fastest > 0.0).then_some(Self {
-            threshold: margin * fastest,
+            threshold: settings.margin * fastest,
+            floor: settings.floor,
         })
     }
 }
@@ -210,19 +234,37 @@ mod tests {
     }
 
     #[test]
-    fn the_bonus_share_falls_from_one_at_rest_to_zero_at_the_threshold() {
-        let g = RestGate { threshold: 0.004 };
+    fn the_bonus_share_falls_from_one_at_rest_to_the_floor_at_the_threshold() {
+        let g = RestGate {
+            threshold: 0.004,
+            floor: 0.0,
+        };
         assert_eq!(g.factor(0.0), 1.0);
         assert!((g.factor(0.001) - 0.75).abs() < 1e-6);
         assert_eq!(g.factor(0.004), 0.0);
         assert_eq!(g.factor(0.01), 0.0);
         assert_eq!(g.factor(f32::NAN), 1.0);
+        assert!(g.at_rest(0.0039) && !g.at_rest(0.004) && g.at_rest(f32::NAN));
+        let floored = RestGate { floor: 0.5, ..g };
+        assert!((floored.factor(0.001) - 0.875).abs() < 1e-6);
+        assert_eq!(floored.factor(0.01), 0.5);
     }
 
     #[test]
     fn the_threshold_is_the_margin_times_the_fastest_final_frame() {
-        let g = RestGate::fit([0.001, 0.003, f32::NAN, 0.002], 1.5).unwrap();
-        assert!((g.threshold - 0.0045).abs() < 1e-7);
-        assert_eq!(RestGate::fit([0.0, 0.0], 1.0), None);
+        let settings = RestSettings {
+            enabled: true,
+            margin: 1.5,
+            floor: 0.25,
+        };
+        let g = RestGate::fit([0.001, 0.003, f32::NAN, 0.002], &settings).unwrap();
+        assert!((g.threshold - 0.0045).abs() < 1e-7 && g.floor == 0.25);
+        assert_eq!(RestGate::fit([0.0, 0.0], &settings), None);
+        assert!(RestSettings {
+            floor: 1.0,
+            ..settings
+        }
+        .validate()
+        .is_err());
     }
 }

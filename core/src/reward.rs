@@ -50,7 +50,7 @@ pub struct FrameScore {
     /// `‖z − z_g‖` (unscaled).
     pub distance: f32,
     pub goal_prob: f32,
-    /// The goal fires: `goal_prob ≥ τ_c`, and with a rest gate the scene slower than `τ_r`.
+    /// The goal fires: `goal_prob ≥ τ_c`, and with a rest gate the robot slower than `τ_r`.
     pub goal: bool,
     /// The approach term's share of `reward` (0 without one; ≤ 0): the reach part
     /// [`crate::approach::Approach::term`] times `min(s·distance, 1)`.
@@ -135,15 +135,19 @@ impl RewardModel {
     /// a demo's start, 0 at its goal), so that it pays for reaching while nothing has
     /// happened yet and never for where the effector is once the task is done (a gripper
     /// withdrawn after the release costs nothing). With a rest gate the bonus shrinks with
-    /// the episode's `motion` and is gone from `τ_r` on.
+    /// the episode's `motion` to its floor at `τ_r` (`crate::rest`).
     fn frame_score(&self, z: &[f32], goal_prob: f32, reach: f32, motion: f32) -> FrameScore {
         let distance = l2(z, &self.goal_embedding);
         let approach = reach * (self.params.distance_scale * distance).clamp(0.0, 1.0);
-        let rest = self.params.rest.map_or(1.0, |g| g.factor(motion));
-        let goal = goal_prob >= self.params.goal_threshold && rest > 0.0;
+        let fires = goal_prob >= self.params.goal_threshold;
+        let (share, at_rest) = self
+            .params
+            .rest
+            .map_or((1.0, true), |g| (g.factor(motion), g.at_rest(motion)));
+        let goal = fires && at_rest;
         let reward = dense_reward(self.params.distance_scale, distance)
             + approach
-            + if goal { self.params.beta * rest } else { 0.0 };
+            + if fires { self.params.beta * share } else { 0.0 };
         FrameScore {
             reward,
             distance,

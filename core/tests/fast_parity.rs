@@ -531,7 +531,10 @@ fn the_rest_gate_scales_the_bonus_by_the_episode_motion_on_both_paths() {
     // Every frame's classifier fires, so the bonus is the gate's share of β.
     rm.params.goal_threshold = 0.0;
     let tau = 0.004;
-    rm.params.rest = Some(RestGate { threshold: tau });
+    rm.params.rest = Some(RestGate {
+        threshold: tau,
+        floor: 0.0,
+    });
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let (start, _) = frame(&mut rng, &rm.scene, 3, 2);
     // A robot node moves 0, 1, 3, 6 mm, then the scene holds still.

@@ -142,7 +142,7 @@ fn stage_rest(train: &[Segment], cfg: &TrainConfig) -> Option<RestGate> {
                 .map(|f| f.objects.as_slice()),
         )
     });
-    let fitted = RestGate::fit(ends, cfg.rest.margin);
+    let fitted = RestGate::fit(ends, &cfg.rest);
     tracing::info!(rest = ?fitted, "rest gate");
     fitted
 }
