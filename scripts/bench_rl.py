@@ -19,7 +19,8 @@ the runs wrote.
 (entries of other tasks already in the file are kept). Each finished run's ``summary.json``
 and ``evals.csv`` are kept in ``--archive`` (``docs/rl-runs``, committed), and the results
 and plots count every seed there: a seed run in another session (whose ``OUT`` is gone)
-still counts, so ``--seeds 1`` adds seed 1 to a committed seed 0.
+still counts, so ``--seeds 1`` adds seed 1 to a committed seed 0. An experiment with its
+own ``--archive`` reports there (or in ``--report``), never in ``docs/``.
 
 The grid is :mod:`gordon_client.ray.grid`'s, run in turn on this machine (the same runs as
 Ray tasks: ``python -m gordon_client.ray.grid --config grid.json --address auto``).
@@ -58,8 +59,16 @@ def main() -> int:
     p.add_argument("--eval-every", type=int, default=10_000)
     p.add_argument("--checkpoint-every", type=int, default=10_000)
     p.add_argument("--ignore-terminations", action="store_true", help="train_sac's: training episodes run on after success")
-    p.add_argument("--summarise", action="store_true", help="only rebuild docs/rl-results.json, the plots and the table")
+    p.add_argument(
+        "--report", type=pathlib.Path,
+        help="where rl-results.json and the plots go: docs/ with the default --archive, else the archive itself "
+        "(an experiment's runs never overwrite the committed summary)",
+    )  # fmt: skip
+    p.add_argument("--summarise", action="store_true", help="only rebuild the results, the plots and the table")
     a = p.parse_args()
+    default_archive = ROOT / "docs" / "rl-runs"
+    report_dir = a.report or (ROOT / "docs" if a.archive.resolve() == default_archive.resolve() else a.archive)
+    report_dir.mkdir(parents=True, exist_ok=True)
     grid = Grid(
         out=a.out.resolve(),
         envs=a.tasks,
@@ -77,7 +86,7 @@ def main() -> int:
     )
     if a.summarise:
         collect(grid)
-        report(grid, ROOT / "docs" / "rl-results.json", ROOT / "docs")
+        report(grid, report_dir / "rl-results.json", report_dir)
         return 0
     if "learned" in a.rewards:
         missing = [t for t in a.tasks if not (a.models / grid.task(t)).is_dir()]
@@ -86,7 +95,7 @@ def main() -> int:
     with serve(a.models) if "learned" in a.rewards else contextlib.nullcontext() as server:
         grid.server = server.target if server is not None else None
         run_grid(grid, "none")
-    report(grid, ROOT / "docs" / "rl-results.json", ROOT / "docs")
+    report(grid, report_dir / "rl-results.json", report_dir)
     log("done")
     return 0
 
