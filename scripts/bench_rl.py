@@ -34,6 +34,8 @@ import pathlib
 import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+ARCHIVE = DOCS / "rl-runs"  # committed; its results are docs/rl-results.json
 sys.path.insert(0, str(ROOT / "tests"))
 
 from gordon_client.ray.grid import Grid, collect, log, report, run_grid  # noqa: E402
@@ -50,7 +52,7 @@ def main() -> int:
     p.add_argument("--out", type=pathlib.Path, default=ROOT / "work" / "rl")
     p.add_argument("--models", type=pathlib.Path, default=ROOT / "models")
     p.add_argument(
-        "--archive", type=pathlib.Path, default=ROOT / "docs" / "rl-runs",
+        "--archive", type=pathlib.Path, default=ARCHIVE,
         help="finished runs' summary.json and evals.csv, kept (committed) after OUT is gone; results count every seed here",
     )  # fmt: skip
     p.add_argument("--num-envs", type=int, default=8)
@@ -66,8 +68,7 @@ def main() -> int:
     )  # fmt: skip
     p.add_argument("--summarise", action="store_true", help="only rebuild the results, the plots and the table")
     a = p.parse_args()
-    default_archive = ROOT / "docs" / "rl-runs"
-    report_dir = a.report or (ROOT / "docs" if a.archive.resolve() == default_archive.resolve() else a.archive)
+    report_dir = a.report or (DOCS if a.archive.resolve() == ARCHIVE else a.archive)
     report_dir.mkdir(parents=True, exist_ok=True)
     grid = Grid(
         out=a.out.resolve(),
