@@ -57,6 +57,7 @@ def main() -> int:
     )  # fmt: skip
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--gradient-steps", type=int, default=2)
+    p.add_argument("--net", type=int, nargs="+", help="train_sac's hidden layers (default: train_sac's)")
     p.add_argument("--max-episode-steps", type=int, default=50)
     p.add_argument("--eval-every", type=int, default=10_000)
     p.add_argument("--checkpoint-every", type=int, default=10_000)
@@ -81,7 +82,8 @@ def main() -> int:
             "--num-envs", str(a.num_envs), "--gradient-steps", str(a.gradient_steps),
             "--max-episode-steps", str(a.max_episode_steps), "--eval-every", str(a.eval_every),
             "--checkpoint-every", str(a.checkpoint_every), "--no-progress",
-        ] + (["--ignore-terminations"] if a.ignore_terminations else []),  # fmt: skip
+        ] + (["--ignore-terminations"] if a.ignore_terminations else [])
+        + (["--net", *map(str, a.net)] if a.net else []),  # fmt: skip
         retries=0,
         archive=a.archive.resolve(),
     )
