@@ -100,7 +100,7 @@ def main() -> int:
                     run_dir = out / "sac" / f"{task}-{reward}"
                     if not (run_dir / "summary.json").exists():
                         run(PY, "-m", "gordon_client.maniskill.train_sac", "--env", env_id, "--server", server.target, "--task", task, "--reward", reward,
-                            "--steps", a.sac_steps, "--num-envs", 2, "--max-episode-steps", 50, "--checkpoint-every", 0, "--out", run_dir,
+                            "--steps", a.sac_steps, "--num-envs", 2, "--net", 256, 256, 256, "--max-episode-steps", 50, "--checkpoint-every", 0, "--out", run_dir,
                             capture=run_dir.with_suffix(".log"), with_stderr=True)  # fmt: skip
                     ev = run_dir / "eval.json"
                     if not ev.exists():
@@ -146,7 +146,7 @@ def main() -> int:
                 if not (run_dir / "summary.json").exists():
                     extra = ["--subtask", str(m), "--demos", str(data[LONG][0])]
                     run(PY, "-m", "gordon_client.maniskill.train_sac", "--env", LONG, "--server", server.target, "--task", task,
-                        "--steps", a.subtask_steps, "--num-envs", 2, "--max-episode-steps", 50, "--checkpoint-every", 0,
+                        "--steps", a.subtask_steps, "--num-envs", 2, "--net", 256, 256, 256, "--max-episode-steps", 50, "--checkpoint-every", 0,
                         "--out", run_dir, *extra, capture=run_dir.with_suffix(".log"), with_stderr=True)  # fmt: skip
                 policies += ["--policy", str(run_dir / "sac_final.zip")]
             ev = out / "sac" / f"{task}-chain-eval.json"

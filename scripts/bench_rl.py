@@ -57,7 +57,8 @@ def main() -> int:
     )  # fmt: skip
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--gradient-steps", type=int, default=2)
-    p.add_argument("--net", type=int, nargs="+", help="train_sac's hidden layers (default: train_sac's)")
+    # The setting docs/rl-runs was measured with (train_sac's own defaults are faster since).
+    p.add_argument("--net", type=int, nargs="+", default=[256, 256, 256], help="train_sac's hidden layers")
     p.add_argument("--max-episode-steps", type=int, default=50)
     p.add_argument("--eval-every", type=int, default=10_000)
     p.add_argument("--checkpoint-every", type=int, default=10_000)
@@ -83,7 +84,7 @@ def main() -> int:
             "--max-episode-steps", str(a.max_episode_steps), "--eval-every", str(a.eval_every),
             "--checkpoint-every", str(a.checkpoint_every), "--no-progress",
         ] + (["--ignore-terminations"] if a.ignore_terminations else [])
-        + (["--net", *map(str, a.net)] if a.net else []),  # fmt: skip
+        + ["--net", *map(str, a.net)],  # fmt: skip
         retries=0,
         archive=a.archive.resolve(),
     )

@@ -9,7 +9,7 @@ models) scores every frame. Each setting is two ``train_sac`` runs, of ``--learn
 and of ``--steps`` env steps: the rate while SAC updates is the second's extra steps over
 its extra seconds, so start-up and warm-up cancel out. Prints a JSON line per setting and
 a Markdown table. A setting is ``SUBENVSxGRADIENT_STEPS``, optionally ``@H1,H2,...`` for the
-hidden layers of the actor and critics (train_sac's ``--net``; default its own).
+hidden layers of the actor and critics (train_sac's ``--net``; default its own, 128,128).
 
 ``--update-cost 256,256,256 128,128`` instead times one SB3 SAC gradient step (actor, twin
 critics, targets; one torch thread, ``--batch-size``) per hidden-layer shape, on a buffer of
@@ -109,7 +109,7 @@ def main() -> None:
                 "envs": envs,
                 "gradient_steps": grads,
                 "utd": grads / envs,
-                "net": net or "default",
+                "net": ",".join(map(str, full["net"])),
                 "learning_steps_per_s": round(rate, 1),
                 "overall_steps_per_s": full["env_steps_per_s"],
                 "frames_scored": full["frames_scored"],

@@ -158,6 +158,8 @@ def test_sac_rewards_come_from_the_server_and_reward_rises_on_held_out_demos(sta
         )  # fmt: skip
         summary = json.loads(res.stdout.strip().splitlines()[-1])
         assert summary["env_steps"] == 300 and summary["reward"] == "learned"
+        # Left to its default, the update-to-data ratio is 0.5: one gradient step per 2 sub-envs.
+        assert (summary["num_envs"], summary["gradient_steps"], summary["net"]) == (2, 1, [128, 128])
         # Every SAC step's reward came from the server: one frame per sub-env per step, plus
         # the first frame of each episode (2 at the start, one more per ended episode).
         episodes = list(csv.DictReader((run / "episodes.csv").open()))

@@ -1,10 +1,14 @@
 """SAC on a ManiSkill3 task whose rewards all come from the GORDON service.
 
     python -m gordon_client.maniskill.train_sac --env StackCube-v1 --server 127.0.0.1:50051 \\
-        --task stackcube --steps 50000 --num-envs 2 --out runs/stackcube-learned
+        --task stackcube --steps 50000 --out runs/stackcube-learned
 
 stable-baselines3 SAC on state observations over ``--num-envs`` CPU envs in spawned
-processes (:func:`~.envs.make_vector_env`). ``--reward learned`` (the default) wraps the
+processes (:func:`~.envs.make_vector_env`). The defaults (8 sub-envs, 4 gradient steps per
+vector step: UTD 0.5; 128×2 MLPs) are the fastest setting measured here that learns PushCube
+per env step as well as ManiSkill's 256×3 at UTD 0.25–0.5 (BENCHMARKS "Env steps per second
+while SAC learns"): on 2 CPU cores the gradient step, not the simulator or the reward
+service, sets a run's speed. ``--reward learned`` (the default) wraps the
 vector in :class:`~gordon_client.wrappers.LearnedRewardVector`: each step every sub-env's scene
 goes to the service in one ``Score`` call and the service's reward is what SAC learns
 from. ``--reward env`` trains on the simulator's dense reward (the oracle baseline). Either
@@ -49,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", help="served task name (default: the env's, e.g. stackcube)")
     p.add_argument("--reward", choices=("learned", "env"), default="learned")
     p.add_argument("--steps", type=int, default=50_000, help="env steps (all sub-envs together)")
-    p.add_argument("--num-envs", type=int, default=2)
+    p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=pathlib.Path, required=True)
     p.add_argument("--control-mode", default="pd_joint_delta_pos")
@@ -59,9 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--buffer-size", type=int, default=300_000)
     p.add_argument("--learning-rate", type=float, default=3e-4)
     p.add_argument("--gamma", type=float, default=0.8, help="ManiSkill's SAC baselines use 0.8 for short horizons")
-    p.add_argument("--net", type=int, nargs="+", default=[256, 256, 256])
+    p.add_argument("--net", type=int, nargs="+", default=[128, 128], help="hidden layers of the actor and of each critic")
     p.add_argument("--checkpoint-every", type=int, default=10_000, help="env steps between resumable checkpoints (0: none)")
-    p.add_argument("--gradient-steps", type=int, default=1, help="SAC updates per vector step (train_freq 1)")
+    p.add_argument(
+        "--gradient-steps", type=int,
+        help="SAC updates per vector step (train_freq 1); default half the sub-envs, an update-to-data ratio of 0.5",
+    )  # fmt: skip
     p.add_argument("--eval-every", type=int, default=0, help="env steps between deterministic evaluations (0: none)")
     p.add_argument("--eval-episodes", type=int, default=16, help="evaluation episodes per evaluation seed")
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[100, 101, 102], help="evaluation seeds (apart from training's)")
@@ -76,6 +83,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--qpos-noise", type=float, default=0.02, help="start-state perturbation of the robot's joints (rad)")
     a = p.parse_args(argv)
+    if a.gradient_steps is None:
+        a.gradient_steps = max(1, a.num_envs // 2)
     if a.subtask is not None and (a.demos is None or a.reward != "learned"):
         p.error("--subtask needs --demos and --reward learned")
 
@@ -158,6 +167,9 @@ def main(argv: list[str] | None = None) -> int:
             "subtask": a.subtask,
             "seed": a.seed,
             "ignore_terminations": a.ignore_terminations,
+            "num_envs": a.num_envs,
+            "gradient_steps": a.gradient_steps,
+            "net": a.net,
             "env_steps": int(model.num_timesteps),
             "resumed_at": resume.env_steps if resume is not None else None,
             "episodes": episodes.count,
