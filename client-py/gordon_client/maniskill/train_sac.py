@@ -6,8 +6,8 @@
 stable-baselines3 SAC on state observations over ``--num-envs`` CPU envs in spawned
 processes (:func:`~.envs.make_vector_env`). The defaults (8 sub-envs, 4 gradient steps per
 vector step: UTD 0.5; 128×2 MLPs) are the fastest setting measured here that learns PushCube
-per env step as well as ManiSkill's 256×3 at UTD 0.25–0.5 (BENCHMARKS "Env steps per second
-while SAC learns"): on 2 CPU cores the gradient step, not the simulator or the reward
+per env step as well as the 256×3 MLPs it replaced at UTD 0.25–0.5 (BENCHMARKS "Env steps
+per second while SAC learns"): on 2 CPU cores the gradient step, not the simulator or the reward
 service, sets a run's speed. ``--reward learned`` (the default) wraps the
 vector in :class:`~gordon_client.wrappers.LearnedRewardVector`: each step every sub-env's scene
 goes to the service in one ``Score`` call and the service's reward is what SAC learns
