@@ -61,7 +61,7 @@ def update_cost(nets: list[str], batch: int, steps: int = 200) -> None:
         action_space = gym.spaces.Box(-1.0, 1.0, (8,), np.float32)
 
         def reset(self, seed=None, options=None):
-            return np.zeros(35, np.float32), {}
+            return np.zeros(self.observation_space.shape, np.float32), {}
 
         def step(self, action):
             return self.observation_space.sample(), 0.0, False, False, {}
