@@ -91,6 +91,22 @@ def test_bundle_holds_one_model_per_subtask(place3, server3):
     assert [s.index for s in d.subtasks] == [0, 1, 2]
 
 
+def test_only_the_last_subtask_learns_from_failures(place3, server3):
+    """Failures may finish early subtasks, so those classifiers never see them; no failure
+    reaches the last subtask's goal (the task's), so its classifier and threshold do, and
+    it fires on no failure episode of any mode."""
+    subs = [s["training"]["metrics"] for s in place3["manifest"]["subtasks"]]
+    assert [m["failures"] for m in subs[:-1]] == [0] * (len(subs) - 1)
+    assert subs[-1]["failures"] > 0 and subs[-1]["rho"] is not None, subs[-1]
+    client = RewardClient(server3.target)
+    env = gym.make(PLACE3)
+    last = len(subs) - 1
+    for k, mode in enumerate(failure_modes(env.unwrapped)):
+        frames, _ = failure_episode(env, HELD_OUT[1] + 17 + k, "f", mode)
+        req = [dict(f, episode=f"last-{mode}", reset=(i == 0), subtask=last) for i, f in enumerate(frames)]
+        assert not any(r.goal for r in client.score("stub-place3", req)), mode
+
+
 def test_each_subtask_reward_rises_over_its_segment(server3):
     client = RewardClient(server3.target)
     env = gym.make(PLACE3)
@@ -106,6 +122,35 @@ def test_each_subtask_reward_rises_over_its_segment(server3):
             rewards = [r.reward - 5.0 * r.goal for r in client.score("stub-place3", req)][cuts[m] :]
             rho = spearman_with_time(rewards)
             assert rho >= 0.8, f"seed {seed} subtask {m}: Spearman {rho:.3f} over {len(seg)} frames"
+
+
+def test_a_pinned_subpolicy_is_paid_its_own_subtask_after_finishing_it(server3):
+    """Per-subtask training pins every frame (``LearnedReward(subtask=m)``): once the
+    service says subtask 0 is done, an unpinned episode is scored by subtask 1's model,
+    which starts far from its goal, so finishing would lower the reward; a pinned one stays
+    in subtask 0 and keeps being paid for it."""
+    seed, after = HELD_OUT[2], 20
+    runs: dict = {}
+    for pin in (None, 0):
+        env = LearnedReward(gym.make(PLACE3), server3.target, "stub-place3", subtask=pin, episode_prefix=f"pin-{pin}")
+        policy = ScriptedSubpolicy(env, 0, seed)
+        obs, info = env.reset(seed=seed)
+        policy.start()
+        infos, done_at = [info], None
+        while done_at is None or len(infos) <= done_at + after:
+            obs, _, term, trunc, info = env.step(policy(obs))
+            infos.append(info)
+            done_at = len(infos) - 1 if done_at is None and info["subtask_done"] else done_at
+            assert not (term or trunc), f"pin {pin}: the episode ended before {after} frames after subtask 0"
+        runs[pin] = (infos, done_at)
+        env.close()
+    (free, k), (pinned, k0) = runs[None], runs[0]
+    assert k == k0 and [i["scene"] for i in free] == [i["scene"] for i in pinned]  # the same episode
+    assert [i["learned_reward"] for i in free[: k + 1]] == [i["learned_reward"] for i in pinned[: k + 1]]
+    assert {i["subtask"] for i in free[k + 1 :]} == {1} and {i["subtask"] for i in pinned} == {0}
+    paid_free = np.mean([i["learned_reward"] for i in free[k + 1 :]])
+    paid_pinned = np.mean([i["learned_reward"] for i in pinned[k + 1 :]])
+    assert paid_pinned > paid_free + 0.5, (paid_pinned, paid_free)
 
 
 def stream_episode(client: RewardClient, frames: list[dict], episode: str) -> list:

@@ -63,8 +63,11 @@ class _ScoredByService:
         episode_prefix: str | None,
         subtask: int | None = None,
     ) -> None:
-        #: Subtask every episode starts in (per-subtask training); None: the service's (0).
-        self.start_subtask = subtask
+        #: Subtask every frame is pinned to (per-subtask training: a subpolicy is paid its own
+        #: subtask's reward, also after the service says that subtask is done, not the next
+        #: subtask's, which starts far from its goal and would punish finishing); None: the
+        #: service's progression, from subtask 0.
+        self.subtask = subtask
         self.client: Scorer = RewardClient(target) if isinstance(target, str) else target
         self.task = task
         self.scene_fn = scene_fn
@@ -111,8 +114,8 @@ class LearnedReward(_ScoredByService, gym.Wrapper):
 
     def _score(self, info: dict[str, Any], *, reset: bool, end: bool) -> Result:
         frame = {"episode": self._episode, "step": self._step, "objects": self.scene_fn(info), "reset": reset, "end": end}
-        if reset and self.start_subtask is not None:
-            frame["subtask"] = self.start_subtask
+        if self.subtask is not None:
+            frame["subtask"] = self.subtask
         return _check(self.client.score(self.task, [frame])[0])
 
     @staticmethod
@@ -181,8 +184,7 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
     def _row(self, i: int, source: dict[str, Any], *, reset: bool, end: bool) -> _Row:
         """Sub-env ``i``'s frame now (its current episode and step), from ``source``: the
         step's infos, or ``final_info`` for an ending sub-env's last frame."""
-        subtask = self.start_subtask if reset else None
-        return _Row(self._episode[i], int(self._step[i]), i, source, reset, end, subtask)
+        return _Row(self._episode[i], int(self._step[i]), i, source, reset, end, self.subtask)
 
     def _score_rows(self, rows: list[_Row]) -> list[Result]:
         encoded = self._encoded(rows)

@@ -105,9 +105,10 @@ struct Stage<'s, 'a> {
     label: &'s str,
     train: &'s [Segment<'a>],
     val: &'s [Segment<'a>],
-    /// Negatives for `τ_c` and ρ (none for subtasks: failures may complete early ones).
+    /// Negatives for `τ_c` and ρ (none for subtasks but the last: failures may complete
+    /// early ones).
     failures: &'s [&'a Episode],
-    /// Negatives the goal classifier trains on (none for subtasks, as above).
+    /// Negatives the goal classifier trains on (as `failures`).
     classifier_failures: &'s [&'a Episode],
     spec: &'s SceneSpec,
     cfg: &'s TrainConfig,
@@ -423,13 +424,21 @@ fn fit_subtask_models(
             let tr: Vec<Segment> = train_cuts.iter().map(|c| c[k]).collect();
             let va: Vec<Segment> = val_cuts.iter().map(|c| c[k]).collect();
             let label = format!("subtask-{k}");
+            // Failures may legitimately complete early subtasks: not negatives there. The
+            // last subtask's goal is the task's, which no failure reaches: without them its
+            // classifier only ever saw segment starts as negatives, and fired on the
+            // interrupted and misplaced ends its subpolicy would learn to reach.
+            let last = k + 1 == m;
             let stage = Stage {
                 label: &label,
                 train: &tr,
                 val: &va,
-                // Failures may legitimately complete early subtasks: not negatives here.
-                failures: &[],
-                classifier_failures: &[],
+                failures: if last { &split.failures } else { &[] },
+                classifier_failures: if last {
+                    &split.classifier_failures
+                } else {
+                    &[]
+                },
                 spec: &split.spec,
                 cfg,
                 steps: cfg.subtask_steps.unwrap_or(cfg.steps),
