@@ -13,7 +13,11 @@ Per task, each stage resumable (skipped when its output exists):
    ``models/maniskill-progress.train.json``; PickCube-v1: ``models/maniskill-grip.train.json``,
    the same with the approach term's grip part) → ``models/<task>/<version>/``;
 5. ``gordon eval --model … --negatives …`` (ours, robot included, GraphIRL-style, or the
-   ``--variants`` asked for; clean and with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``.
+   ``--variants`` asked for; clean and with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``;
+6. StackCube-v1 also: ``gordon train --subtasks auto`` with ``models/maniskill-subtasks.train.json``
+   → ``models/<task>-subtasks/<version>/`` (the sequential executor's per-subtask models),
+   checked against the same fresh episodes and negatives by
+   ``gordon_client.maniskill.subtask_eval`` → ``subtasks-eval.json`` and ``.txt`` beside it.
 
 A task whose latest bundle was trained with the config file as it reads now (copied beside
 the bundle as ``train-config.json``) on the same demos (their SHA-256 in
@@ -29,7 +33,9 @@ import json
 import os
 import pathlib
 import shutil
+import subprocess
 import sys
+import tempfile
 import time
 
 from stages import PY, collect, last_json, log, run
@@ -45,6 +51,11 @@ TASK_CONFIGS = {
     "PushCube-v1": ROOT / "models" / "maniskill-progress.train.json",
     "PickCube-v1": ROOT / "models" / "maniskill-grip.train.json",
 }
+#: Long-horizon tasks that also get a subtask bundle (`models/<task>-subtasks/<version>/`,
+#: `gordon train --subtasks auto`) for the sequential executor's chain: the base config with
+#: the approach term's grip part, since the first subtask ends at the grasp, which the
+#: masked graph barely sees.
+SUBTASK_CONFIGS = {"StackCube-v1": ROOT / "models" / "maniskill-subtasks.train.json"}
 TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
 CONFIG_COPY = "train-config.json"
 #: Beside each bundle: the digest of the demos it was trained on (a new solution or seed
@@ -98,10 +109,10 @@ def current(model: pathlib.Path | None, config: pathlib.Path, demos: pathlib.Pat
     return same_config and json.loads((model / DATA_COPY).read_text()) == data_record(demos)
 
 
-def train(task: str, demos: pathlib.Path, config: pathlib.Path) -> pathlib.Path:
+def train(task: str, demos: pathlib.Path, config: pathlib.Path, *extra: str) -> pathlib.Path:
     found = bundle(task)
     if not current(found, config, demos):
-        out = run(GORDON, "train", "--demos", demos, "--task", task, "--out", ROOT / "models" / task, "--config", config)
+        out = run(GORDON, "train", "--demos", demos, "--task", task, "--out", ROOT / "models" / task, "--config", config, *extra)
         found = pathlib.Path(last_json(out)["bundle"])
         shutil.copyfile(config, found / CONFIG_COPY)
         (found / DATA_COPY).write_text(json.dumps(data_record(demos), indent=2) + "\n")
@@ -117,6 +128,21 @@ def evaluate(
         args = ["eval", "--model", model, "--demos", demos, "--val", fresh, "--negatives", negs, "--config", config, "--out", report]
         args += ["--variants", ",".join(variants)]
         run(GORDON, *args, capture=model / "eval.txt")
+    return json.loads(report.read_text())
+
+
+def evaluate_subtasks(model: pathlib.Path, fresh: pathlib.Path, negs: pathlib.Path) -> dict:
+    """``gordon_client.maniskill.subtask_eval`` on a subtask bundle, served alone on loopback
+    → ``subtasks-eval.json`` and ``subtasks-eval.txt`` beside it."""
+    report = model / "subtasks-eval.json"
+    if not report.exists():
+        from gordon_client.server import launch_server
+
+        with tempfile.TemporaryDirectory() as tmp:
+            shutil.copytree(model, pathlib.Path(tmp) / model.parent.name / model.name)
+            with launch_server(GORDON, tmp, stderr=subprocess.DEVNULL) as server:
+                run(PY, "-m", "gordon_client.maniskill.subtask_eval", "--server", server.target, "--task", model.parent.name,
+                    "--val", fresh, "--negatives", negs, "--out", report, capture=model / "subtasks-eval.txt")  # fmt: skip
     return json.loads(report.read_text())
 
 
@@ -147,6 +173,11 @@ def main() -> int:
         model = train(task, demos, config)
         evaluate(model, demos, fresh, negs, config, a.variants)
         log(f"{env_id}: {model.relative_to(ROOT)} in {time.perf_counter() - t0:.0f} s")
+        if env_id in SUBTASK_CONFIGS:
+            t0 = time.perf_counter()
+            chain = train(f"{task}-subtasks", demos, SUBTASK_CONFIGS[env_id], "--subtasks", "auto")
+            evaluate_subtasks(chain, fresh, negs)
+            log(f"{env_id}: {chain.relative_to(ROOT)} in {time.perf_counter() - t0:.0f} s")
     return 0
 
 

@@ -8,6 +8,7 @@ scripts/setup-maniskill.sh (CI runs it)."""
 from __future__ import annotations
 
 import json
+import pathlib
 import subprocess
 import sys
 
@@ -15,12 +16,13 @@ import pytest
 
 pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/setup-maniskill.sh")
 
-from conftest import ROOT, gordon, train
+from conftest import ROOT, gordon, serve, train
 
 pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
 
 ENV = "StackCube-v1"
 TASK = "stackcube"
+SUBTASKS = "stackcube-subtasks"
 KINDS = ["wrong_order", "lift_hold", "arm_only"]
 #: Encoder steps of the CI model (the shipped config trains 1500).
 STEPS = 600
@@ -31,7 +33,7 @@ def run_module(module: str, *args: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def report(tmp_path_factory) -> dict:
+def data(tmp_path_factory) -> dict:
     base = tmp_path_factory.mktemp("maniskill-reward")
     demos, fresh, negs = base / "demos", base / "fresh", base / "negatives"
     run_module("gordon_client.maniskill.collect", "--env", ENV, "--episodes", "10", "--failures", "3", "--out", str(demos), "--no-progress")
@@ -62,10 +64,21 @@ def report(tmp_path_factory) -> dict:
         "--out",
         str(negs),
     )
-    config = json.loads((ROOT / "models" / "maniskill.train.json").read_text())
-    config["steps"] = STEPS
-    (base / "config.json").write_text(json.dumps(config))
-    summary = train(demos, base / "models" / TASK, TASK, base / "config.json")
+    return {"base": base, "demos": demos, "fresh": fresh, "negatives": negs}
+
+
+def shortened(config: str, out: pathlib.Path) -> pathlib.Path:
+    """A shipped config with the CI model's encoder steps."""
+    cfg = json.loads((ROOT / "models" / config).read_text())
+    cfg["steps"] = STEPS
+    out.write_text(json.dumps(cfg))
+    return out
+
+
+@pytest.fixture(scope="module")
+def report(data) -> dict:
+    base, demos, fresh, negs = data["base"], data["demos"], data["fresh"], data["negatives"]
+    summary = train(demos, base / "models" / TASK, TASK, shortened("maniskill.train.json", base / "config.json"))
     out = base / "eval.json"
     gordon(
         "eval", "--model", summary["bundle"], "--demos", str(demos), "--val", str(fresh),
@@ -84,3 +97,37 @@ def test_goal_bonus_fires_on_fresh_successes_and_never_on_the_wrong_order(report
     fresh = report["fresh"]["clean"]
     assert fresh["goal_fires_episodes"] == 1.0, f"bonus fired at the end of {fresh['goal_fires_episodes']:.2f} of fresh successes"
     assert report["kinds"]["wrong_order"]["clean"]["goal_fp"] == 0.0
+
+
+@pytest.fixture(scope="module")
+def subtask_report(data) -> dict:
+    """The shipped subtask config (CI's encoder steps) on the same demos, served, and
+    ``subtask_eval`` on the same fresh episodes and negatives."""
+    base = data["base"]
+    models = base / "models-subtasks"
+    config = shortened("maniskill-subtasks.train.json", base / "subtasks.json")
+    summary = train(data["demos"], models / SUBTASKS, SUBTASKS, config, "--subtasks", "auto")
+    assert summary["subtasks"] == 2, summary  # reach and grasp, then stack
+    out = base / "subtasks-eval.json"
+    with serve(models) as s:
+        run_module(
+            "gordon_client.maniskill.subtask_eval", "--server", s.target, "--task", SUBTASKS,
+            "--val", str(data["fresh"]), "--negatives", str(data["negatives"]), "--out", str(out),
+        )  # fmt: skip
+    return json.loads(out.read_text())["kinds"]
+
+
+def test_subtask_models_switch_at_the_grasp_and_finish_only_on_the_stack(subtask_report):
+    """What a chain needs from its per-subtask models: the executor's switch comes where
+    cube A is in hand on fresh successes and never while the arm moves alone or when the
+    other cube is the one picked up; the task is done (and the last subtask's goal fires at
+    the end) on fresh successes, never on a cube lifted and held or the arm moving alone;
+    the last subtask's reward ends successes closer than either."""
+    fresh, kinds = subtask_report["fresh"], subtask_report
+    assert fresh["switch"]["0"]["rate"] >= 0.75 and fresh["switch"]["0"]["stages"]["is_cubeA_grasped"] >= 0.9, fresh["switch"]
+    assert kinds["arm_only"]["switch"]["0"]["rate"] == 0.0 and kinds["wrong_order"]["switch"]["0"]["rate"] == 0.0
+    assert fresh["last_goal_final"] >= 0.75 and fresh["task_done"] >= 0.75, fresh
+    for kind in ("lift_hold", "arm_only"):
+        assert kinds[kind]["task_done"] == 0.0 and kinds[kind]["last_goal_final"] == 0.0, (kind, kinds[kind])
+        assert kinds[kind]["last_end_win"] >= 0.9, (kind, kinds[kind])
+    assert kinds["arm_only"]["last_goal_ever"] == 0.0, kinds["arm_only"]

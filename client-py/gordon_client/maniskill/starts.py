@@ -20,14 +20,19 @@ from ..client import RewardClient
 from .scene import as_numpy
 
 
-def read_demos(demos: pathlib.Path) -> dict[str, list[dict[str, Any]]]:
-    """Successful demos of a collection directory: episode id → frames, in order."""
+def read_episodes(path: pathlib.Path) -> dict[str, list[dict[str, Any]]]:
+    """A dataset ``.jsonl``'s episodes: episode id → frames, in order."""
     episodes: dict[str, list[dict[str, Any]]] = collections.OrderedDict()
-    with (demos / "demos.jsonl").open() as f:
+    with path.open() as f:
         for line in f:
             fr = json.loads(line)
             episodes.setdefault(fr["episode"], []).append(fr)
     return episodes
+
+
+def read_demos(demos: pathlib.Path) -> dict[str, list[dict[str, Any]]]:
+    """Successful demos of a collection directory: episode id → frames, in order."""
+    return read_episodes(demos / "demos.jsonl")
 
 
 def subtask_boundaries(client: RewardClient, task: str, demos: pathlib.Path) -> dict[str, list[int]]:

@@ -26,7 +26,9 @@ per step (the served reward's with ``--reward learned``).
 
 Long-horizon tasks with subtask bundles: ``--subtask M --demos DIR`` trains subpolicy M
 from the demos' simulator states at the discovered end of subtask M − 1 (robot joints
-perturbed), rewarded by subtask M's model; compose the subpolicies with
+perturbed), every frame rewarded by subtask M's model (``--start-task T --task F``: the
+start states from subtask bundle T's boundaries, the frames scored by task F, e.g. the
+full-task model for the last subpolicy); compose the subpolicies with
 ``python -m gordon_client.maniskill.evaluate --policy P0 --policy P1 ...``.
 """
 
@@ -77,6 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--subtask", type=int, help="train subpolicy M (needs --demos and a subtask bundle)")
     p.add_argument("--demos", type=pathlib.Path, help="demo collection (demos.jsonl + states.npz) for subtask start states")
     p.add_argument(
+        "--start-task",
+        help="served subtask task whose boundaries give --subtask's start states (default --task); with another task, "
+        "frames are scored by --task unpinned (e.g. the full-task model paying the last subpolicy)",
+    )
+    p.add_argument(
         "--ignore-terminations",
         action="store_true",
         help="training episodes run to --max-episode-steps after success (ManiSkill's SAC baselines; evaluation still ends on success)",
@@ -107,12 +114,13 @@ def main(argv: list[str] | None = None) -> int:
         if session.client is not None and a.subtask is not None:
             from .starts import subtask_start_states
 
-            env_kwargs["start_states"] = subtask_start_states(session.client, task, a.demos, a.subtask)
+            env_kwargs["start_states"] = subtask_start_states(session.client, a.start_task or task, a.demos, a.subtask)
             env_kwargs["qpos_noise"] = a.qpos_noise
             print(f"subtask {a.subtask}: {len(env_kwargs['start_states'])} start states from {a.demos}", flush=True)
         # A resumed run's new episodes get new ids (the server forgot the cut-off ones).
         prefix = f"sac-{a.seed}" if resume is None else f"sac-{a.seed}-r{resume.env_steps}"
-        vec = session.wrap(make_vector_env(a.env, a.num_envs, **env_kwargs), subtask=a.subtask, episode_prefix=prefix)
+        pin = a.subtask if a.start_task in (None, task) else None
+        vec = session.wrap(make_vector_env(a.env, a.num_envs, **env_kwargs), subtask=pin, episode_prefix=prefix)
         env = SB3VecEnv(vec)
         try:
             env.seed(a.seed if resume is None else a.seed + resume.env_steps)
@@ -165,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
             "task": task,
             "reward": a.reward,
             "subtask": a.subtask,
+            "start_task": a.start_task,
             "seed": a.seed,
             "ignore_terminations": a.ignore_terminations,
             "num_envs": a.num_envs,

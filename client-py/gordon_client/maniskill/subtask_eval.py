@@ -1,0 +1,124 @@
+"""A subtask bundle against fresh successes and the negatives (issue: the per-subtask models
+must pass the same negatives as the full-task ones before a chain can use them).
+
+    python -m gordon_client.maniskill.subtask_eval --server 127.0.0.1:50051 --task stackcube-subtasks \\
+        --val work/stackcube/fresh --negatives work/stackcube/negatives --out subtasks-eval.json
+
+Each episode is streamed to the service twice. Unpinned, as the sequential executor sees it:
+in how many episodes each subtask is reported done (the executor's switches), which of the
+simulator's stage predicates hold on the frame of each switch (a switch is right when the
+subtask's stage holds there), and whether the task is reported done. Pinned to the last
+subtask (as its subpolicy is paid): whether its goal fires on the last 3 % of the frames
+and ever, and ``end_win``, the fraction of (fresh success, episode) pairs whose final frame
+is closer to the last subtask's goal embedding. On the fresh successes these are recall; on
+a negative kind, false positives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import sys
+import uuid
+from typing import Any
+
+import numpy as np
+
+from ..client import RewardClient
+from .starts import read_episodes
+
+#: Share of an episode's last frames on which a goal counts as recalled (as ``gordon eval``).
+FINAL_FRACTION = 0.03
+
+
+def stream(client: RewardClient, task: str, frames: list[dict[str, Any]], episode: str, subtask: int | None) -> list[Any]:
+    pin = {} if subtask is None else {"subtask": subtask}
+    wire = [{"episode": episode, "step": f["step"], "objects": f["objects"], "reset": i == 0, **pin} for i, f in enumerate(frames)]
+    wire[-1]["end"] = True
+    results = client.score(task, wire)
+    bad = next((r.error for r in results if r.error), None)
+    if bad:
+        raise ValueError(f"episode {episode}: the service refused a frame: {bad}")
+    return results
+
+
+def episode_record(client: RewardClient, task: str, frames: list[dict[str, Any]], last: int, tag: str) -> dict[str, Any]:
+    free = stream(client, task, frames, f"{tag}-free", None)
+    pinned = stream(client, task, frames, f"{tag}-last", last)
+    switches = [(t, r.subtask) for t, r in enumerate(free) if r.subtask_done]
+    tail = max(1, math.ceil(FINAL_FRACTION * len(frames)))
+    return {
+        "done": sorted({m for _, m in switches}),
+        "stages_at_switch": {int(m): frames[t].get("stages", {}) for t, m in reversed(switches)},
+        "task_done": any(r.task_done for r in free),
+        "goal_final": any(r.goal for r in pinned[-tail:]),
+        "goal_ever": any(r.goal for r in pinned),
+        "final_distance": pinned[-1].distance,
+    }
+
+
+def summarise(records: list[dict[str, Any]], subtasks: int, success_distances: list[float]) -> dict[str, Any]:
+    n = len(records)
+    switch = {}
+    for m in range(subtasks):
+        at = [r["stages_at_switch"][m] for r in records if m in r["done"]]
+        names = sorted({k for s in at for k in s})
+        switch[m] = {"rate": len(at) / n, "stages": {k: float(np.mean([bool(s.get(k, False)) for s in at])) for k in names}}
+    wins = [s < r["final_distance"] for s in success_distances for r in records]
+    return {
+        "episodes": n,
+        "switch": switch,
+        "task_done": float(np.mean([r["task_done"] for r in records])),
+        "last_goal_final": float(np.mean([r["goal_final"] for r in records])),
+        "last_goal_ever": float(np.mean([r["goal_ever"] for r in records])),
+        "last_end_win": float(np.mean(wins)) if wins else None,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m gordon_client.maniskill.subtask_eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--server", required=True)
+    p.add_argument("--task", required=True, help="a served task with subtasks")
+    p.add_argument("--val", type=pathlib.Path, required=True, help="fresh collection: its demos.jsonl are the successes")
+    p.add_argument("--negatives", type=pathlib.Path, required=True, help="directory of <kind>.jsonl (gordon_client.maniskill.negatives)")
+    p.add_argument("--out", type=pathlib.Path)
+    a = p.parse_args(argv)
+    prefix = uuid.uuid4().hex[:8]
+    with RewardClient(a.server, resume=False) as client:
+        subtasks = len(client.describe(a.task).subtasks)
+        if subtasks < 2:
+            p.error(f"task {a.task!r} has {subtasks} subtasks: nothing to chain")
+        sets = {"fresh": a.val / "demos.jsonl"} | {f.stem: f for f in sorted(a.negatives.glob("*.jsonl"))}
+        records = {
+            name: [
+                episode_record(client, a.task, frames, subtasks - 1, f"se-{prefix}-{name}-{k}")
+                for k, frames in enumerate(read_episodes(path).values())
+            ]
+            for name, path in sets.items()
+        }
+    success = [r["final_distance"] for r in records["fresh"]]
+    report = {
+        "task": a.task,
+        "subtasks": subtasks,
+        "kinds": {name: summarise(recs, subtasks - 1, [] if name == "fresh" else success) for name, recs in records.items()},
+    }
+    print(
+        f"{'':14s}"
+        + "".join(f"{'switch ' + str(m):>10s}" for m in range(subtasks - 1))
+        + f"{'task_done':>11s}{'goal@end':>10s}{'goal ever':>11s}{'end_win':>9s}"
+    )
+    for name, s in report["kinds"].items():
+        cells = "".join(f"{s['switch'][m]['rate']:>10.2f}" for m in range(subtasks - 1))
+        win = "" if s["last_end_win"] is None else f"{s['last_end_win']:.2f}"
+        print(f"{name:14s}{cells}{s['task_done']:>11.2f}{s['last_goal_final']:>10.2f}{s['last_goal_ever']:>11.2f}{win:>9s}")
+    if a.out:
+        a.out.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
