@@ -507,3 +507,33 @@ def test_subtask_chain_on_the_simulator(stackcube, stackcube_subtasks):
         # Every frame was scored, the repositioning's included.
         assert c.frames_scored - before == 1 + steps + reposition.log[0][2]
         env.close()
+
+
+def test_last_subpolicy_paid_by_another_task_starts_at_the_subtask_boundaries(stackcube, stackcube_subtasks, tmp_path):
+    """``train_sac --subtask 1 --start-task SUBTASKS --task TASK``: the start states come
+    from the subtask bundle's boundaries, and every frame is scored by the full-task model,
+    unpinned (its one stage: subtask 0)."""
+    import shutil
+
+    models = tmp_path / "models"
+    shutil.copytree(stackcube["models"] / TASK, models / TASK)
+    shutil.copytree(stackcube_subtasks["models"] / SUBTASKS, models / SUBTASKS)
+    demos_dir = stackcube["demos"]
+    demo_frames = sum(len(f) for f in read_episodes(demos_dir / "demos.jsonl").values())
+    run = tmp_path / "sac-last"
+    with serve(models) as s:
+        res = run_module(
+            "gordon_client.maniskill.train_sac",
+            "--env", ENV, "--server", s.target, "--task", TASK, "--start-task", SUBTASKS, "--subtask", "1",
+            "--demos", str(demos_dir), "--steps", "60", "--num-envs", "2", "--learning-starts", "40", "--batch-size", "16",
+            "--max-episode-steps", "20", "--checkpoint-every", "0", "--out", str(run),
+        )  # fmt: skip
+        summary = json.loads(res.stdout.strip().splitlines()[-1])
+        to_full = s.metric(rf'gordon_frames_scored_total\{{task="{TASK}",version="[^"]+"\}}')
+        to_subtasks = s.metric(rf'gordon_frames_scored_total\{{task="{SUBTASKS}",version="[^"]+"\}}')
+    assert (summary["task"], summary["start_task"], summary["subtask"]) == (TASK, SUBTASKS, 1)
+    assert f"subtask 1: {len(read_episodes(demos_dir / 'demos.jsonl'))} start states" in res.stdout
+    # The demos were replayed once through the subtask bundle for the boundaries; every
+    # episode frame went to the full-task model (a pinned subtask 1 would be refused there).
+    assert to_subtasks == demo_frames
+    assert to_full == summary["env_steps"] + 2 + summary["episodes"] == summary["frames_scored"] - demo_frames
