@@ -426,8 +426,8 @@ fn fit_subtask_models(
             let label = format!("subtask-{k}");
             // Failures may legitimately complete early subtasks: not negatives there. The
             // last subtask's goal is the task's, which no failure reaches: without them its
-            // classifier only ever saw segment starts as negatives, and fired on the
-            // interrupted and misplaced ends its subpolicy would learn to reach.
+            // classifier only ever saw segment starts as negatives, and fired on cubes
+            // lifted, hovering or put down beside the target (StackCube, BENCHMARKS).
             let last = k + 1 == m;
             let stage = Stage {
                 label: &label,
