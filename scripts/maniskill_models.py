@@ -62,7 +62,7 @@ CONFIG_COPY = "train-config.json"
 #: range makes new demos, and the bundle is then stale whatever its config says).
 DATA_COPY = "train-data.json"
 VARIANTS = ["ours", "robot", "graphirl"]
-KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal,hover,near_miss"
+KINDS = "wrong_order,misplaced,lift_hold,arm_only,interrupted,wrong_goal,hover,near_miss,beside"
 TRAIN_SEED, FRESH_SEED, NEGATIVE_SEED = 0, 200_000, 500_000
 
 

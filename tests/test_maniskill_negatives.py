@@ -17,7 +17,7 @@ pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
 
 ENV = "StackCube-v1"
 FIRST = ["wrong_order", "lift_hold", "arm_only", "misplaced"]
-LATER = ["hover", "near_miss"]  # recorded by a second run into the same directory
+LATER = ["hover", "near_miss", "beside"]  # recorded by a second run into the same directory
 KINDS = FIRST + LATER
 SEED = 500_000
 H = 0.02  # StackCube's cube half size
@@ -145,6 +145,17 @@ def test_near_miss_puts_cube_a_down_just_beside_b(negatives):
         assert abs(a[2] - H) < 0.005, ep  # on the table
         assert lo - 0.008 <= np.linalg.norm((a - b)[:2]) - 2 * H <= hi + 0.008, (ep, a - b)
         assert not last["stages"]["is_cubeA_grasped"], ep
+
+
+def test_beside_holds_cube_a_level_with_bs_top_just_off_its_side(negatives):
+    from gordon_client.maniskill.negatives import BESIDE_GAP, BESIDE_HEIGHT
+
+    for ep, frames in negatives["kinds"]["beside"].items():
+        last = frames[-1]
+        assert last["stages"]["is_cubeA_grasped"] and not last["stages"]["is_cubeA_on_cubeB"], ep
+        a, b = center(last, "cubeA"), center(last, "cubeB")
+        assert BESIDE_GAP[0] - 0.005 <= np.linalg.norm((a - b)[:2]) - 2 * H <= BESIDE_GAP[1] + 0.008, (ep, a - b)
+        assert BESIDE_HEIGHT[0] - 0.005 <= (a - b)[2] - 2 * H <= BESIDE_HEIGHT[1] + 0.005, (ep, a - b)
 
 
 def test_a_wrong_goal_carry_is_kept_clear_of_the_goal():

@@ -33,6 +33,10 @@ Kinds:
   StackCube: cubeA put down on the table 1–3 cm from cubeB; PickCube: carried to 4–6 cm
   from the goal (success: within 2.5 cm). Where a goal classifier's boundary is vague, SAC
   stops there (PushCube: just outside the disc's near edge).
+- ``beside`` (tasks whose success rests the object on another one: StackCube): the object
+  grasped and held level with where success rests it, beside the target, its side
+  0.5–2.5 cm from the target's (:data:`BESIDE_GAP`). Where SAC's last StackCube
+  subpolicy held cubeA, paid by both goal classifiers.
 
 Episode ``i`` of a kind uses seed ``seed + i`` and has id ``<kind>-<seed:06d>``. Every
 episode is padded, holding the last action (the arm still), to ``--length`` frames (default:
@@ -64,7 +68,7 @@ from .collect import DemoRecorder, attempt, interrupted, make_demo_env, solution
 from .scene import SceneExtractor
 from .solutions import MAX_PLAN_STEPS
 
-KINDS = ("wrong_order", "misplaced", "lift_hold", "arm_only", "interrupted", "wrong_goal", "hover", "near_miss")
+KINDS = ("wrong_order", "misplaced", "lift_hold", "arm_only", "interrupted", "wrong_goal", "hover", "near_miss", "beside")
 
 #: Mean frames of a successful solution demo (reset frame included), measured with
 #: collect.py's recorder over seeds 500000–500002 (``--length auto`` measures again).
@@ -147,6 +151,8 @@ def kind_applies(env_id: str, kind: str) -> str:
         return "an insertion's near miss is the aligned, uninserted pose: interrupted covers it"
     if kind == "hover" and spec.hover is None:
         return "the task's success does not rest the object on one place"
+    if kind == "beside" and spec.hover != "target":
+        return "the task's success does not rest the object on another one"
     if kind == "interrupted" and env_id not in solutions():
         return "no motion-planning solution to interrupt"
     return ""
@@ -458,21 +464,46 @@ def _rest_place(s: Script, spec: Task) -> np.ndarray:
     return np.array([goal[0], goal[1], _table_z(s, m)])
 
 
+def _carry_and_hold(s: Script, m: str, at: np.ndarray, where: str) -> None:
+    """Carry the lifted ``m`` in short legs to 3 cm over ``at``, then hold it at ``at``."""
+    over = np.array([at[0], at[1], max(s.pos(m)[2], at[2] + 0.03)])
+    start = s.pos(m)
+    legs = max(1, int(np.ceil(np.linalg.norm(over - start) / HOVER_LEG)))
+    for k in range(1, legs + 1):  # short screw motions: one long one exceeds MAX_PLAN_STEPS
+        s.carry_to(m, start + (over - start) * k / legs, f"carry {m} ({where})")
+    s.carry_to(m, at, f"hold {m} {where}")
+
+
+def _robot_side(s: Script, dist: tuple[float, float]) -> np.ndarray:
+    """A horizontal offset on the robot's side, its length drawn from ``dist`` (PushCube's
+    goal lies up to 0.3 m out, at the edge of a top-down grasp's reach)."""
+    a, r = s.rng.uniform(np.pi / 2, 3 * np.pi / 2), s.rng.uniform(*dist)
+    return np.array([r * np.cos(a), r * np.sin(a), 0.0])
+
+
 def hover(s: Script, spec: Task, i: int) -> None:
     m = spec.mover
     s.pick(m)
     s.shift(np.array([0, 0, spec.lift]), f"lift {m}")
     place = _rest_place(s, spec)
-    # On the robot's side of the place: PushCube's goal lies up to 0.3 m out, at the edge of
-    # a top-down grasp's reach.
-    a, r = s.rng.uniform(np.pi / 2, 3 * np.pi / 2), s.rng.uniform(0, HOVER_OFFSET[cast(str, spec.hover)])
-    above = place + np.array([r * np.cos(a), r * np.sin(a), s.rng.uniform(*HOVER_RANGE)])
-    over = np.array([above[0], above[1], max(s.pos(m)[2], above[2] + 0.03)])
-    start = s.pos(m)
-    legs = max(1, int(np.ceil(np.linalg.norm(over - start) / HOVER_LEG)))
-    for k in range(1, legs + 1):  # short screw motions: one long one exceeds MAX_PLAN_STEPS
-        s.carry_to(m, start + (over - start) * k / legs, f"carry {m} over its place")
-    s.carry_to(m, above, f"hold {m} above its place")
+    offset = _robot_side(s, (0.0, HOVER_OFFSET[cast(str, spec.hover)]))
+    _carry_and_hold(s, m, place + offset + np.array([0, 0, s.rng.uniform(*HOVER_RANGE)]), "above its place")
+
+
+#: ``beside`` (tasks that rest the object on another one): the gap (m) between the held
+#: object's side and the target's, and the held centre's height relative to where success
+#: rests it. SAC's last StackCube subpolicy held cubeA there (4–6.4 cm from cubeB's centre,
+#: level with its top) and both goal classifiers paid it (BENCHMARKS, the StackCube chain).
+BESIDE_GAP = (0.005, 0.025)
+BESIDE_HEIGHT = (-0.01, 0.005)
+
+
+def beside(s: Script, spec: Task, i: int) -> None:
+    m, w = spec.mover, 2 * float(_np(s.u.cube_half_size)[0])
+    s.pick(m)
+    s.shift(np.array([0, 0, spec.lift]), f"lift {m}")
+    offset = _robot_side(s, (w + BESIDE_GAP[0], w + BESIDE_GAP[1])) + np.array([0, 0, s.rng.uniform(*BESIDE_HEIGHT)])
+    _carry_and_hold(s, m, _rest_place(s, spec) + offset, f"beside {spec.target}")
 
 
 #: ``near_miss`` per task style: how far outside the success region the object ends (m):
@@ -621,6 +652,15 @@ def check(s: Script, spec: Task, kind: str, i: int) -> str:
             return f"{spec.mover} {np.linalg.norm(off[:2]):.3f} m off its place"
         if not HOVER_RANGE[0] - 0.003 <= off[2] <= HOVER_RANGE[1] + 0.005:
             return f"{spec.mover} {off[2]:.3f} m above its place"
+    elif kind == "beside":
+        if not s.grasped(spec.mover):
+            return f"{spec.mover} not grasped at the end"
+        off = s.pos(spec.mover) - _rest_place(s, spec)
+        gap = float(np.linalg.norm(off[:2])) - 2 * float(_np(u.cube_half_size)[0])
+        if not BESIDE_GAP[0] - 0.005 <= gap <= BESIDE_GAP[1] + 0.008:
+            return f"{spec.mover} {gap:.3f} m from {spec.target}'s side"
+        if not BESIDE_HEIGHT[0] - 0.005 <= off[2] <= BESIDE_HEIGHT[1] + 0.005:
+            return f"{spec.mover} {off[2]:.3f} m above where it would rest"
     elif kind == "wrong_goal":
         if any(fr["success"] or fr["stages"].get("is_obj_placed") for fr in frames):
             return "passed through the goal"
@@ -660,6 +700,7 @@ def episode(env: DemoRecorder, env_id: str, kind: str, seed: int, i: int, length
             "wrong_goal": wrong_goal,
             "hover": hover,
             "near_miss": near_miss,
+            "beside": beside,
         }.get(kind, arm_only)
         try:
             fn(s, spec, i, length) if kind == "arm_only" else fn(s, spec, i)
