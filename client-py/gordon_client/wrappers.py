@@ -43,7 +43,6 @@ class _Row:
     source: dict[str, Any]
     reset: bool
     end: bool
-    subtask: int | None
 
     @property
     def scene(self) -> Any | None:
@@ -184,7 +183,7 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
     def _row(self, i: int, source: dict[str, Any], *, reset: bool, end: bool) -> _Row:
         """Sub-env ``i``'s frame now (its current episode and step), from ``source``: the
         step's infos, or ``final_info`` for an ending sub-env's last frame."""
-        return _Row(self._episode[i], int(self._step[i]), i, source, reset, end, self.subtask)
+        return _Row(self._episode[i], int(self._step[i]), i, source, reset, end)
 
     def _score_rows(self, rows: list[_Row]) -> list[Result]:
         encoded = self._encoded(rows)
@@ -198,8 +197,8 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
                 "vector infos have no 'scene' (or final_info['scene'] for an ended sub-env): pass scene_fn= or use envs that publish it"
             )
         frame = {"episode": r.episode, "step": r.step, "objects": self.scene_fn({"scene": scene}), "reset": r.reset, "end": r.end}
-        if r.subtask is not None:
-            frame["subtask"] = r.subtask
+        if self.subtask is not None:
+            frame["subtask"] = self.subtask
         return frame
 
     def _encoded(self, rows: list[_Row]) -> EncodedFrames | None:
@@ -226,7 +225,7 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
             *arrays,
             resets=[r.reset for r in rows],
             ends=[r.end for r in rows],
-            subtasks=[r.subtask for r in rows],
+            subtasks=[self.subtask] * len(rows),
         )
 
     def _encoder_for(self, key: int, row: _Row) -> FrameEncoder | None:

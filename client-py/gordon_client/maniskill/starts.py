@@ -35,18 +35,27 @@ def read_demos(demos: pathlib.Path) -> dict[str, list[dict[str, Any]]]:
     return read_episodes(demos / "demos.jsonl")
 
 
+def score_episode(
+    client: RewardClient, task: str, frames: list[dict[str, Any]], episode: str, *, subtask: int | None = None, label: str
+) -> list[Any]:
+    """A recorded episode's frames scored as one fresh episode ``episode`` (every frame
+    pinned to ``subtask`` when given); a refused frame raises, naming ``label``."""
+    pin = {} if subtask is None else {"subtask": subtask}
+    wire = [{"episode": episode, "step": fr["step"], "objects": fr["objects"], "reset": i == 0, **pin} for i, fr in enumerate(frames)]
+    wire[-1]["end"] = True
+    results = client.score(task, wire)
+    bad = next((r.error for r in results if r.error), None)
+    if bad:
+        raise ValueError(f"{label}: the service refused a frame: {bad}")
+    return results
+
+
 def subtask_boundaries(client: RewardClient, task: str, demos: pathlib.Path) -> dict[str, list[int]]:
     """Per demo: the frame indices at which the service says each subtask ended."""
     prefix = uuid.uuid4().hex[:8]
     out: dict[str, list[int]] = {}
     for ep, frames in read_demos(demos).items():
-        eid = f"starts-{prefix}-{ep}"
-        wire = [{"episode": eid, "step": fr["step"], "objects": fr["objects"], "reset": i == 0} for i, fr in enumerate(frames)]
-        wire[-1]["end"] = True
-        results = client.score(task, wire)
-        bad = next((r.error for r in results if r.error), None)
-        if bad:
-            raise ValueError(f"demo {ep}: the service refused a frame: {bad}")
+        results = score_episode(client, task, frames, f"starts-{prefix}-{ep}", label=f"demo {ep}")
         out[ep] = [t for t, r in enumerate(results) if r.subtask_done]
     return out
 

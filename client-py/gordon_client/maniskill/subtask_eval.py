@@ -27,26 +27,15 @@ from typing import Any
 import numpy as np
 
 from ..client import RewardClient
-from .starts import read_episodes
+from .starts import read_episodes, score_episode
 
 #: Share of an episode's last frames on which a goal counts as recalled (as ``gordon eval``).
 FINAL_FRACTION = 0.03
 
 
-def stream(client: RewardClient, task: str, frames: list[dict[str, Any]], episode: str, subtask: int | None) -> list[Any]:
-    pin = {} if subtask is None else {"subtask": subtask}
-    wire = [{"episode": episode, "step": f["step"], "objects": f["objects"], "reset": i == 0, **pin} for i, f in enumerate(frames)]
-    wire[-1]["end"] = True
-    results = client.score(task, wire)
-    bad = next((r.error for r in results if r.error), None)
-    if bad:
-        raise ValueError(f"episode {episode}: the service refused a frame: {bad}")
-    return results
-
-
 def episode_record(client: RewardClient, task: str, frames: list[dict[str, Any]], last: int, tag: str) -> dict[str, Any]:
-    free = stream(client, task, frames, f"{tag}-free", None)
-    pinned = stream(client, task, frames, f"{tag}-last", last)
+    free = score_episode(client, task, frames, f"{tag}-free", label=f"episode {tag}-free")
+    pinned = score_episode(client, task, frames, f"{tag}-last", subtask=last, label=f"episode {tag}-last")
     switches = [(t, r.subtask) for t, r in enumerate(free) if r.subtask_done]
     tail = max(1, math.ceil(FINAL_FRACTION * len(frames)))
     return {
