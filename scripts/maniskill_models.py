@@ -44,10 +44,14 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 GORDON = pathlib.Path(os.environ.get("GORDON_BIN", ROOT / "target" / "release" / "gordon"))
 CONFIG = ROOT / "models" / "maniskill.train.json"
 # Where the target is a region (PushCube's 10 cm disc), the displaced-goal encoder term;
-# on StackCube it flattens the reward's rise over the demo (BENCHMARKS), so it is per task.
+# at PushCube's margin it flattens StackCube's rise over the demo (BENCHMARKS), so it is per task.
 # PickCube adds the approach term's grip part: without it the masked reward pays nothing
 # for the grasp; on PushCube, at w = 1, SAC's success fell after 10^5 steps (BENCHMARKS).
+# StackCube takes the same term at half PushCube's margin, near displaced goals (3.5 cm and
+# more from cubeB, just past where success ends) and raised ones: its goal classifier fired
+# on cubeA held beside or over cubeB (BENCHMARKS, "StackCube: cube A held beside cube B").
 TASK_CONFIGS = {
+    "StackCube-v1": ROOT / "models" / "maniskill-stack.train.json",
     "PushCube-v1": ROOT / "models" / "maniskill-progress.train.json",
     "PickCube-v1": ROOT / "models" / "maniskill-grip.train.json",
 }
