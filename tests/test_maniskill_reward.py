@@ -1,14 +1,13 @@
 """The reward's optimum is the task, on the real simulator (StackCube-v1): a small model
-trained with the shipped ManiSkill config on a few motion-planned demos ranks fresh
+trained with the shipped StackCube config on 25 motion-planned demos ranks fresh
 successes (seeds it never saw) above the negatives a learning policy produces — the wrong
-stacking order, the cube lifted and held, the arm moving alone — and its goal bonus fires
-on the successes' last frames and never on a wrong-order stack. Needs
-scripts/setup-maniskill.sh (CI runs it)."""
+stacking order, the cube lifted and held, the arm moving alone, cube A held beside cube B
+— and its goal bonus fires on the successes' last frames and never on a wrong-order stack
+or a cube held beside the other. Needs scripts/setup-maniskill.sh (CI runs it)."""
 
 from __future__ import annotations
 
 import json
-import pathlib
 import subprocess
 import sys
 
@@ -23,9 +22,13 @@ pytestmark = pytest.mark.slow  # the ManiSkill3 simulator
 ENV = "StackCube-v1"
 TASK = "stackcube"
 SUBTASKS = "stackcube-subtasks"
-KINDS = ["wrong_order", "lift_hold", "arm_only"]
-#: Encoder steps of the CI model (the shipped config trains 1500).
-STEPS = 600
+KINDS = ["wrong_order", "lift_hold", "arm_only", "beside"]
+#: Demos and interrupted failures: the bundle script's, and the models train the shipped
+#: configs as they are, so the CI models are the bundles' on the same seeds. With 10 demos
+#: the StackCube config's bonus still fires on ``beside``, and at 600 encoder steps on 25 the
+#: subtask model switches when cubeB is picked up (BENCHMARKS, "StackCube: cube A held
+#: beside cube B").
+DEMOS, FAILURES = "25", "10"
 
 
 def run_module(module: str, *args: str) -> None:
@@ -36,7 +39,9 @@ def run_module(module: str, *args: str) -> None:
 def data(tmp_path_factory) -> dict:
     base = tmp_path_factory.mktemp("maniskill-reward")
     demos, fresh, negs = base / "demos", base / "fresh", base / "negatives"
-    run_module("gordon_client.maniskill.collect", "--env", ENV, "--episodes", "10", "--failures", "3", "--out", str(demos), "--no-progress")
+    run_module(
+        "gordon_client.maniskill.collect", "--env", ENV, "--episodes", DEMOS, "--failures", FAILURES, "--out", str(demos), "--no-progress"
+    )
     run_module(
         "gordon_client.maniskill.collect",
         "--env",
@@ -67,18 +72,10 @@ def data(tmp_path_factory) -> dict:
     return {"base": base, "demos": demos, "fresh": fresh, "negatives": negs}
 
 
-def shortened(config: str, out: pathlib.Path) -> pathlib.Path:
-    """A shipped config with the CI model's encoder steps."""
-    cfg = json.loads((ROOT / "models" / config).read_text())
-    cfg["steps"] = STEPS
-    out.write_text(json.dumps(cfg))
-    return out
-
-
 @pytest.fixture(scope="module")
 def report(data) -> dict:
     base, demos, fresh, negs = data["base"], data["demos"], data["fresh"], data["negatives"]
-    summary = train(demos, base / "models" / TASK, TASK, shortened("maniskill.train.json", base / "config.json"))
+    summary = train(demos, base / "models" / TASK, TASK, ROOT / "models" / "maniskill-stack.train.json")
     out = base / "eval.json"
     gordon(
         "eval", "--model", summary["bundle"], "--demos", str(demos), "--val", str(fresh),
@@ -93,19 +90,22 @@ def test_fresh_successes_end_closer_to_the_goal_than_negatives(report, kind):
     assert clean["end_win"] >= 0.9, f"{kind}: successes end closer in only {clean['end_win']:.2f} of pairs"
 
 
-def test_goal_bonus_fires_on_fresh_successes_and_never_on_the_wrong_order(report):
+def test_goal_bonus_fires_on_fresh_successes_and_never_on_the_wrong_order_or_beside(report):
+    """beside is where SAC's last StackCube subpolicy held cube A, paid by the goal bonus
+    of the base config (BENCHMARKS, "StackCube: cube A held beside cube B")."""
     fresh = report["fresh"]["clean"]
     assert fresh["goal_fires_episodes"] == 1.0, f"bonus fired at the end of {fresh['goal_fires_episodes']:.2f} of fresh successes"
-    assert report["kinds"]["wrong_order"]["clean"]["goal_fp"] == 0.0
+    for kind in ("wrong_order", "beside"):
+        assert report["kinds"][kind]["clean"]["goal_fp"] == 0.0, (kind, report["kinds"][kind]["clean"])
 
 
 @pytest.fixture(scope="module")
 def subtask_report(data) -> dict:
-    """The shipped subtask config (CI's encoder steps) on the same demos, served, and
+    """The shipped subtask config on the same demos, served, and
     ``subtask_eval`` on the same fresh episodes and negatives."""
     base = data["base"]
     models = base / "models-subtasks"
-    config = shortened("maniskill-subtasks.train.json", base / "subtasks.json")
+    config = ROOT / "models" / "maniskill-subtasks.train.json"
     summary = train(data["demos"], models / SUBTASKS, SUBTASKS, config, "--subtasks", "auto")
     assert summary["subtasks"] == 2, summary  # reach and grasp, then stack
     out = base / "subtasks-eval.json"
