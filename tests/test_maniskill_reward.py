@@ -8,12 +8,17 @@ or a cube held beside the other. Needs scripts/setup-maniskill.sh (CI runs it)."
 from __future__ import annotations
 
 import json
+import pathlib
 import subprocess
 import sys
 
 import pytest
 
 pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/setup-maniskill.sh")
+
+import numpy as np
+
+from gordon_client import RewardClient
 
 from conftest import ROOT, gordon, serve, train
 
@@ -97,6 +102,51 @@ def test_goal_bonus_fires_on_fresh_successes_and_never_on_the_wrong_order_or_bes
     assert fresh["goal_fires_episodes"] == 1.0, f"bonus fired at the end of {fresh['goal_fires_episodes']:.2f} of fresh successes"
     for kind in ("wrong_order", "beside"):
         assert report["kinds"][kind]["clean"]["goal_fp"] == 0.0, (kind, report["kinds"][kind]["clean"])
+
+
+def episodes(path: pathlib.Path) -> list[list[dict]]:
+    eps: dict[str, list[dict]] = {}
+    for line in path.read_text().splitlines():
+        frame = json.loads(line)
+        eps.setdefault(frame["episode"], []).append(frame)
+    return list(eps.values())
+
+
+def held(frame: dict, gap: float) -> dict:
+    """The frame with the gripper's fingers closed on cube A to centre gap ``gap``, along
+    the line they are on: the same scene, the cube held instead of released."""
+    boxes = {o["id"]: o for o in frame["objects"]}
+    a, left, right = (np.array(boxes[k]["center"]) for k in ("cubeA", "panda_leftfinger", "panda_rightfinger"))
+    axis = (left - right) / np.linalg.norm(left - right)
+    moved = {"panda_leftfinger": a + axis * gap / 2, "panda_rightfinger": a - axis * gap / 2}
+    objects = [{**o, "center": moved[o["id"]].tolist()} if o["id"] in moved else o for o in frame["objects"]]
+    return {**frame, "objects": objects}
+
+
+def test_goal_bonus_needs_cube_a_released(data, report):
+    """The shipped StackCube config's release gap (``approach.release``): SAC's last
+    subpolicy held cube A on cube B without letting go, which a robot-masked graph cannot
+    tell from a stack, and was paid the bonus (BENCHMARKS, "StackCube: cube A held on cube
+    B"). Each fresh success streamed as recorded fires on its final frames; the same
+    episode with the fingers closed on cube A over those frames (the demos' grasp gap)
+    never does there."""
+    manifest = json.loads(next((data["base"] / "models" / TASK).glob("*/manifest.json")).read_text())
+    grip = manifest["reward"]["approach"]["grip"]
+    assert grip["closed"] < grip["release"] < grip["open"], grip
+    fresh = [ep for ep in episodes(data["fresh"] / "demos.jsonl") if ep[-1]["success"]]
+    assert fresh
+    with serve(data["base"] / "models") as s, RewardClient(s.target, resume=False) as client:
+        for k, ep in enumerate(fresh):
+            tail = max(1, round(0.1 * len(ep)))
+            for name, frames in (("recorded", ep), ("held", ep[:-tail] + [held(f, grip["closed"]) for f in ep[-tail:]])):
+                wire = [
+                    {"episode": f"{name}-{k}", "step": f["step"], "objects": f["objects"], "reset": i == 0} for i, f in enumerate(frames)
+                ]
+                goals = [r.goal for r in client.score(TASK, wire)][-tail:]
+                if name == "recorded":
+                    assert goals[-1], f"fresh success {k}: no goal on its last frame"
+                else:
+                    assert not any(goals), f"fresh success {k}: the goal fires with cube A still held"
 
 
 @pytest.fixture(scope="module")

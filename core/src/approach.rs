@@ -20,6 +20,11 @@
 //! centre gap `g`, `a = −w · (r + 1 − (1 − q)(1 − r)) / 2 · min(s·‖z − z_g‖, 1)`: a grip
 //! counts only as far as the fingers are at the object, and fully closed on nothing (a
 //! gap far below the object's width) counts as open.
+//!
+//! With `release` on as well, the grip also gates the goal bonus: a frame's goal needs the
+//! fingers opened past half way from their closed gap to their gap at the demos' goal
+//! frames. With the robot masked a cube held on its place looks like one put there, and
+//! SAC's last StackCube subpolicy held cube A on B, grasped, for the bonus (BENCHMARKS).
 
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +42,8 @@ pub struct ApproachSettings {
     pub onset: f32,
     /// Measure from the fingers' midpoint and pay for closing them (module docs).
     pub grip: bool,
+    /// The goal bonus needs the fingers released (module docs); needs `grip`.
+    pub release: bool,
 }
 
 impl Default for ApproachSettings {
@@ -45,6 +52,7 @@ impl Default for ApproachSettings {
             weight: 0.0,
             onset: 0.01,
             grip: false,
+            release: false,
         }
     }
 }
@@ -66,6 +74,9 @@ impl ApproachSettings {
                 "approach.onset must be finite and > 0 (got {})",
                 self.onset
             ));
+        }
+        if self.release && !self.grip {
+            return Err("approach.release needs approach.grip (the fingers it reads)".into());
         }
         Ok(())
     }
@@ -96,6 +107,20 @@ pub struct Grip {
     pub open: f32,
     /// Median gap when the object started to move; `|open − closed|` > the onset.
     pub closed: f32,
+    /// The goal's release gap: half way from `closed` to the median gap at the segments'
+    /// last frames; a frame's goal needs the fingers at least that far from `closed`. None:
+    /// the bonus ignores the fingers (off, or the demos end holding the object).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub release: Option<f32>,
+}
+
+impl Grip {
+    /// Whether a gap lets the goal fire: always without a release gap; a lost finger
+    /// (`NaN`) never does.
+    pub fn released(&self, gap: f32) -> bool {
+        self.release
+            .is_none_or(|r| (gap - self.closed).abs() >= (r - self.closed).abs())
+    }
 }
 
 impl Approach {
@@ -115,6 +140,11 @@ impl Approach {
         }
         let open = ((gap - g.closed).abs() / (g.open - g.closed).abs()).clamp(0.0, 1.0);
         -self.weight * (reach + 1.0 - (1.0 - open) * (1.0 - reach)) / 2.0
+    }
+
+    /// Whether the fingers' gap lets the goal fire ([`Grip::released`]; always without a grip).
+    pub fn released(&self, gap: f32) -> bool {
+        self.grip.is_none_or(|g| g.released(gap))
     }
 }
 
@@ -207,6 +237,7 @@ mod tests {
             grip: Some(Grip {
                 open: 0.106,
                 closed: 0.064,
+                release: None,
             }),
         };
         // Far away: all of w, open or closed.
@@ -221,6 +252,23 @@ mod tests {
         assert!((a.term(0.12, 0.085) + 0.625).abs() < 1e-6);
         // A lost finger costs all of w.
         assert_eq!(a.term(0.02, f32::NAN), -1.0);
+    }
+
+    #[test]
+    fn the_goal_needs_the_fingers_opened_past_the_release_gap() {
+        let g = Grip {
+            open: 0.106,
+            closed: 0.064,
+            release: Some(0.08),
+        };
+        // Closed on the cube, or opening but short of half way: held.
+        assert!(!g.released(0.064) && !g.released(0.079));
+        // Opened past half way or wide open: released; a lost finger never is.
+        assert!(g.released(0.08) && g.released(0.103));
+        assert!(!g.released(f32::NAN));
+        // Without a release gap the fingers never matter.
+        let off = Grip { release: None, ..g };
+        assert!(off.released(0.064) && off.released(f32::NAN));
     }
 
     #[test]
@@ -259,8 +307,15 @@ mod tests {
             weight: 1.0,
             onset: 0.0,
             grip: true,
+            release: false,
         };
         assert!(bad.validate().unwrap_err().contains("approach.onset"));
+        let bad = ApproachSettings {
+            weight: 1.0,
+            release: true,
+            ..Default::default()
+        };
+        assert!(bad.validate().unwrap_err().contains("approach.release"));
         assert!(ApproachSettings::default().validate().is_ok());
     }
 }

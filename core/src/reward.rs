@@ -50,7 +50,8 @@ pub struct FrameScore {
     /// `‖z − z_g‖` (unscaled).
     pub distance: f32,
     pub goal_prob: f32,
-    /// The goal fires: `goal_prob ≥ τ_c`, and with a rest gate the robot slower than `τ_r`.
+    /// The goal fires: `goal_prob ≥ τ_c`, with a release gap the fingers released
+    /// (`crate::approach::Grip::released`), and with a rest gate the robot slower than `τ_r`.
     pub goal: bool,
     /// The approach term's share of `reward` (0 without one; ≤ 0): the reach part
     /// [`crate::approach::Approach::term`] times `min(s·distance, 1)`.
@@ -62,6 +63,15 @@ impl FrameScore {
     pub fn dense(&self, scale: f32) -> f32 {
         dense_reward(scale, self.distance) + self.approach
     }
+}
+
+/// What a frame's effector contributes to its score ([`RewardModel::frame_score`]).
+#[derive(Debug, Clone, Copy)]
+struct Hand {
+    /// The approach term's reach part, before the fading factor.
+    reach: f32,
+    /// The fingers let the goal fire.
+    released: bool,
 }
 
 /// A frozen encoder, goal embedding and classifier on the inference device.
@@ -134,12 +144,13 @@ impl RewardModel {
     /// scoring paths). The term fades with the scaled goal distance `min(s·d, 1)` (about 1 at
     /// a demo's start, 0 at its goal), so that it pays for reaching while nothing has
     /// happened yet and never for where the effector is once the task is done (a gripper
-    /// withdrawn after the release costs nothing). With a rest gate the bonus shrinks with
-    /// the episode's `motion` to its floor at `τ_r` (`crate::rest`).
-    fn frame_score(&self, z: &[f32], goal_prob: f32, reach: f32, motion: f32) -> FrameScore {
+    /// withdrawn after the release costs nothing). With a release gap the bonus needs the
+    /// fingers released; with a rest gate it shrinks with the episode's `motion` to its
+    /// floor at `τ_r` (`crate::rest`).
+    fn frame_score(&self, z: &[f32], goal_prob: f32, hand: Hand, motion: f32) -> FrameScore {
         let distance = l2(z, &self.goal_embedding);
-        let approach = reach * (self.params.distance_scale * distance).clamp(0.0, 1.0);
-        let fires = goal_prob >= self.params.goal_threshold;
+        let approach = hand.reach * (self.params.distance_scale * distance).clamp(0.0, 1.0);
+        let fires = goal_prob >= self.params.goal_threshold && hand.released;
         let (share, at_rest) = self
             .params
             .rest
@@ -157,17 +168,17 @@ impl RewardModel {
         }
     }
 
-    /// The approach term's reach part of each row of `batch` (0 without one).
-    fn approach_terms<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = f32> + 'b {
+    /// What the effector gives each row of `batch`: the approach term's reach part (0
+    /// without one) and whether its fingers let the goal fire (always without a release gap).
+    fn hands<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = Hand> + 'b {
         let w = batch.reach_width;
-        let term = self
-            .params
-            .approach
-            .as_ref()
-            .and_then(|a| Some((a, self.scene.slot(&a.object).filter(|_| w > 0)?)));
-        (0..batch.len).map(move |row| match term {
-            Some((a, slot)) => a.term(batch.reach[row * w + slot], batch.gap[row]),
-            None => 0.0,
+        let approach = self.params.approach.as_ref();
+        let term = approach.and_then(|a| Some((a, self.scene.slot(&a.object).filter(|_| w > 0)?)));
+        (0..batch.len).map(move |row| Hand {
+            reach: term.map_or(0.0, |(a, slot)| {
+                a.term(batch.reach[row * w + slot], batch.gap[row])
+            }),
+            released: approach.is_none_or(|a| a.released(batch.gap[row])),
         })
     }
 
@@ -188,9 +199,9 @@ impl RewardModel {
         let flat = z.into_data().try_to_vec::<f32>().expect("f32 embeddings");
         flat.chunks(d)
             .zip(probs)
-            .zip(self.approach_terms(batch))
+            .zip(self.hands(batch))
             .zip(&batch.motion)
-            .map(|(((z, goal_prob), a), &m)| self.frame_score(z, goal_prob, a, m))
+            .map(|(((z, goal_prob), h), &m)| self.frame_score(z, goal_prob, h, m))
             .collect()
     }
 
@@ -219,9 +230,9 @@ impl RewardModel {
         out.extend(
             z.chunks(d)
                 .zip(&probs)
-                .zip(self.approach_terms(batch))
+                .zip(self.hands(batch))
                 .zip(&batch.motion)
-                .map(|(((z, &goal_prob), a), &m)| self.frame_score(z, goal_prob, a, m)),
+                .map(|(((z, &goal_prob), h), &m)| self.frame_score(z, goal_prob, h, m)),
         );
         scratch.z = z;
         scratch.probs = probs;

@@ -80,14 +80,17 @@ fn nearest_robot_nodes(demos: &[&Episode], onset: f32) -> Vec<String> {
 /// distances to it (and finger gaps) at the segment starts and at its first motion. `None`
 /// when no segment moves an object, or when the effector starts no further away than at
 /// contact (a subtask that begins with the object in hand has nothing to approach). A grip
-/// effector gets a grip part when the median gap changes by more than the onset.
+/// effector gets a grip part when the median gap changes by more than the onset, and with
+/// `release` a release gap half way from the closed gap to the median gap at the segments'
+/// last frames, when that differs from the closed gap by more than the onset too.
 pub(crate) fn fit(
     segments: &[Segment],
     effector: Effector<'_>,
     settings: &ApproachSettings,
 ) -> Option<Approach> {
-    // Per object: (distance, gap) at the segment start and at first motion.
-    type Ends = ((f32, f32), (f32, f32));
+    // Per object: (distance, gap) at the segment start and at first motion, and the gap at
+    // the segment's last frame.
+    type Ends = ((f32, f32), (f32, f32), f32);
     let mut firsts: BTreeMap<String, Vec<Ends>> = BTreeMap::new();
     for seg in segments {
         let Some((t, i)) = first_motion(seg, settings.onset) else {
@@ -98,16 +101,17 @@ pub(crate) fn fit(
             let o = objects.iter().find(|o| o.id == object.id)?;
             effector.measure(objects, o)
         };
-        let (Some(start), Some(contact)) = (
+        let (Some(start), Some(contact), Some(last)) = (
             measure(&seg.episode.frames[seg.start].objects),
             measure(&seg.episode.frames[t].objects),
+            measure(&seg.episode.frames[seg.end].objects),
         ) else {
             continue;
         };
         firsts
             .entry(object.id.clone())
             .or_default()
-            .push((start, contact));
+            .push((start, contact, last.1));
     }
     let (object, ends) = firsts
         .into_iter()
@@ -115,9 +119,15 @@ pub(crate) fn fit(
     let at = |f: fn(&Ends) -> f32| median(ends.iter().map(f).collect());
     let (start, contact) = (at(|e| e.0 .0), at(|e| e.1 .0));
     let grip = matches!(effector, Effector::Grip(_))
-        .then(|| Grip {
-            open: at(|e| e.0 .1),
-            closed: at(|e| e.1 .1),
+        .then(|| {
+            let closed = at(|e| e.1 .1);
+            let last = at(|e| e.2);
+            Grip {
+                open: at(|e| e.0 .1),
+                closed,
+                release: (settings.release && (last - closed).abs() > settings.onset)
+                    .then_some((closed + last) / 2.0),
+            }
         })
         .filter(|g| (g.open - g.closed).abs() > settings.onset);
     (start > contact + settings.onset).then_some(Approach {
@@ -208,5 +218,51 @@ mod tests {
         // A single-node effector has no grip part.
         let one = fit(&seg, Effector::Node("left"), &settings).unwrap();
         assert!(one.grip.is_none());
+        // The pick ends holding the cube: no release gap, even when asked for.
+        assert!(g.release.is_none());
+        let release = ApproachSettings {
+            release: true,
+            ..settings
+        };
+        let held = fit(&seg, Effector::Grip(&fingers), &release).unwrap();
+        assert_eq!(held.grip.unwrap().release, None);
+    }
+
+    #[test]
+    fn a_place_that_ends_with_the_fingers_open_gets_a_release_gap_half_way() {
+        // The pick, then the cube set back down and the fingers opened to 0.1 again.
+        let mut ep = pick();
+        let last = ep.frames.last().unwrap().clone();
+        for k in 0..5 {
+            let mut f = last.clone();
+            f.step += 1 + k;
+            let gap = 0.06 + 0.01 * (k + 1) as f32;
+            for o in f.objects.iter_mut() {
+                match o.id.as_str() {
+                    "left" => o.center[1] = (gap / 2.0).min(0.05),
+                    "right" => o.center[1] = -(gap / 2.0).min(0.05),
+                    _ => {}
+                }
+            }
+            ep.frames.push(f);
+        }
+        let fingers = fit_grip(&[&ep], 0.01).unwrap();
+        let settings = ApproachSettings {
+            weight: 0.5,
+            grip: true,
+            release: true,
+            ..Default::default()
+        };
+        let a = fit(&[Segment::whole(&ep)], Effector::Grip(&fingers), &settings).unwrap();
+        let g = a.grip.unwrap();
+        assert!((g.release.unwrap() - 0.08).abs() < 1e-6, "{g:?}");
+        assert!(!a.released(0.06) && a.released(0.1));
+        // Off by default: the same demos, no gap.
+        let off = ApproachSettings {
+            release: false,
+            ..settings
+        };
+        let a = fit(&[Segment::whole(&ep)], Effector::Grip(&fingers), &off).unwrap();
+        assert!(a.grip.unwrap().release.is_none() && a.released(0.06));
     }
 }
