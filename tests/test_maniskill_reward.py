@@ -8,7 +8,6 @@ or a cube held beside the other. Needs scripts/setup-maniskill.sh (CI runs it)."
 from __future__ import annotations
 
 import json
-import pathlib
 import subprocess
 import sys
 
@@ -19,6 +18,7 @@ pytest.importorskip("mani_skill", reason="ManiSkill3 not installed: run scripts/
 import numpy as np
 
 from gordon_client import RewardClient
+from gordon_client.maniskill.starts import read_episodes, score_episode
 
 from conftest import ROOT, gordon, serve, train
 
@@ -104,14 +104,6 @@ def test_goal_bonus_fires_on_fresh_successes_and_never_on_the_wrong_order_or_bes
         assert report["kinds"][kind]["clean"]["goal_fp"] == 0.0, (kind, report["kinds"][kind]["clean"])
 
 
-def episodes(path: pathlib.Path) -> list[list[dict]]:
-    eps: dict[str, list[dict]] = {}
-    for line in path.read_text().splitlines():
-        frame = json.loads(line)
-        eps.setdefault(frame["episode"], []).append(frame)
-    return list(eps.values())
-
-
 def held(frame: dict, gap: float) -> dict:
     """The frame with the gripper's fingers closed on cube A to centre gap ``gap``, along
     the line they are on: the same scene, the cube held instead of released."""
@@ -133,16 +125,13 @@ def test_goal_bonus_needs_cube_a_released(data, report):
     manifest = json.loads(next((data["base"] / "models" / TASK).glob("*/manifest.json")).read_text())
     grip = manifest["reward"]["approach"]["grip"]
     assert grip["closed"] < grip["release"] < grip["open"], grip
-    fresh = [ep for ep in episodes(data["fresh"] / "demos.jsonl") if ep[-1]["success"]]
+    fresh = [ep for ep in read_episodes(data["fresh"] / "demos.jsonl").values() if ep[-1]["success"]]
     assert fresh
     with serve(data["base"] / "models") as s, RewardClient(s.target, resume=False) as client:
         for k, ep in enumerate(fresh):
             tail = max(1, round(0.1 * len(ep)))
             for name, frames in (("recorded", ep), ("held", ep[:-tail] + [held(f, grip["closed"]) for f in ep[-tail:]])):
-                wire = [
-                    {"episode": f"{name}-{k}", "step": f["step"], "objects": f["objects"], "reset": i == 0} for i, f in enumerate(frames)
-                ]
-                goals = [r.goal for r in client.score(TASK, wire)][-tail:]
+                goals = [r.goal for r in score_episode(client, TASK, frames, f"{name}-{k}", label=f"{name} {k}")][-tail:]
                 if name == "recorded":
                     assert goals[-1], f"fresh success {k}: no goal on its last frame"
                 else:

@@ -89,8 +89,8 @@ pub(crate) fn fit(
     settings: &ApproachSettings,
 ) -> Option<Approach> {
     // Per object: (distance, gap) at the segment start and at first motion, and the gap at
-    // the segment's last frame.
-    type Ends = ((f32, f32), (f32, f32), f32);
+    // the segment's last frame (read only with `release`, so a segment is never dropped for it).
+    type Ends = ((f32, f32), (f32, f32), Option<f32>);
     let mut firsts: BTreeMap<String, Vec<Ends>> = BTreeMap::new();
     for seg in segments {
         let Some((t, i)) = first_motion(seg, settings.onset) else {
@@ -101,17 +101,21 @@ pub(crate) fn fit(
             let o = objects.iter().find(|o| o.id == object.id)?;
             effector.measure(objects, o)
         };
-        let (Some(start), Some(contact), Some(last)) = (
+        let (Some(start), Some(contact)) = (
             measure(&seg.episode.frames[seg.start].objects),
             measure(&seg.episode.frames[t].objects),
-            measure(&seg.episode.frames[seg.end].objects),
         ) else {
             continue;
         };
+        let last = settings
+            .release
+            .then(|| effector.locate(&seg.episode.frames[seg.end].objects))
+            .flatten()
+            .map(|(_, gap)| gap);
         firsts
             .entry(object.id.clone())
             .or_default()
-            .push((start, contact, last.1));
+            .push((start, contact, last));
     }
     let (object, ends) = firsts
         .into_iter()
@@ -121,12 +125,14 @@ pub(crate) fn fit(
     let grip = matches!(effector, Effector::Grip(_))
         .then(|| {
             let closed = at(|e| e.1 .1);
-            let last = at(|e| e.2);
+            let lasts: Vec<f32> = ends.iter().filter_map(|e| e.2).collect();
+            let last = (!lasts.is_empty()).then(|| median(lasts));
             Grip {
                 open: at(|e| e.0 .1),
                 closed,
-                release: (settings.release && (last - closed).abs() > settings.onset)
-                    .then_some((closed + last) / 2.0),
+                release: last
+                    .filter(|l| (l - closed).abs() > settings.onset)
+                    .map(|l| (closed + l) / 2.0),
             }
         })
         .filter(|g| (g.open - g.closed).abs() > settings.onset);
