@@ -382,6 +382,7 @@ def test_sac_run_killed_mid_way_resumes_from_its_checkpoint(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     assert summary["resumed_at"] == at and summary["env_steps"] == 400
+    assert not summary["ignore_terminations"]  # the env reward's episodes end on success
     after = (run / "episodes.csv").read_text().splitlines()
     assert after[: 1 + len(kept)] == before[:1] + kept, "the logged prefix changed"
     assert len(after) > 1 + len(kept) and int(after[-1].split(",")[1]) <= 400
@@ -464,10 +465,16 @@ def test_subtask_chain_on_the_simulator(stackcube, stackcube_subtasks):
             "gordon_client.maniskill.train_sac",
             "--env", ENV, "--server", s.target, "--task", SUBTASKS, "--subtask", "1", "--demos", str(demos_dir),
             "--steps", "100", "--num-envs", "2", "--learning-starts", "50", "--batch-size", "32",
-            "--max-episode-steps", "25", "--checkpoint-every", "0", "--out", str(run),
+            "--max-episode-steps", "25", "--checkpoint-every", "0", "--eval-every", "100", "--eval-episodes", "2",
+            "--eval-seeds", "100", "--out", str(run),
         )  # fmt: skip
         summary = json.loads(res.stdout.strip().splitlines()[-1])
         assert summary["subtask"] == 1 and (run / "sac_final.zip").is_file()
+        assert summary["ignore_terminations"], "a learned reward's episodes ended on the simulator's success"
+        # Its evaluations start where its training does, at the grasp (subpolicy 0's at the
+        # env's own resets, as the chain's do).
+        assert summary["start_states"] == summary["eval_start_states"] == len(starts), summary
+        assert summary["eval"]["episodes"] == 2 and 0.0 <= summary["eval"]["stage1"] <= 1.0, summary["eval"]
         # The demos were replayed once for the boundaries; then one frame per step and reset.
         assert summary["frames_scored"] == demo_frames + summary["env_steps"] + 2 + summary["episodes"]
 

@@ -17,13 +17,16 @@ from .envs import make_env
 from .evaluate import EPISODE_SEED_STRIDE, run_episode
 
 EPISODE_FIELDS = ["episode", "env_steps", "length", "train_return", "env_return", "success", "success_once"]
-EVAL_FIELDS = ["env_steps", "success", "success_std", "env_return", "env_return_std", "episodes"]
+EVAL_FIELDS = ["env_steps", "success", "success_std", "env_return", "env_return_std", "episodes", "stage1"]
 
 
 def _csv_writer(path: pathlib.Path, fields: list[str], append: bool) -> tuple[Any, Any]:
-    f = path.open("a" if append else "w", newline="")
+    # A resumed run appends; a file it did not write before (evaluations turned on at the
+    # resume) still gets its header.
+    fresh = not append or not path.is_file() or path.stat().st_size == 0
+    f = path.open("w" if fresh else "a", newline="")
     w = csv.writer(f)
-    if not append:
+    if fresh:
         w.writerow(fields)
     return f, w
 
@@ -88,10 +91,11 @@ class EpisodeLogger(BaseCallback):
 
 
 class Evaluator(BaseCallback):
-    """Every ``every`` env steps (and at the end): the policy's deterministic success and
-    env return over ``episodes`` episodes for each of ``seeds`` (seeds apart from the
-    training ones), on one env in this process; to ``evals.csv``, TensorBoard
-    (``eval/success``, ``eval/env_return``) and ``latest``."""
+    """Every ``every`` env steps (and at the end): the policy's deterministic success, env
+    return and first stage's rate over ``episodes`` episodes for each of ``seeds`` (seeds
+    apart from the training ones), on one env in this process (started as training's are:
+    ``env_kwargs``); to ``evals.csv``, TensorBoard (``eval/success``, ``eval/env_return``,
+    ``eval/stage1``) and ``latest``."""
 
     def __init__(
         self, out: pathlib.Path, env_id: str, env_kwargs: dict[str, Any], every: int, episodes: int, seeds: list[int], append: bool
@@ -123,8 +127,8 @@ class Evaluator(BaseCallback):
         per_seed = []
         for s in self.seeds:
             eps = [run_episode(self._env, act, s * EPISODE_SEED_STRIDE + i) for i in range(self.episodes)]
-            per_seed.append((np.mean([e["success"] for e in eps]), np.mean([e["env_return"] for e in eps])))
-        success, ret = np.array(per_seed).T
+            per_seed.append([np.mean([e[k] for e in eps]) for k in ("success", "env_return")] + [np.mean([e["stages"][0] for e in eps])])
+        success, ret, stage1 = np.array(per_seed).T
         row = {
             "env_steps": int(self.num_timesteps),
             "success": round(float(success.mean()), 4),
@@ -132,11 +136,14 @@ class Evaluator(BaseCallback):
             "env_return": round(float(ret.mean()), 4),
             "env_return_std": round(float(ret.std()), 4),
             "episodes": self.episodes * len(self.seeds),
+            # The first stage's rate (a subpolicy 0's own goal, e.g. StackCube's grasp).
+            "stage1": round(float(stage1.mean()), 4),
         }
         self._w.writerow(row.values())
         self._f.flush()
         self.logger.record("eval/success", row["success"])
         self.logger.record("eval/env_return", row["env_return"])
+        self.logger.record("eval/stage1", row["stage1"])
         self.latest = row
         return row
 

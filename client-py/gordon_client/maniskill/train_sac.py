@@ -11,7 +11,9 @@ per second while SAC learns"): on 2 CPU cores the gradient step, not the simulat
 service, sets a run's speed. ``--reward learned`` (the default) wraps the
 vector in :class:`~gordon_client.wrappers.LearnedRewardVector`: each step every sub-env's scene
 goes to the service in one ``Score`` call and the service's reward is what SAC learns
-from. ``--reward env`` trains on the simulator's dense reward (the oracle baseline). Either
+from; its training episodes run to the time limit after the simulator's success, which the
+learned reward never sees (``--no-ignore-terminations``: end there, as with the env reward).
+``--reward env`` trains on the simulator's dense reward (the oracle baseline). Either
 way the env's own dense return and success are logged, per episode, to
 ``OUT/episodes.csv``, and SB3's progress to ``OUT/progress.csv`` and TensorBoard
 (events in ``OUT``); ``OUT/summary.json`` has the totals. With ``--eval-every N`` the
@@ -24,9 +26,10 @@ from there (``--no-resume`` starts over); see :mod:`.checkpoint` for what is kep
 progress bar shows env steps/s, the latest evaluation success and the training reward
 per step (the served reward's with ``--reward learned``).
 
-Long-horizon tasks with subtask bundles: ``--subtask M --demos DIR`` trains subpolicy M
-from the demos' simulator states at the discovered end of subtask M − 1 (robot joints
-perturbed), every frame rewarded by subtask M's model (``--start-task T --task F``: the
+Long-horizon tasks with subtask bundles: ``--subtask M`` trains subpolicy M, every frame
+rewarded by subtask M's model; subpolicy 0 from the env's own resets, a later one
+(``--demos DIR``) from the demos' simulator states at the discovered end of subtask M − 1
+(robot joints perturbed), where its evaluations start too (``--start-task T --task F``: the
 start states from subtask bundle T's boundaries, the frames scored by task F, e.g. the
 full-task model for the last subpolicy); compose the subpolicies with
 ``python -m gordon_client.maniskill.evaluate --policy P0 --policy P1 ...``.
@@ -76,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-seeds", type=int, nargs="+", default=[100, 101, 102], help="evaluation seeds (apart from training's)")
     p.add_argument("--no-resume", action="store_true", help="start over even if OUT has a checkpoint")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--subtask", type=int, help="train subpolicy M (needs --demos and a subtask bundle)")
+    p.add_argument("--subtask", type=int, help="train subpolicy M (a subtask bundle; M > 0 needs --demos)")
     p.add_argument("--demos", type=pathlib.Path, help="demo collection (demos.jsonl + states.npz) for subtask start states")
     p.add_argument(
         "--start-task",
@@ -85,15 +88,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument(
         "--ignore-terminations",
-        action="store_true",
-        help="training episodes run to --max-episode-steps after success (ManiSkill's SAC baselines; evaluation still ends on success)",
+        action=argparse.BooleanOptionalAction,
+        help="training episodes run to --max-episode-steps after the simulator's success (evaluation still ends on it); "
+        "default: on with --reward learned, off with --reward env",
     )
     p.add_argument("--qpos-noise", type=float, default=0.02, help="start-state perturbation of the robot's joints (rad)")
     a = p.parse_args(argv)
+    if a.ignore_terminations is None:
+        # A learned reward never sees the simulator's success, and training's episode ends
+        # should not either: ended there, a positive goal bonus stops, so SAC learned to stay
+        # just short of success (cube A slid around on B, paid every frame; BENCHMARKS).
+        a.ignore_terminations = a.reward == "learned"
     if a.gradient_steps is None:
         a.gradient_steps = max(1, a.num_envs // 2)
-    if a.subtask is not None and (a.demos is None or a.reward != "learned"):
-        p.error("--subtask needs --demos and --reward learned")
+    if a.subtask is not None and a.reward != "learned":
+        p.error("--subtask needs --reward learned")
+    if a.subtask and a.demos is None:
+        p.error("--subtask M > 0 needs --demos (its start states)")
 
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
@@ -111,11 +122,14 @@ def main(argv: list[str] | None = None) -> int:
         env_kwargs: dict[str, Any] = {"control_mode": a.control_mode, "max_episode_steps": a.max_episode_steps}
         eval_kwargs = dict(env_kwargs)
         env_kwargs["ignore_terminations"] = a.ignore_terminations
-        if session.client is not None and a.subtask is not None:
+        if session.client is not None and a.subtask:
             from .starts import subtask_start_states
 
+            # Subpolicy 0 starts where the task does (the env's resets): trained from the demos'
+            # 25 first frames it grasped in 0.50 of those and 0.25 of fresh resets.
             env_kwargs["start_states"] = subtask_start_states(session.client, a.start_task or task, a.demos, a.subtask)
             env_kwargs["qpos_noise"] = a.qpos_noise
+            eval_kwargs.update(start_states=env_kwargs["start_states"], qpos_noise=a.qpos_noise)
             print(f"subtask {a.subtask}: {len(env_kwargs['start_states'])} start states from {a.demos}", flush=True)
         # A resumed run's new episodes get new ids (the server forgot the cut-off ones).
         prefix = f"sac-{a.seed}" if resume is None else f"sac-{a.seed}-r{resume.env_steps}"
@@ -176,6 +190,9 @@ def main(argv: list[str] | None = None) -> int:
             "start_task": a.start_task,
             "seed": a.seed,
             "ignore_terminations": a.ignore_terminations,
+            # Where training's and evaluation's episodes start: K start states, or the env's resets.
+            "start_states": len(env_kwargs["start_states"]) if "start_states" in env_kwargs else None,
+            "eval_start_states": len(eval_kwargs["start_states"]) if "start_states" in eval_kwargs else None,
             "num_envs": a.num_envs,
             "gradient_steps": a.gradient_steps,
             "net": a.net,
