@@ -131,6 +131,10 @@ def evaluate(
     if not report.exists():
         args = ["eval", "--model", model, "--demos", demos, "--val", fresh, "--negatives", negs, "--config", config, "--out", report]
         args += ["--variants", ",".join(variants)]
+        if json.loads(config.read_text()).get("rest", {}).get("enabled", False):
+            # A rest-gated bonus reads the robot's motion, served from its kinematics: noise on
+            # the robot's boxes would shut the gate on every frame (the bonus fails safe).
+            args += ["--noise-robots", "false"]
         run(GORDON, *args, capture=model / "eval.txt")
     return json.loads(report.read_text())
 

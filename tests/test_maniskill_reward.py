@@ -2,8 +2,8 @@
 trained with the shipped StackCube config on 25 motion-planned demos ranks fresh
 successes (seeds it never saw) above the negatives a learning policy produces — the wrong
 stacking order, the cube lifted and held, the arm moving alone, cube A held beside cube B
-— and its goal bonus fires on the successes' last frames and never on a wrong-order stack
-or a cube held beside the other. Needs scripts/setup-maniskill.sh (CI runs it)."""
+— and its goal bonus fires on the successes' last frames and never on a wrong-order stack,
+a cube held beside the other, cube A still held, or the arm still moving. Needs scripts/setup-maniskill.sh (CI runs it)."""
 
 from __future__ import annotations
 
@@ -136,6 +136,34 @@ def test_goal_bonus_needs_cube_a_released(data, report):
                     assert goals[-1], f"fresh success {k}: no goal on its last frame"
                 else:
                     assert not any(goals), f"fresh success {k}: the goal fires with cube A still held"
+
+
+def moving(frame: dict, offset: float) -> dict:
+    """The frame with every robot box shifted by ``offset`` along x: the arm elsewhere, the
+    objects (and the robot-masked graph) as they were."""
+    objects = [{**o, "center": [o["center"][0] + offset, *o["center"][1:]]} if o["robot"] else o for o in frame["objects"]]
+    return {**frame, "objects": objects}
+
+
+def test_goal_bonus_needs_the_arm_at_rest(data, report):
+    """The shipped StackCube config's rest gate (``rest``): SAC's last subpolicy slid cube
+    A around on top of cube B, released, with the fingers on either side of it, and was
+    paid the bonus on every frame while the simulator never counted the cube static
+    (BENCHMARKS, "StackCube: cube A pushed around on cube B"). Each fresh success streamed
+    with the arm still moving over its final frames (twice the fitted threshold per frame)
+    never fires there, though its goal classifier (on the robot-masked graph) still says
+    goal."""
+    manifest = json.loads(next((data["base"] / "models" / TASK).glob("*/manifest.json")).read_text())
+    step, tau = 2 * manifest["reward"]["rest"]["threshold"], manifest["reward"]["goal_threshold"]
+    fresh = [ep for ep in read_episodes(data["fresh"] / "demos.jsonl").values() if ep[-1]["success"]]
+    with serve(data["base"] / "models") as s, RewardClient(s.target, resume=False) as client:
+        for k, ep in enumerate(fresh):
+            tail = max(1, round(0.1 * len(ep)))
+            moved = ep[:-tail] + [moving(f, step * (i + 1)) for i, f in enumerate(ep[-tail:])]
+            still = score_episode(client, TASK, ep, f"still-{k}", label=f"still {k}")[-tail:]
+            pushed = score_episode(client, TASK, moved, f"moving-{k}", label=f"moving {k}")[-tail:]
+            assert still[-1].goal and not any(r.goal for r in pushed), (k, [r.goal for r in pushed])
+            assert pushed[-1].goal_prob >= tau, (k, pushed[-1].goal_prob)
 
 
 @pytest.fixture(scope="module")

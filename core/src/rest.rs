@@ -10,9 +10,9 @@
 //! margin), since the demos end where the simulator counts success, and `f` the floor: the
 //! share paid at the goal however fast the arm moves (0 by default). A policy that hovers
 //! at the goal earns a fraction of the bonus and holding still earns all of it. The
-//! frame's goal flag needs `m_t < τ_r`. Off by default (the paper's reward) and in every
-//! bundled config: on PickCube it cost goal recall and SAC on it did no better
-//! (BENCHMARKS).
+//! frame's goal flag needs `m_t < τ_r`. Off by default (the paper's reward); on in
+//! StackCube's config, where SAC slid the released cube around on its target for the
+//! bonus; on PickCube it cost goal recall and SAC on it did no better (BENCHMARKS).
 //!
 //! Robot nodes only: their boxes come from the arm's own kinematics, exact, where a
 //! detector's centimetre jitter on the objects would swamp a per-frame measure of a few
