@@ -3,7 +3,8 @@ trained with the shipped StackCube config on 25 motion-planned demos ranks fresh
 successes (seeds it never saw) above the negatives a learning policy produces — the wrong
 stacking order, the cube lifted and held, the arm moving alone, cube A held beside cube B
 — and its goal bonus fires on the successes' last frames and never on a wrong-order stack,
-a cube held beside the other, cube A still held, or the arm still moving. Needs scripts/setup-maniskill.sh (CI runs it)."""
+a cube held beside the other, cube A still held, or the arm still moving. Needs
+scripts/setup-maniskill.sh (CI runs it)."""
 
 from __future__ import annotations
 
@@ -104,6 +105,19 @@ def test_goal_bonus_fires_on_fresh_successes_and_never_on_the_wrong_order_or_bes
         assert report["kinds"][kind]["clean"]["goal_fp"] == 0.0, (kind, report["kinds"][kind]["clean"])
 
 
+def shipped_reward(data: dict) -> dict:
+    """The reward section of the model trained with the shipped StackCube config."""
+    manifest = next((data["base"] / "models" / TASK).glob("*/manifest.json"))
+    return json.loads(manifest.read_text())["reward"]
+
+
+def fresh_successes(data: dict) -> list[list[dict]]:
+    """The fresh episodes that end in success (at least one)."""
+    fresh = [ep for ep in read_episodes(data["fresh"] / "demos.jsonl").values() if ep[-1]["success"]]
+    assert fresh
+    return fresh
+
+
 def held(frame: dict, gap: float) -> dict:
     """The frame with the gripper's fingers closed on cube A to centre gap ``gap``, along
     the line they are on: the same scene, the cube held instead of released."""
@@ -122,11 +136,9 @@ def test_goal_bonus_needs_cube_a_released(data, report):
     B"). Each fresh success streamed as recorded fires on its final frames; the same
     episode with the fingers closed on cube A over those frames (the demos' grasp gap)
     never does there."""
-    manifest = json.loads(next((data["base"] / "models" / TASK).glob("*/manifest.json")).read_text())
-    grip = manifest["reward"]["approach"]["grip"]
+    grip = shipped_reward(data)["approach"]["grip"]
     assert grip["closed"] < grip["release"] < grip["open"], grip
-    fresh = [ep for ep in read_episodes(data["fresh"] / "demos.jsonl").values() if ep[-1]["success"]]
-    assert fresh
+    fresh = fresh_successes(data)
     with serve(data["base"] / "models") as s, RewardClient(s.target, resume=False) as client:
         for k, ep in enumerate(fresh):
             tail = max(1, round(0.1 * len(ep)))
@@ -153,9 +165,9 @@ def test_goal_bonus_needs_the_arm_at_rest(data, report):
     with the arm still moving over its final frames (twice the fitted threshold per frame)
     never fires there, though its goal classifier (on the robot-masked graph) still says
     goal."""
-    manifest = json.loads(next((data["base"] / "models" / TASK).glob("*/manifest.json")).read_text())
-    step, tau = 2 * manifest["reward"]["rest"]["threshold"], manifest["reward"]["goal_threshold"]
-    fresh = [ep for ep in read_episodes(data["fresh"] / "demos.jsonl").values() if ep[-1]["success"]]
+    reward = shipped_reward(data)
+    step, tau = 2 * reward["rest"]["threshold"], reward["goal_threshold"]
+    fresh = fresh_successes(data)
     with serve(data["base"] / "models") as s, RewardClient(s.target, resume=False) as client:
         for k, ep in enumerate(fresh):
             tail = max(1, round(0.1 * len(ep)))

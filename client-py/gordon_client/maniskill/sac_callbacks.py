@@ -127,7 +127,9 @@ class Evaluator(BaseCallback):
         per_seed = []
         for s in self.seeds:
             eps = [run_episode(self._env, act, s * EPISODE_SEED_STRIDE + i) for i in range(self.episodes)]
-            per_seed.append([np.mean([e[k] for e in eps]) for k in ("success", "env_return")] + [np.mean([e["stages"][0] for e in eps])])
+            per_seed.append(
+                [np.mean([e["success"] for e in eps]), np.mean([e["env_return"] for e in eps]), np.mean([e["stages"][0] for e in eps])]
+            )
         success, ret, stage1 = np.array(per_seed).T
         row = {
             "env_steps": int(self.num_timesteps),
