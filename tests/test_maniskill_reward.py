@@ -3,7 +3,8 @@ trained with the shipped StackCube config on 25 motion-planned demos ranks fresh
 successes (seeds it never saw) above the negatives a learning policy produces — the wrong
 stacking order, the cube lifted and held, the arm moving alone, cube A held beside cube B
 — and its goal bonus fires on the successes' last frames and never on a wrong-order stack,
-a cube held beside the other, cube A still held, or the arm still moving. Needs
+a cube held beside the other, cube A still held, the arm still moving, or the hand pressed
+down on cube A. Needs
 scripts/setup-maniskill.sh (CI runs it)."""
 
 from __future__ import annotations
@@ -176,6 +177,36 @@ def test_goal_bonus_needs_the_arm_at_rest(data, report):
             pushed = score_episode(client, TASK, moved, f"moving-{k}", label=f"moving {k}")[-tail:]
             assert still[-1].goal and not any(r.goal for r in pushed), (k, [r.goal for r in pushed])
             assert pushed[-1].goal_prob >= tau, (k, pushed[-1].goal_prob)
+
+
+def lowered(frame: dict, depth: float) -> dict:
+    """The frame with every robot box lowered by ``depth``: the same arm motion (and
+    fingers' gap), the objects (and the robot-masked graph) as they were."""
+    objects = [{**o, "center": [*o["center"][:2], o["center"][2] - depth]} if o["robot"] else o for o in frame["objects"]]
+    return {**frame, "objects": objects}
+
+
+def test_goal_bonus_needs_the_hand_clear_of_cube_a(data, report):
+    """The shipped StackCube config's clearance gate (``approach.clearance``): SAC's
+    rest-gated last subpolicy pressed the panda hand down on cube A resting on cube B,
+    released, and was paid the bonus while the cube jittered under the palm (BENCHMARKS,
+    "StackCube: the palm pressed on cube A"). Each fresh success streamed with the whole arm
+    lowered (a constant offset: no extra motion) until the hand's centre is at or below cube
+    A's top over the final 10 % never fires there, though its goal classifier still says
+    goal; as recorded it fires on its last frame."""
+    reward = shipped_reward(data)
+    assert 0.0 < reward["approach"]["clearance"] < 0.02, reward["approach"]
+    fresh = fresh_successes(data)
+    with serve(data["base"] / "models") as s, RewardClient(s.target, resume=False) as client:
+        for k, ep in enumerate(fresh):
+            tail = max(1, round(0.1 * len(ep)))
+            boxes = [{o["id"]: o for o in f["objects"]} for f in ep[-tail:]]
+            depth = max(b["panda_hand"]["center"][2] - b["cubeA"]["center"][2] - b["cubeA"]["half_extents"][2] for b in boxes)
+            pressed = [lowered(f, depth) for f in ep]
+            recorded = score_episode(client, TASK, ep, f"clear-{k}", label=f"clear {k}")[-tail:]
+            palm = score_episode(client, TASK, pressed, f"pressed-{k}", label=f"pressed {k}")[-tail:]
+            assert recorded[-1].goal and not any(r.goal for r in palm), (k, [r.goal for r in palm])
+            assert palm[-1].goal_prob >= reward["goal_threshold"], (k, palm[-1].goal_prob)
 
 
 @pytest.fixture(scope="module")

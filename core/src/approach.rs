@@ -25,6 +25,13 @@
 //! fingers opened past half way from their closed gap to their gap at the demos' goal
 //! frames. With the robot masked a cube held on its place looks like one put there, and
 //! SAC's last StackCube subpolicy held cube A on B, grasped, for the bonus (BENCHMARKS).
+//!
+//! With `clearance` as well, the goal also needs the hand (the robot node found right above
+//! the object at the demos' goal frames, `SceneSpec::hand`) clear of the object's top by
+//! that fraction of the demos' median clearance there, wherever their footprints overlap:
+//! released, at rest and on its place, a cube with the palm pressed down on it is no goal
+//! (SAC's rest-gated StackCube subpolicy did that for the bonus, the hand box 0.7–2.7 cm
+//! into cube A's where the demos' ends 1.6–2.4 cm above it; BENCHMARKS).
 
 use serde::{Deserialize, Serialize};
 
@@ -44,6 +51,9 @@ pub struct ApproachSettings {
     pub grip: bool,
     /// The goal bonus needs the fingers released (module docs); needs `grip`.
     pub release: bool,
+    /// The goal bonus needs the hand clear of the object by this fraction (in [0, 1]) of the
+    /// demos' clearance (module docs); needs `release`. None: off.
+    pub clearance: Option<f32>,
 }
 
 impl Default for ApproachSettings {
@@ -53,6 +63,7 @@ impl Default for ApproachSettings {
             onset: 0.01,
             grip: false,
             release: false,
+            clearance: None,
         }
     }
 }
@@ -78,6 +89,16 @@ impl ApproachSettings {
         if self.release && !self.grip {
             return Err("approach.release needs approach.grip (the fingers it reads)".into());
         }
+        if let Some(c) = self.clearance {
+            if !(0.0..=1.0).contains(&c) {
+                return Err(format!("approach.clearance must be in [0, 1] (got {c})"));
+            }
+            if !self.release {
+                return Err(
+                    "approach.clearance needs approach.release (it gates the released goal)".into(),
+                );
+            }
+        }
         Ok(())
     }
 }
@@ -97,6 +118,10 @@ pub struct Approach {
     /// The grip part; none: the reach part alone.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grip: Option<Grip>,
+    /// The least clearance (m) of the hand above the object that lets the goal fire
+    /// ([`Self::clears`]); none: the bonus ignores the hand.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clearance: Option<f32>,
 }
 
 /// The fingers' centre gaps (m) the grip part runs between.
@@ -145,6 +170,13 @@ impl Approach {
     /// Whether the fingers' gap lets the goal fire ([`Grip::released`]; always without a grip).
     pub fn released(&self, gap: f32) -> bool {
         self.grip.is_none_or(|g| g.released(gap))
+    }
+
+    /// Whether the hand's clearance above the object (`+∞` where their footprints do not
+    /// overlap) lets the goal fire: always without a least clearance; an absent object or
+    /// hand (`NaN`) never does.
+    pub fn clears(&self, clearance: f32) -> bool {
+        self.clearance.is_none_or(|c| clearance >= c)
     }
 }
 
@@ -217,6 +249,7 @@ mod tests {
             start: 0.24,
             weight: 0.5,
             grip: None,
+            clearance: None,
         };
         let nan = f32::NAN;
         assert_eq!(a.term(0.5, nan), -0.5);
@@ -239,6 +272,7 @@ mod tests {
                 closed: 0.064,
                 release: None,
             }),
+            clearance: None,
         };
         // Far away: all of w, open or closed.
         assert_eq!(a.term(0.3, 0.106), -1.0);
@@ -269,6 +303,27 @@ mod tests {
         // Without a release gap the fingers never matter.
         let off = Grip { release: None, ..g };
         assert!(off.released(0.064) && off.released(f32::NAN));
+    }
+
+    #[test]
+    fn the_goal_needs_the_hand_clear_of_the_object() {
+        let a = Approach {
+            object: "cube".into(),
+            contact: 0.02,
+            start: 0.22,
+            weight: 1.0,
+            grip: None,
+            clearance: Some(0.005),
+        };
+        // Pressed into the cube or short of the least clearance: no goal; clear of it, or
+        // beside the cube (no shared footprint): the hand does not matter.
+        assert!(!a.clears(-0.01) && !a.clears(0.004) && !a.clears(f32::NAN));
+        assert!(a.clears(0.005) && a.clears(0.02) && a.clears(f32::INFINITY));
+        let off = Approach {
+            clearance: None,
+            ..a
+        };
+        assert!(off.clears(-0.01) && off.clears(f32::NAN));
     }
 
     #[test]
@@ -308,6 +363,7 @@ mod tests {
             onset: 0.0,
             grip: true,
             release: false,
+            clearance: None,
         };
         assert!(bad.validate().unwrap_err().contains("approach.onset"));
         let bad = ApproachSettings {
@@ -316,6 +372,25 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.validate().unwrap_err().contains("approach.release"));
+        let bad = ApproachSettings {
+            weight: 1.0,
+            grip: true,
+            clearance: Some(0.5),
+            ..Default::default()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .contains("approach.clearance needs"));
+        let bad = ApproachSettings {
+            release: true,
+            clearance: Some(1.5),
+            ..bad
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .contains("approach.clearance must"));
         assert!(ApproachSettings::default().validate().is_ok());
     }
 }

@@ -144,6 +144,20 @@ pub fn giou(a: &ObjectBox, b: &ObjectBox) -> f32 {
     inter / union - (encl - union) / encl
 }
 
+/// How far `upper`'s box bottom is above `lower`'s box top along z (negative: it reaches into
+/// it), when their world boxes overlap in x and y; `None` for 2D boxes or footprints apart
+/// (one cannot press on the other). World boxes as the edge features use them.
+pub fn clearance_above(upper: &ObjectBox, lower: &ObjectBox) -> Option<f32> {
+    if upper.center.len() < 3 || lower.center.len() < 3 {
+        return None;
+    }
+    let (mut hu, mut hl) = ([0.0f32; 3], [0.0f32; 3]);
+    world_half_extents(upper, &mut hu);
+    world_half_extents(lower, &mut hl);
+    let apart = (0..2).any(|k| (upper.center[k] - lower.center[k]).abs() > hu[k] + hl[k]);
+    (!apart).then(|| (upper.center[2] - hu[2]) - (lower.center[2] + hl[2]))
+}
+
 /// Euclidean distance.
 pub fn l2(a: &[f32], b: &[f32]) -> f32 {
     a.iter()
@@ -158,6 +172,33 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    #[test]
+    fn clearance_is_measured_only_over_a_shared_footprint() {
+        let b = |c: [f32; 3], h: [f32; 3]| ObjectBox {
+            id: "b".into(),
+            class: "c".into(),
+            robot: false,
+            center: c.to_vec(),
+            half_extents: h.to_vec(),
+            orientation: vec![],
+        };
+        let cube = b([0.0, 0.0, 0.06], [0.02; 3]);
+        // A hand 1 cm above the cube's top, then pressed 1 cm into it.
+        let hand = b([0.01, 0.0, 0.10], [0.03, 0.03, 0.01]);
+        assert!((clearance_above(&hand, &cube).unwrap() - 0.01).abs() < 1e-6);
+        let pressed = b([0.01, 0.0, 0.08], [0.03, 0.03, 0.01]);
+        assert!((clearance_above(&pressed, &cube).unwrap() + 0.01).abs() < 1e-6);
+        // Beside the cube (footprints apart in x), or in 2D: nothing to press.
+        let beside = b([0.06, 0.0, 0.05], [0.03, 0.03, 0.01]);
+        assert_eq!(clearance_above(&beside, &cube), None);
+        let flat = ObjectBox {
+            center: vec![0.0, 0.0],
+            half_extents: vec![0.02, 0.02],
+            ..cube.clone()
+        };
+        assert_eq!(clearance_above(&flat, &flat), None);
+    }
 
     fn boxed(c: &[f32], h: &[f32], q: &[f32]) -> ObjectBox {
         ObjectBox {

@@ -51,7 +51,9 @@ pub struct FrameScore {
     pub distance: f32,
     pub goal_prob: f32,
     /// The goal fires: `goal_prob ≥ τ_c`, with a release gap the fingers released
-    /// (`crate::approach::Grip::released`), and with a rest gate the robot slower than `τ_r`.
+    /// (`crate::approach::Grip::released`), with a least clearance the hand clear of the
+    /// object (`crate::approach::Approach::clears`), and with a rest gate the robot slower
+    /// than `τ_r`.
     pub goal: bool,
     /// The approach term's share of `reward` (0 without one; ≤ 0): the reach part
     /// [`crate::approach::Approach::term`] times `min(s·distance, 1)`.
@@ -70,7 +72,7 @@ impl FrameScore {
 struct Hand {
     /// The approach term's reach part, before the fading factor.
     reach: f32,
-    /// The fingers let the goal fire.
+    /// The fingers (released) and the hand (clear of the object) let the goal fire.
     released: bool,
 }
 
@@ -169,16 +171,28 @@ impl RewardModel {
     }
 
     /// What the effector gives each row of `batch`: the approach term's reach part (0
-    /// without one) and whether its fingers let the goal fire (always without a release gap).
+    /// without one) and whether its fingers and the hand let the goal fire (always without a
+    /// release gap and a least clearance).
     fn hands<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = Hand> + 'b {
-        let w = batch.reach_width;
+        let (w, c) = (batch.reach_width, batch.clearance_width);
         let approach = self.params.approach.as_ref();
-        let term = approach.and_then(|a| Some((a, self.scene.slot(&a.object).filter(|_| w > 0)?)));
+        let slot = approach.and_then(|a| Some((a, self.scene.slot(&a.object)?)));
+        let term = slot.filter(|_| w > 0);
+        // A bundle whose term has a least clearance always has a hand (`SceneSpec::hand`);
+        // without its column the gate cannot be read, and no goal fires.
+        let hand = slot.filter(|(a, _)| a.clearance.is_some());
         (0..batch.len).map(move |row| Hand {
             reach: term.map_or(0.0, |(a, slot)| {
                 a.term(batch.reach[row * w + slot], batch.gap[row])
             }),
-            released: approach.is_none_or(|a| a.released(batch.gap[row])),
+            released: approach.is_none_or(|a| a.released(batch.gap[row]))
+                && hand.is_none_or(|(a, slot)| {
+                    a.clears(if c > 0 {
+                        batch.clearance[row * c + slot]
+                    } else {
+                        f32::NAN
+                    })
+                }),
         })
     }
 

@@ -125,6 +125,11 @@ pub struct SceneSpec {
     /// the term measures from instead of `effector` (every frame must carry both).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grip: Option<[String; 2]>,
+    /// With the approach term's clearance gate: the robot node right above the placed object
+    /// at the demos' goal frames (the hand), whose box the gate reads (every frame must
+    /// carry it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hand: Option<String>,
     #[serde(skip)]
     class_index: HashMap<String, usize>,
     #[serde(skip)]
@@ -150,6 +155,7 @@ impl SceneSpec {
             graph: GraphFeatures::default(),
             effector: None,
             grip: None,
+            hand: None,
             class_index: HashMap::new(),
             slot_index: HashMap::new(),
         };
@@ -275,7 +281,8 @@ impl SceneSpec {
             ));
         }
         validate_objects(objects, Some(self.box_dim))?;
-        for e in self.effector_point().into_iter().flat_map(|e| e.nodes()) {
+        let nodes = self.effector_point().into_iter().flat_map(|e| e.nodes());
+        for e in nodes.chain(self.hand.as_deref()) {
             if !objects.iter().any(|o| o.robot && o.id == e) {
                 return Err(FieldError::new(
                     "objects",
@@ -352,6 +359,12 @@ pub struct GraphBatch {
     pub reach_width: usize,
     /// `[B]` the grip's finger gap (`NaN` without a grip); read by the approach term.
     pub gap: Vec<f32>,
+    /// `[B, S]` how far the spec's hand box is above each slot's object
+    /// ([`geometry::clearance_above`]; `+∞` where their footprints do not overlap, `NaN`
+    /// where the frame lacks the object); `S` = [`Self::clearance_width`], 0 without a hand.
+    /// Read by the approach term's clearance gate.
+    pub clearance: Vec<f32>,
+    pub clearance_width: usize,
     /// `[B]` the episode's motion as of the frame ([`crate::rest`]; `NaN` where the graph
     /// was built without its episode); read by the rest gate.
     pub motion: Vec<f32>,
@@ -364,6 +377,11 @@ impl GraphBatch {
             box_dim: spec.box_dim,
             edge_width: spec.edge_width(),
             reach_width: if spec.effector_point().is_some() {
+                spec.slots.len()
+            } else {
+                0
+            },
+            clearance_width: if spec.hand.is_some() {
                 spec.slots.len()
             } else {
                 0
@@ -394,6 +412,7 @@ impl GraphBatch {
         self.slots.clear();
         self.reach.clear();
         self.gap.clear();
+        self.clearance.clear();
         self.motion.clear();
     }
 
@@ -503,8 +522,9 @@ impl GraphBatch {
         }
     }
 
-    /// The frame's row of [`Self::reach`] and its [`Self::gap`].
+    /// The frame's rows of [`Self::reach`] and [`Self::clearance`] and its [`Self::gap`].
     fn push_reach(&mut self, spec: &SceneSpec, objects: &[ObjectBox]) {
+        self.push_clearance(spec, objects);
         let base = self.reach.len();
         self.reach.resize(base + self.reach_width, f32::NAN);
         let located = spec.effector_point().and_then(|e| e.locate(objects));
@@ -515,6 +535,24 @@ impl GraphBatch {
         for o in objects.iter().filter(|o| !o.robot) {
             if let Some(s) = spec.slot(&o.id) {
                 self.reach[base + s] = approach::distance_from(&at, o);
+            }
+        }
+    }
+
+    fn push_clearance(&mut self, spec: &SceneSpec, objects: &[ObjectBox]) {
+        let base = self.clearance.len();
+        self.clearance.resize(base + self.clearance_width, f32::NAN);
+        let Some(hand) = spec
+            .hand
+            .as_deref()
+            .and_then(|h| objects.iter().find(|o| o.robot && o.id == h))
+        else {
+            return;
+        };
+        for o in objects.iter().filter(|o| !o.robot) {
+            if let Some(s) = spec.slot(&o.id) {
+                self.clearance[base + s] =
+                    geometry::clearance_above(hand, o).unwrap_or(f32::INFINITY);
             }
         }
     }
@@ -587,6 +625,10 @@ impl GraphBatch {
         self.reach
             .extend_from_slice(&other.reach[row * w..(row + 1) * w]);
         self.gap.push(other.gap[row]);
+        let c = other.clearance_width;
+        self.clearance_width = c;
+        self.clearance
+            .extend_from_slice(&other.clearance[row * c..(row + 1) * c]);
         self.motion.push(other.motion[row]);
         self.len += 1;
     }
@@ -907,6 +949,7 @@ mod tests {
         };
         let mut spec = SceneSpec::fit(3, [frame(0.0)].iter().map(|f| f.as_slice()));
         spec.grip = Some(["l".into(), "r".into()]);
+        spec.hand = Some("l".into());
         let mut all = GraphBatch::new(&spec);
         all.push_in_episode(&spec, &frame(0.0), &[false; 3], 2.0, 0.001);
         all.push_in_episode(&spec, &frame(0.1), &[false; 3], 2.0, 0.002);
@@ -915,6 +958,7 @@ mod tests {
         let w = all.reach_width;
         assert_eq!(sub.len, 1);
         assert_eq!(sub.reach, all.reach[w..2 * w].to_vec());
+        assert_eq!(sub.clearance, all.clearance[w..2 * w].to_vec());
         assert_eq!(
             (sub.gap.clone(), sub.motion.clone()),
             (vec![all.gap[1]], vec![0.002])
@@ -955,5 +999,48 @@ mod tests {
         let mut b = GraphBatch::new(&spec);
         b.push(&spec, &frame(true), &[false; 3], 2.0);
         assert!(b.reach.is_empty() && b.gap.len() == 1 && b.gap[0].is_nan());
+    }
+
+    #[test]
+    fn a_hand_spec_measures_its_clearance_over_each_object_and_needs_the_hand() {
+        let frame = |hand_z: f32, with_hand: bool| {
+            let mut o = vec![
+                obj("cube", "cube", false, &[0.0, 0.0, 0.02], &[0.02; 3]),
+                obj("far", "cube", false, &[0.5, 0.0, 0.02], &[0.02; 3]),
+                obj("l", "finger", true, &[0.0, 0.04, 0.05], &[0.01; 3]),
+                obj("r", "finger", true, &[0.0, -0.04, 0.05], &[0.01; 3]),
+            ];
+            if with_hand {
+                o.push(obj(
+                    "hand",
+                    "hand",
+                    true,
+                    &[0.0, 0.0, hand_z],
+                    &[0.03, 0.06, 0.01],
+                ));
+            }
+            o
+        };
+        let mut spec = SceneSpec::fit(3, [frame(0.1, true)].iter().map(|f| f.as_slice()));
+        spec.grip = Some(["l".into(), "r".into()]);
+        spec.hand = Some("hand".into());
+        let err = spec.check(&frame(0.1, false)).unwrap_err();
+        assert!(err.reason.contains("'hand'"), "{err}");
+        let mut b = GraphBatch::new(&spec);
+        b.push(&spec, &frame(0.1, true), &[false; 5], 2.0);
+        b.push(&spec, &frame(0.045, true), &[false; 5], 2.0);
+        let (cube, far) = (spec.slot("cube").unwrap(), spec.slot("far").unwrap());
+        let w = b.clearance_width;
+        // Hand bottom at 0.09 / 0.035 over the cube's top at 0.04; never over the far cube.
+        assert!((b.clearance[cube] - 0.05).abs() < 1e-6, "{:?}", b.clearance);
+        assert!(
+            (b.clearance[w + cube] + 0.005).abs() < 1e-6,
+            "{:?}",
+            b.clearance
+        );
+        assert_eq!(b.clearance[far], f32::INFINITY);
+        // Without a hand: no clearance columns.
+        spec.hand = None;
+        assert_eq!(GraphBatch::new(&spec).clearance_width, 0);
     }
 }

@@ -490,6 +490,7 @@ fn score_fast_matches_score_with_the_approach_term() {
         start: 1.5,
         weight: 0.5,
         grip: None,
+        clearance: None,
     };
     let mut rm = reward_model_with(m, Some(approach.clone()));
     let mut rng = ChaCha8Rng::seed_from_u64(7);

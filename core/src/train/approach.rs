@@ -1,13 +1,15 @@
 //! Fitting the approach term (`crate::approach`) from the demos: which robot node is the
 //! effector (or which two are the gripper's fingers), which object each stage moves first,
 //! and the distances (and finger gaps) at its start and at the moment that object starts to
-//! move.
+//! move; for the clearance gate, which robot node is the hand over the placed object and how
+//! far above it the demos end.
 
 use std::collections::BTreeMap;
 
 use super::Segment;
 use crate::approach::{centre_distance, Approach, ApproachSettings, Effector, Grip};
 use crate::dataset::Episode;
+use crate::geometry::clearance_above;
 use crate::object::ObjectBox;
 
 /// The first frame of `seg` at which a non-robot object's centre is `onset` from where it
@@ -76,21 +78,58 @@ fn nearest_robot_nodes(demos: &[&Episode], onset: f32) -> Vec<String> {
     nodes.into_iter().map(|(id, _)| id.to_string()).collect()
 }
 
+/// The hand: the robot node right above the object each demo moves first, at its last
+/// frame: of the nodes whose footprint overlaps the object's there in at least half of the
+/// demos, with a positive median clearance above its top, the one with the least. `None`
+/// when no node is ever above it (2D boxes, or demos that end with nothing over the object).
+pub(crate) fn fit_hand(demos: &[&Episode], onset: f32) -> Option<String> {
+    let mut above: BTreeMap<&str, Vec<f32>> = BTreeMap::new();
+    let mut counted = 0;
+    for ep in demos.iter().filter(|e| !e.is_empty()) {
+        let Some((t, i)) = first_motion(&Segment::whole(ep), onset) else {
+            continue;
+        };
+        let id = &ep.frames[t].objects[i].id;
+        let last = &ep.frames[ep.frames.len() - 1].objects;
+        let Some(object) = last.iter().find(|o| !o.robot && &o.id == id) else {
+            continue;
+        };
+        counted += 1;
+        for r in last.iter().filter(|o| o.robot) {
+            if let Some(c) = clearance_above(r, object) {
+                above.entry(&r.id).or_default().push(c);
+            }
+        }
+    }
+    above
+        .into_iter()
+        .filter(|(_, c)| 2 * c.len() >= counted)
+        .map(|(id, c)| (id, median(c)))
+        .filter(|&(_, c)| c > 0.0)
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map(|(id, _)| id.to_string())
+}
+
 /// One stage's term: the object most of its segments move first, and the median effector
 /// distances to it (and finger gaps) at the segment starts and at its first motion. `None`
 /// when no segment moves an object, or when the effector starts no further away than at
 /// contact (a subtask that begins with the object in hand has nothing to approach). A grip
 /// effector gets a grip part when the median gap changes by more than the onset, and with
 /// `release` a release gap half way from the closed gap to the median gap at the segments'
-/// last frames, when that differs from the closed gap by more than the onset too.
+/// last frames, when that differs from the closed gap by more than the onset too. With a
+/// release gap, `settings.clearance` and a `hand`, the least clearance is that fraction of
+/// the hand's median clearance above the object at the segments' last frames (where it is
+/// over the object and the median is positive).
 pub(crate) fn fit(
     segments: &[Segment],
     effector: Effector<'_>,
+    hand: Option<&str>,
     settings: &ApproachSettings,
 ) -> Option<Approach> {
-    // Per object: (distance, gap) at the segment start and at first motion, and the gap at
-    // the segment's last frame (read only with `release`, so a segment is never dropped for it).
-    type Ends = ((f32, f32), (f32, f32), Option<f32>);
+    // Per object: (distance, gap) at the segment start and at first motion, and the gap and
+    // the hand's clearance at the segment's last frame (read only with `release` /
+    // `clearance`, so a segment is never dropped for them).
+    type Ends = ((f32, f32), (f32, f32), Option<f32>, Option<f32>);
     let mut firsts: BTreeMap<String, Vec<Ends>> = BTreeMap::new();
     for seg in segments {
         let Some((t, i)) = first_motion(seg, settings.onset) else {
@@ -112,10 +151,17 @@ pub(crate) fn fit(
             .then(|| effector.locate(&seg.episode.frames[seg.end].objects))
             .flatten()
             .map(|(_, gap)| gap);
+        let end = &seg.episode.frames[seg.end].objects;
+        let clearance = settings
+            .clearance
+            .and(hand)
+            .and_then(|h| end.iter().find(|o| o.robot && o.id == h))
+            .zip(end.iter().find(|o| !o.robot && o.id == object.id))
+            .and_then(|(h, o)| clearance_above(h, o));
         firsts
             .entry(object.id.clone())
             .or_default()
-            .push((start, contact, last));
+            .push((start, contact, last, clearance));
     }
     let (object, ends) = firsts
         .into_iter()
@@ -136,12 +182,20 @@ pub(crate) fn fit(
             }
         })
         .filter(|g| (g.open - g.closed).abs() > settings.onset);
+    let clearances: Vec<f32> = ends.iter().filter_map(|e| e.3).collect();
+    let clearance = settings
+        .clearance
+        .filter(|_| grip.is_some_and(|g| g.release.is_some()) && !clearances.is_empty())
+        .map(|f| (f, median(clearances)))
+        .filter(|&(_, m)| m > 0.0)
+        .map(|(f, m)| f * m);
     (start > contact + settings.onset).then_some(Approach {
         object,
         contact,
         start,
         weight: settings.weight,
         grip,
+        clearance,
     })
 }
 
@@ -209,7 +263,7 @@ mod tests {
             ..Default::default()
         };
         let seg = [Segment::whole(&ep)];
-        let a = fit(&seg, Effector::Grip(&fingers), &settings).unwrap();
+        let a = fit(&seg, Effector::Grip(&fingers), None, &settings).unwrap();
         assert_eq!(a.object, "cube");
         // The midpoint sits on the cube's centre when it moves, 0.3 away at the start.
         assert!(
@@ -222,7 +276,7 @@ mod tests {
             "{g:?}"
         );
         // A single-node effector has no grip part.
-        let one = fit(&seg, Effector::Node("left"), &settings).unwrap();
+        let one = fit(&seg, Effector::Node("left"), None, &settings).unwrap();
         assert!(one.grip.is_none());
         // The pick ends holding the cube: no release gap, even when asked for.
         assert!(g.release.is_none());
@@ -230,7 +284,7 @@ mod tests {
             release: true,
             ..settings
         };
-        let held = fit(&seg, Effector::Grip(&fingers), &release).unwrap();
+        let held = fit(&seg, Effector::Grip(&fingers), None, &release).unwrap();
         assert_eq!(held.grip.unwrap().release, None);
     }
 
@@ -259,7 +313,13 @@ mod tests {
             release: true,
             ..Default::default()
         };
-        let a = fit(&[Segment::whole(&ep)], Effector::Grip(&fingers), &settings).unwrap();
+        let a = fit(
+            &[Segment::whole(&ep)],
+            Effector::Grip(&fingers),
+            None,
+            &settings,
+        )
+        .unwrap();
         let g = a.grip.unwrap();
         assert!((g.release.unwrap() - 0.08).abs() < 1e-6, "{g:?}");
         assert!(!a.released(0.06) && a.released(0.1));
@@ -268,7 +328,63 @@ mod tests {
             release: false,
             ..settings
         };
-        let a = fit(&[Segment::whole(&ep)], Effector::Grip(&fingers), &off).unwrap();
+        let a = fit(&[Segment::whole(&ep)], Effector::Grip(&fingers), None, &off).unwrap();
         assert!(a.grip.unwrap().release.is_none() && a.released(0.06));
+    }
+
+    #[test]
+    fn the_hand_is_the_node_right_above_the_placed_object() {
+        // The place above ends with the hand's box 0.08 above the cube's top and the open
+        // fingers beside it (footprints apart): the hand is found, the least clearance is
+        // the asked fraction of 0.08.
+        let mut ep = pick();
+        let last = ep.frames.last().unwrap().clone();
+        let mut f = last.clone();
+        f.step += 1;
+        for o in f.objects.iter_mut() {
+            match o.id.as_str() {
+                "left" => o.center[1] = 0.05,
+                "right" => o.center[1] = -0.05,
+                _ => {}
+            }
+        }
+        ep.frames.push(f);
+        let hand = fit_hand(&[&ep], 0.01);
+        assert_eq!(hand.as_deref(), Some("hand"));
+        let fingers = fit_grip(&[&ep], 0.01).unwrap();
+        let settings = ApproachSettings {
+            weight: 0.5,
+            grip: true,
+            release: true,
+            clearance: Some(0.5),
+            ..Default::default()
+        };
+        let seg = [Segment::whole(&ep)];
+        let a = fit(&seg, Effector::Grip(&fingers), hand.as_deref(), &settings).unwrap();
+        assert!((a.clearance.unwrap() - 0.04).abs() < 1e-6, "{a:?}");
+        assert!(!a.clears(0.0) && a.clears(0.05));
+        // Off, or without a hand: no least clearance.
+        let off = ApproachSettings {
+            clearance: None,
+            ..settings
+        };
+        assert!(fit(&seg, Effector::Grip(&fingers), hand.as_deref(), &off)
+            .unwrap()
+            .clearance
+            .is_none());
+        assert!(fit(&seg, Effector::Grip(&fingers), None, &settings)
+            .unwrap()
+            .clearance
+            .is_none());
+        // The pick alone ends holding the cube: no release gap, so no clearance either.
+        let pick = pick();
+        let held = fit(
+            &[Segment::whole(&pick)],
+            Effector::Grip(&fingers),
+            Some("hand"),
+            &settings,
+        )
+        .unwrap();
+        assert!(held.clearance.is_none());
     }
 }

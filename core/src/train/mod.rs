@@ -125,7 +125,7 @@ struct Stage<'s, 'a> {
 /// The approach term of a stage trained on `train` (none when the config has it off).
 fn stage_approach(train: &[Segment], spec: &SceneSpec, cfg: &TrainConfig) -> Option<Approach> {
     let effector = spec.effector_point()?;
-    let fitted = approach::fit(train, effector, &cfg.approach);
+    let fitted = approach::fit(train, effector, spec.hand.as_deref(), &cfg.approach);
     tracing::info!(?effector, approach = ?fitted, "approach term");
     fitted
 }

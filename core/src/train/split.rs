@@ -77,6 +77,17 @@ pub(crate) fn split<'a>(
             spec.effector =
                 Some(super::approach::fit_effector(&train, cfg.approach.onset).ok_or_else(none)?);
         }
+        if cfg.approach.clearance.is_some() {
+            spec.hand = Some(
+                super::approach::fit_hand(&train, cfg.approach.onset).ok_or_else(|| {
+                    TrainError::Data(
+                        "approach.clearance is set, but no robot node is above the object \
+                         the training demos move first at their last frames"
+                            .into(),
+                    )
+                })?,
+            );
+        }
     }
     tracing::info!(
         train = train.len(),
@@ -88,6 +99,7 @@ pub(crate) fn split<'a>(
         nodes = spec.max_objects,
         effector = ?spec.effector,
         grip = ?spec.grip,
+        hand = ?spec.hand,
         "training on {dataset}"
     );
     dataset
