@@ -287,7 +287,7 @@ impl SceneSpec {
                 return Err(FieldError::new(
                     "objects",
                     format!(
-                        "no robot object with id '{}': the model's approach term measures from it",
+                        "no robot object with id '{}': the model's approach term reads it",
                         clip(e)
                     ),
                 ));
@@ -501,6 +501,7 @@ impl GraphBatch {
             }
         }
         self.push_reach(spec, objects);
+        self.push_clearance(spec, objects);
         self.motion.push(motion);
         self.len += 1;
     }
@@ -522,9 +523,8 @@ impl GraphBatch {
         }
     }
 
-    /// The frame's rows of [`Self::reach`] and [`Self::clearance`] and its [`Self::gap`].
+    /// The frame's row of [`Self::reach`] and its [`Self::gap`].
     fn push_reach(&mut self, spec: &SceneSpec, objects: &[ObjectBox]) {
-        self.push_clearance(spec, objects);
         let base = self.reach.len();
         self.reach.resize(base + self.reach_width, f32::NAN);
         let located = spec.effector_point().and_then(|e| e.locate(objects));
@@ -539,6 +539,7 @@ impl GraphBatch {
         }
     }
 
+    /// The frame's row of [`Self::clearance`].
     fn push_clearance(&mut self, spec: &SceneSpec, objects: &[ObjectBox]) {
         let base = self.clearance.len();
         self.clearance.resize(base + self.clearance_width, f32::NAN);
