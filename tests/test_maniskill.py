@@ -516,6 +516,24 @@ def test_subtask_chain_on_the_simulator(stackcube, stackcube_subtasks):
         env.close()
 
 
+def test_subpolicy_0_trains_from_the_demos_first_frames_when_asked(stackcube, stackcube_subtasks, tmp_path):
+    """``train_sac --subtask 0 --first-frames``: subpolicy 0's curriculum (from the env's
+    resets alone it stalled, BENCHMARKS): training restores the demos' first frames, its
+    evaluations stay on the env's resets, where the chain starts."""
+    demos_dir = stackcube["demos"]
+    with serve(stackcube_subtasks["models"]) as s:
+        res = run_module(
+            "gordon_client.maniskill.train_sac",
+            "--env", ENV, "--server", s.target, "--task", SUBTASKS, "--subtask", "0", "--first-frames", "--demos", str(demos_dir),
+            "--steps", "50", "--num-envs", "2", "--learning-starts", "25", "--batch-size", "16",
+            "--max-episode-steps", "25", "--checkpoint-every", "0", "--eval-every", "50", "--eval-episodes", "1",
+            "--eval-seeds", "100", "--out", str(tmp_path / "sub0"),
+        )  # fmt: skip
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    assert summary["subtask"] == 0 and summary["start_states"] == len(read_episodes(demos_dir / "demos.jsonl")), summary
+    assert summary["eval_start_states"] is None and summary["eval"]["episodes"] == 1, summary
+
+
 def test_last_subpolicy_paid_by_another_task_starts_at_the_subtask_boundaries(stackcube, stackcube_subtasks, tmp_path):
     """``train_sac --subtask 1 --start-task SUBTASKS --task TASK``: the start states come
     from the subtask bundle's boundaries, and every frame is scored by the full-task model,

@@ -27,7 +27,8 @@ progress bar shows env steps/s, the latest evaluation success and the training r
 per step (the served reward's with ``--reward learned``).
 
 Long-horizon tasks with subtask bundles: ``--subtask M`` trains subpolicy M, every frame
-rewarded by subtask M's model; subpolicy 0 from the env's own resets, a later one
+rewarded by subtask M's model; subpolicy 0 from the env's own resets (``--first-frames``:
+the demos' first frames, a curriculum to resume without it), a later one
 (``--demos DIR``) from the demos' simulator states at the discovered end of subtask M − 1
 (robot joints perturbed), where its evaluations start too (``--start-task T --task F``: the
 start states from subtask bundle T's boundaries, the frames scored by task F, e.g. the
@@ -93,6 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         "default: on with --reward learned, off with --reward env",
     )
     p.add_argument("--qpos-noise", type=float, default=0.02, help="start-state perturbation of the robot's joints (rad)")
+    p.add_argument(
+        "--first-frames",
+        action="store_true",
+        help="--subtask 0: train from the demos' first frames (needs --demos) instead of the env's own resets, "
+        "evaluating on the resets still; a curriculum: resume without it",
+    )
     a = p.parse_args(argv)
     if a.ignore_terminations is None:
         # A learned reward never sees the simulator's success, and training's episode ends
@@ -105,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--subtask needs --reward learned")
     if a.subtask and a.demos is None:
         p.error("--subtask M > 0 needs --demos (its start states)")
+    if a.first_frames and (a.subtask != 0 or a.demos is None):
+        p.error("--first-frames needs --subtask 0 and --demos (the demos' first frames)")
 
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
@@ -122,14 +131,17 @@ def main(argv: list[str] | None = None) -> int:
         env_kwargs: dict[str, Any] = {"control_mode": a.control_mode, "max_episode_steps": a.max_episode_steps}
         eval_kwargs = dict(env_kwargs)
         env_kwargs["ignore_terminations"] = a.ignore_terminations
-        if session.client is not None and a.subtask:
+        if session.client is not None and (a.subtask or a.first_frames):
             from .starts import subtask_start_states
 
-            # Subpolicy 0 starts where the task does (the env's resets): trained from the demos'
-            # 25 first frames it grasped in 0.50 of those and 0.25 of fresh resets.
+            # Subpolicy 0 starts where the task does (the env's resets) unless asked: trained
+            # from the demos' 25 first frames it grasped in 0.50 of those and 0.25 of fresh
+            # resets, but from the resets alone it stalled (S1 0.06 at 1.5e5; BENCHMARKS), and
+            # the first frames, then the resets, reached 0.875. Its evaluations stay on the resets.
             env_kwargs["start_states"] = subtask_start_states(session.client, a.start_task or task, a.demos, a.subtask)
             env_kwargs["qpos_noise"] = a.qpos_noise
-            eval_kwargs.update(start_states=env_kwargs["start_states"], qpos_noise=a.qpos_noise)
+            if a.subtask:
+                eval_kwargs.update(start_states=env_kwargs["start_states"], qpos_noise=a.qpos_noise)
             print(f"subtask {a.subtask}: {len(env_kwargs['start_states'])} start states from {a.demos}", flush=True)
         # A resumed run's new episodes get new ids (the server forgot the cut-off ones).
         prefix = f"sac-{a.seed}" if resume is None else f"sac-{a.seed}-r{resume.env_steps}"
