@@ -151,6 +151,30 @@ def test_goal_bonus_needs_cube_a_released(data, report):
                     assert not any(goals), f"fresh success {k}: the goal fires with cube A still held"
 
 
+def test_goal_bonus_grows_with_the_opening_of_the_fingers(data, report):
+    """The shipped config's graded release (``approach.graded``): with the robot masked a
+    cube held on B and one let go score the same dense reward, and SAC's subpolicy held
+    cube A on B for most of its episodes (BENCHMARKS, the fourth round). The same fresh
+    success with the fingers closed on cube A over its final frames earns no bonus there,
+    opened half way to the release gap about half of it, and the goal fires on neither."""
+    reward = shipped_reward(data)
+    grip, beta = reward["approach"]["grip"], reward["beta"]
+    assert grip["graded"], grip
+    half = (grip["closed"] + grip["release"]) / 2
+    fresh = fresh_successes(data)
+    with serve(data["base"] / "models") as s, RewardClient(s.target, resume=False) as client:
+        for k, ep in enumerate(fresh):
+            tail = max(1, round(0.1 * len(ep)))
+            last = {}
+            for name, gap in (("closed", grip["closed"]), ("half", half)):
+                frames = ep[:-tail] + [held(f, gap) for f in ep[-tail:]]
+                scores = score_episode(client, TASK, frames, f"{name}-{k}", label=f"{name} {k}")
+                assert not any(r.goal for r in scores[-tail:]), f"fresh success {k}: goal with the fingers {name}"
+                last[name] = scores[-1].reward
+            # The dense parts differ only by the approach term's grip part, faded at the goal.
+            assert last["half"] - last["closed"] > 0.3 * beta, (k, last, beta)
+
+
 def moving(frame: dict, offset: float) -> dict:
     """The frame with every robot box shifted by ``offset`` along x: the arm elsewhere, the
     objects (and the robot-masked graph) as they were."""

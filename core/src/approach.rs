@@ -26,6 +26,13 @@
 //! frames. With the robot masked a cube held on its place looks like one put there, and
 //! SAC's last StackCube subpolicy held cube A on B, grasped, for the bonus (BENCHMARKS).
 //!
+//! With `graded` as well, the bonus (not the goal) grows with the fingers' opening on the way
+//! to the release gap, `β · clamp(|g − g_closed| / |g_release − g_closed|, 0, 1)`, as the rest
+//! gate's share shrinks with motion: with the robot masked, a cube held on its place and one
+//! let go score the same dense reward, and SAC's StackCube subpolicy held cube A on B,
+//! grasped, for most of its episodes with nothing to say that opening is the way on
+//! (BENCHMARKS, the fourth round).
+//!
 //! With `clearance` as well, the goal also needs the hand (the robot node found right above
 //! the object at the demos' goal frames, `SceneSpec::hand`) clear of the object's top by
 //! that fraction of the demos' median clearance there, wherever their footprints overlap:
@@ -51,6 +58,9 @@ pub struct ApproachSettings {
     pub grip: bool,
     /// The goal bonus needs the fingers released (module docs); needs `grip`.
     pub release: bool,
+    /// The bonus grows with the fingers' opening up to the release gap (module docs); needs
+    /// `release`.
+    pub graded: bool,
     /// The goal bonus needs the hand clear of the object by this fraction (in [0, 1]) of the
     /// demos' clearance (module docs); needs `release`. None: off.
     pub clearance: Option<f32>,
@@ -63,6 +73,7 @@ impl Default for ApproachSettings {
             onset: 0.01,
             grip: false,
             release: false,
+            graded: false,
             clearance: None,
         }
     }
@@ -88,6 +99,9 @@ impl ApproachSettings {
         }
         if self.release && !self.grip {
             return Err("approach.release needs approach.grip (the fingers it reads)".into());
+        }
+        if self.graded && !self.release {
+            return Err("approach.graded needs approach.release (it grades the release)".into());
         }
         if let Some(c) = self.clearance {
             if !(0.0..=1.0).contains(&c) {
@@ -137,6 +151,10 @@ pub struct Grip {
     /// the bonus ignores the fingers (off, or the demos end holding the object).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub release: Option<f32>,
+    /// The bonus grows with the opening up to the release gap ([`Self::opening`]); the goal
+    /// still needs it reached.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub graded: bool,
 }
 
 impl Grip {
@@ -145,6 +163,19 @@ impl Grip {
     pub fn released(&self, gap: f32) -> bool {
         self.release
             .is_none_or(|r| (gap - self.closed).abs() >= (r - self.closed).abs())
+    }
+
+    /// The share of the bonus the fingers let through: 1 released ([`Self::released`]);
+    /// short of it, graded, how far they opened from `closed` towards the release gap, else
+    /// 0; a lost finger (`NaN`) 0.
+    pub fn opening(&self, gap: f32) -> f32 {
+        match self.release {
+            _ if self.released(gap) => 1.0,
+            Some(r) if self.graded && !gap.is_nan() => {
+                ((gap - self.closed).abs() / (r - self.closed).abs()).min(1.0)
+            }
+            _ => 0.0,
+        }
     }
 }
 
@@ -170,6 +201,11 @@ impl Approach {
     /// Whether the fingers' gap lets the goal fire ([`Grip::released`]; always without a grip).
     pub fn released(&self, gap: f32) -> bool {
         self.grip.is_none_or(|g| g.released(gap))
+    }
+
+    /// The bonus's share from the fingers' gap ([`Grip::opening`]; 1 without a grip).
+    pub fn opening(&self, gap: f32) -> f32 {
+        self.grip.map_or(1.0, |g| g.opening(gap))
     }
 
     /// Whether the hand's clearance above the object (`+∞` where their footprints do not
@@ -271,6 +307,7 @@ mod tests {
                 open: 0.106,
                 closed: 0.064,
                 release: None,
+                graded: false,
             }),
             clearance: None,
         };
@@ -294,6 +331,7 @@ mod tests {
             open: 0.106,
             closed: 0.064,
             release: Some(0.08),
+            graded: false,
         };
         // Closed on the cube, or opening but short of half way: held.
         assert!(!g.released(0.064) && !g.released(0.079));
@@ -303,6 +341,30 @@ mod tests {
         // Without a release gap the fingers never matter.
         let off = Grip { release: None, ..g };
         assert!(off.released(0.064) && off.released(f32::NAN));
+    }
+
+    #[test]
+    fn a_graded_release_lets_the_bonus_grow_with_the_opening() {
+        let g = Grip {
+            open: 0.106,
+            closed: 0.064,
+            release: Some(0.08),
+            graded: true,
+        };
+        // Closed on the cube nothing, half way to the release gap half, past it all; the
+        // goal (`released`) still needs the gap reached.
+        assert_eq!(g.opening(0.064), 0.0);
+        assert!((g.opening(0.072) - 0.5).abs() < 1e-5 && !g.released(0.072));
+        assert_eq!(g.opening(0.08), 1.0);
+        assert_eq!(g.opening(0.103), 1.0);
+        assert_eq!(g.opening(f32::NAN), 0.0);
+        // Ungraded, the share is the goal's gate: none short of the gap.
+        let step = Grip { graded: false, ..g };
+        assert_eq!(step.opening(0.079), 0.0);
+        assert_eq!(step.opening(0.08), 1.0);
+        // Without a release gap the fingers never matter.
+        let off = Grip { release: None, ..g };
+        assert_eq!(off.opening(0.064), 1.0);
     }
 
     #[test]
@@ -363,6 +425,7 @@ mod tests {
             onset: 0.0,
             grip: true,
             release: false,
+            graded: false,
             clearance: None,
         };
         assert!(bad.validate().unwrap_err().contains("approach.onset"));
@@ -372,6 +435,13 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.validate().unwrap_err().contains("approach.release"));
+        let bad = ApproachSettings {
+            weight: 1.0,
+            grip: true,
+            graded: true,
+            ..Default::default()
+        };
+        assert!(bad.validate().unwrap_err().contains("approach.graded"));
         let bad = ApproachSettings {
             weight: 1.0,
             grip: true,

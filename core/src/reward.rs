@@ -74,6 +74,10 @@ struct Hand {
     reach: f32,
     /// The fingers (released) and the hand (clear of the object) let the goal fire.
     released: bool,
+    /// The share of the bonus they let through: 1 released and clear; with a graded
+    /// release the fingers' opening short of it (`crate::approach::Grip::opening`); 0 with
+    /// the hand not clear.
+    share: f32,
 }
 
 /// A frozen encoder, goal embedding and classifier on the inference device.
@@ -147,20 +151,25 @@ impl RewardModel {
     /// a demo's start, 0 at its goal), so that it pays for reaching while nothing has
     /// happened yet and never for where the effector is once the task is done (a gripper
     /// withdrawn after the release costs nothing). With a release gap the bonus needs the
-    /// fingers released; with a rest gate it shrinks with the episode's `motion` to its
+    /// fingers released (graded: it grows with their opening, the goal needs them released);
+    /// with a rest gate it shrinks with the episode's `motion` to its
     /// floor at `τ_r` (`crate::rest`).
     fn frame_score(&self, z: &[f32], goal_prob: f32, hand: Hand, motion: f32) -> FrameScore {
         let distance = l2(z, &self.goal_embedding);
         let approach = hand.reach * (self.params.distance_scale * distance).clamp(0.0, 1.0);
-        let fires = goal_prob >= self.params.goal_threshold && hand.released;
+        let classified = goal_prob >= self.params.goal_threshold;
         let (share, at_rest) = self
             .params
             .rest
             .map_or((1.0, true), |g| (g.factor(motion), g.at_rest(motion)));
-        let goal = fires && at_rest;
+        let goal = classified && hand.released && at_rest;
         let reward = dense_reward(self.params.distance_scale, distance)
             + approach
-            + if fires { self.params.beta * share } else { 0.0 };
+            + if classified && hand.share > 0.0 {
+                self.params.beta * share * hand.share
+            } else {
+                0.0
+            };
         FrameScore {
             reward,
             distance,
@@ -171,8 +180,8 @@ impl RewardModel {
     }
 
     /// What the effector gives each row of `batch`: the approach term's reach part (0
-    /// without one) and whether its fingers and the hand let the goal fire (always without a
-    /// release gap and a least clearance).
+    /// without one), whether its fingers and the hand let the goal fire (always without a
+    /// release gap and a least clearance) and the share of the bonus they let through.
     fn hands<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = Hand> + 'b {
         let (w, c) = (batch.reach_width, batch.clearance_width);
         let approach = self.params.approach.as_ref();
@@ -181,18 +190,24 @@ impl RewardModel {
         // A bundle whose term has a least clearance always has a hand (`SceneSpec::hand`);
         // without its column the gate cannot be read, and no goal fires.
         let hand = slot.filter(|(a, _)| a.clearance.is_some());
-        (0..batch.len).map(move |row| Hand {
-            reach: term.map_or(0.0, |(a, slot)| {
-                a.term(batch.reach[row * w + slot], batch.gap[row])
-            }),
-            released: approach.is_none_or(|a| a.released(batch.gap[row]))
-                && hand.is_none_or(|(a, slot)| {
-                    a.clears(if c > 0 {
-                        batch.clearance[row * c + slot]
-                    } else {
-                        f32::NAN
-                    })
-                }),
+        (0..batch.len).map(move |row| {
+            let gap = batch.gap[row];
+            let clear = hand.is_none_or(|(a, slot)| {
+                a.clears(if c > 0 {
+                    batch.clearance[row * c + slot]
+                } else {
+                    f32::NAN
+                })
+            });
+            Hand {
+                reach: term.map_or(0.0, |(a, slot)| a.term(batch.reach[row * w + slot], gap)),
+                released: clear && approach.is_none_or(|a| a.released(gap)),
+                share: if clear {
+                    approach.map_or(1.0, |a| a.opening(gap))
+                } else {
+                    0.0
+                },
+            }
         })
     }
 

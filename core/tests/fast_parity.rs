@@ -9,7 +9,7 @@ use burn::store::ModuleSnapshot;
 use burn::tensor::activation::sigmoid;
 use burn::tensor::TensorData;
 use gordon_core::activity::ActivityConfig;
-use gordon_core::approach::Approach;
+use gordon_core::approach::{Approach, Grip};
 use gordon_core::fast::{FastClassifier, FastEncoder, Isa, Scratch};
 use gordon_core::model::{
     GoalClassifier, GoalClassifierConfig, GraphEncoder, GraphEncoderConfig, GraphInput,
@@ -577,6 +577,81 @@ fn the_rest_gate_scales_the_bonus_by_the_episode_motion_on_both_paths() {
     for (s, g) in rm.score_trajectory(&refs).iter().zip(&gated) {
         assert!(
             s.goal && (s.reward - g.dense(rm.params.distance_scale) - rm.params.beta).abs() < 1e-4
+        );
+    }
+}
+
+#[test]
+fn a_graded_release_scales_the_bonus_by_the_opening_on_both_paths() {
+    let mut m = model(3, 12, 128, 3, 4, 32, 25);
+    // o1 and o2 are a gripper's fingers, o0 the object they hold.
+    m.spec.grip = Some(["o1".into(), "o2".into()]);
+    let grip = Grip {
+        open: 0.106,
+        closed: 0.064,
+        release: Some(0.08),
+        graded: true,
+    };
+    let approach = Approach {
+        object: "o0".into(),
+        contact: 0.02,
+        start: 0.22,
+        weight: 0.5,
+        grip: Some(grip),
+        clearance: None,
+    };
+    let mut rm = reward_model_with(m, Some(approach));
+    // Every frame's classifier fires, so the bonus is the fingers' share of β.
+    rm.params.goal_threshold = 0.0;
+    let node = |id: &str, robot: bool, y: f32| ObjectBox {
+        id: id.into(),
+        class: if robot { "gripper" } else { "block" }.into(),
+        robot,
+        center: vec![0.0, y, 0.1],
+        half_extents: vec![0.02, 0.02, 0.02],
+        orientation: vec![],
+    };
+    let gaps = [0.064, 0.068, 0.072, 0.076, 0.084, 0.1];
+    let frames: Vec<Vec<ObjectBox>> = gaps
+        .iter()
+        .map(|g| {
+            vec![
+                node("o0", false, 0.0),
+                node("o1", true, g / 2.0),
+                node("o2", true, -g / 2.0),
+            ]
+        })
+        .collect();
+    let refs: Vec<&[ObjectBox]> = frames.iter().map(|f| f.as_slice()).collect();
+    let graded = rm.score_trajectory(&refs);
+    let mut b = GraphBatch::new(&rm.scene);
+    b.push_trajectory(&rm.scene, rm.activity, &refs);
+    let mut fast = Vec::new();
+    rm.score_fast(&b, &mut Scratch::new(), &mut fast);
+    assert_scores_close(&fast, &graded);
+    for (t, (s, g)) in graded.iter().zip(gaps).enumerate() {
+        let share = ((g - 0.064) / 0.016f32).min(1.0);
+        let bonus = s.reward - s.dense(rm.params.distance_scale);
+        assert!(
+            (bonus - rm.params.beta * share).abs() < 1e-4,
+            "frame {t}: {bonus} vs {share}"
+        );
+        // The goal still needs the release gap reached.
+        assert_eq!(s.goal, g >= 0.08, "frame {t}");
+    }
+    // Ungraded, the same frames earn nothing short of the gap and all of β past it, and
+    // their goals are the same.
+    let a = rm.params.approach.as_mut().unwrap();
+    a.grip = Some(Grip {
+        graded: false,
+        ..grip
+    });
+    for (t, (s, g)) in rm.score_trajectory(&refs).iter().zip(&graded).enumerate() {
+        let bonus = s.reward - s.dense(rm.params.distance_scale);
+        let want = if gaps[t] >= 0.08 { rm.params.beta } else { 0.0 };
+        assert!(
+            (bonus - want).abs() < 1e-4 && s.goal == g.goal,
+            "frame {t}: {bonus}"
         );
     }
 }

@@ -179,6 +179,7 @@ pub(crate) fn fit(
                 release: last
                     .filter(|l| (l - closed).abs() > settings.onset)
                     .map(|l| (closed + l) / 2.0),
+                graded: settings.graded,
             }
         })
         .filter(|g| (g.open - g.closed).abs() > settings.onset);
@@ -323,6 +324,20 @@ mod tests {
         let g = a.grip.unwrap();
         assert!((g.release.unwrap() - 0.08).abs() < 1e-6, "{g:?}");
         assert!(!a.released(0.06) && a.released(0.1));
+        assert!(!g.graded && a.opening(0.075) == 0.0);
+        // Graded when asked: the same gap, the bonus's share grows towards it.
+        let graded = ApproachSettings {
+            graded: true,
+            ..settings
+        };
+        let a = fit(
+            &[Segment::whole(&ep)],
+            Effector::Grip(&fingers),
+            None,
+            &graded,
+        )
+        .unwrap();
+        assert!(a.grip.unwrap().graded && a.opening(0.075) > 0.0 && !a.released(0.075));
         // Off by default: the same demos, no gap.
         let off = ApproachSettings {
             release: false,
