@@ -350,7 +350,9 @@ def test_sac_run_killed_mid_way_resumes_from_its_checkpoint(tmp_path):
     """An env-reward SAC run (2 envs, 400 steps, checkpoints every 100) is killed with
     SIGKILL after its step-200 checkpoint; the same command resumes it: it ends at 400
     steps, episodes.csv starts with the episodes logged by step 200 (as they were), the
-    evaluations go on, and the checkpoint and final policy load."""
+    evaluations go on, and the checkpoint and final policy load. Resumed once more from its
+    last checkpoint with the replay buffer deleted (a policy kept without it), it refills
+    the buffer for --learning-starts steps and ends 100 steps further."""
     import os
     import signal
     import time
@@ -393,6 +395,17 @@ def test_sac_run_killed_mid_way_resumes_from_its_checkpoint(tmp_path):
     assert (run / f"progress.{at}.csv").is_file()
     assert SAC.load(run / "checkpoint" / "sac.zip", device="cpu").num_timesteps >= at
     assert SAC.load(run / "sac_final.zip", device="cpu").num_timesteps == 400
+    # A checkpoint kept without its replay buffer resumes too, refilling it first.
+    at = json.loads(meta.read_text())["env_steps"]
+    (run / "checkpoint" / "replay_buffer.pkl").unlink()
+    more = [*cmd[: cmd.index("--steps") + 1], str(at + 100), *cmd[cmd.index("--steps") + 2 :]]
+    res = subprocess.run(more, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "replay_buffer.pkl is missing" in res.stdout
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    assert summary["resumed_at"] == at and summary["env_steps"] == at + 100
+    final = SAC.load(run / "sac_final.zip", device="cpu")
+    assert final.num_timesteps == at + 100 and final.learning_starts == at + 50
 
 
 SUBTASKS = "stackcube-subtasks"

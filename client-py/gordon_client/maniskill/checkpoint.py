@@ -5,7 +5,9 @@ The restart rule: a run resumes from its latest checkpoint at env step k with th
 the optimiser states and the replay buffer as they were at k; the episodes running at k
 are lost (the envs are reset), so ``episodes.csv`` keeps the episodes that ended by step k
 and goes on from there, and ``evals.csv`` keeps the evaluations up to k. SB3's
-``progress.csv`` of the cut-off part is kept as ``progress.<k>.csv``.
+``progress.csv`` of the cut-off part is kept as ``progress.<k>.csv``. A checkpoint without
+its replay buffer (a policy kept across machines: the buffer is ~130 MB) resumes with an
+empty one, refilled for ``--learning-starts`` env steps before the updates go on.
 """
 
 from __future__ import annotations

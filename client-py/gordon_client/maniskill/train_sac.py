@@ -169,7 +169,13 @@ def main(argv: list[str] | None = None) -> int:
                 logged = 0
             else:
                 model = SAC.load(resume.policy, env=env, device="cpu")
-                model.load_replay_buffer(resume.replay_buffer)
+                if resume.replay_buffer.is_file():
+                    model.load_replay_buffer(resume.replay_buffer)
+                else:
+                    # A policy kept without its buffer (the buffer is ~130 MB; a committed
+                    # checkpoint holds the policy alone): refill before updating again.
+                    model.learning_starts = int(model.num_timesteps) + a.learning_starts
+                    print(f"{resume.replay_buffer} is missing: refilling it for {a.learning_starts} env steps", flush=True)
                 logged = keep_rows_until(a.out / "episodes.csv", resume.env_steps)
                 keep_rows_until(a.out / "evals.csv", resume.env_steps)
                 if (a.out / "progress.csv").is_file():
