@@ -464,6 +464,21 @@ fn assert_scores_close(got: &[FrameScore], want: &[FrameScore]) {
     }
 }
 
+/// A trajectory's scores on burn's path, checked against the fast path's on its batch
+/// (returned too: the caller may read its rows).
+fn score_trajectory_on_both_paths(
+    rm: &RewardModel,
+    frames: &[&[ObjectBox]],
+) -> (Vec<FrameScore>, GraphBatch) {
+    let want = rm.score_trajectory(frames);
+    let mut b = GraphBatch::new(&rm.scene);
+    b.push_trajectory(&rm.scene, rm.activity, frames);
+    let mut fast = Vec::new();
+    rm.score_fast(&b, &mut Scratch::new(), &mut fast);
+    assert_scores_close(&fast, &want);
+    (want, b)
+}
+
 #[test]
 fn score_fast_matches_score() {
     let rm = reward_model(model(3, 12, 128, 3, 4, 32, 21));
@@ -548,12 +563,7 @@ fn the_rest_gate_scales_the_bonus_by_the_episode_motion_on_both_paths() {
         frames.push(cur.clone());
     }
     let refs: Vec<&[ObjectBox]> = frames.iter().map(|f| f.as_slice()).collect();
-    let gated = rm.score_trajectory(&refs);
-    let mut b = GraphBatch::new(&rm.scene);
-    b.push_trajectory(&rm.scene, rm.activity, &refs);
-    let mut fast = Vec::new();
-    rm.score_fast(&b, &mut Scratch::new(), &mut fast);
-    assert_scores_close(&fast, &gated);
+    let (gated, b) = score_trajectory_on_both_paths(&rm, &refs);
     // The fastest move over the last three frames, as `gordon_core::rest` defines it.
     let motion = |t: usize| {
         steps[t.saturating_sub(2)..=t]
@@ -623,12 +633,7 @@ fn a_graded_release_scales_the_bonus_by_the_opening_on_both_paths() {
         })
         .collect();
     let refs: Vec<&[ObjectBox]> = frames.iter().map(|f| f.as_slice()).collect();
-    let graded = rm.score_trajectory(&refs);
-    let mut b = GraphBatch::new(&rm.scene);
-    b.push_trajectory(&rm.scene, rm.activity, &refs);
-    let mut fast = Vec::new();
-    rm.score_fast(&b, &mut Scratch::new(), &mut fast);
-    assert_scores_close(&fast, &graded);
+    let (graded, _) = score_trajectory_on_both_paths(&rm, &refs);
     for (t, (s, g)) in graded.iter().zip(gaps).enumerate() {
         let share = ((g - 0.064) / 0.016f32).min(1.0);
         let bonus = s.reward - s.dense(rm.params.distance_scale);
