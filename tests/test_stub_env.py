@@ -11,7 +11,7 @@ from gymnasium.utils.env_checker import check_env
 import gordon_client  # noqa: F401  (registers the envs)
 from gordon_client import RewardClient
 from gordon_client.stub.env import StubPlaceEnv
-from gordon_client.stub.scripted import FAILURE_MODES, demo_episode, failure_episode
+from gordon_client.stub.scripted import FAILURE_MODES, ScriptedPlacer, demo_episode, failure_episode, success_plan
 from gordon_client.wrappers import LearnedReward, LearnedRewardVector
 
 
@@ -99,4 +99,58 @@ def test_vector_env_is_scored_in_one_call_per_step(server, kind):
         ended += int(np.sum(term | trunc))
     assert ended >= 3
     assert client.calls == 1 + steps
+    env.close()
+
+
+class _NoTermination(gym.Wrapper):
+    """The stub ends its episode on success; here only the served goal flag may end one."""
+
+    def step(self, action):
+        obs, reward, _, truncated, info = self.env.step(action)
+        return obs, reward, False, truncated, info
+
+
+def test_end_on_goal_ends_only_that_sub_env_paying_the_goal_held(server):
+    """Two stub sub-envs (same-step autoreset) under LearnedRewardVector, SB3VecEnv and
+    EndOnGoal: sub-env 0 is driven to its goal by the scripted placer, sub-env 1 idles. On the
+    step the served goal fires, only sub-env 0 is done (not truncated), paid r / (1 - gamma)
+    for the served r, its terminal observation is the goal frame's and it starts a new
+    episode (one reset frame scored) while sub-env 1's episode runs on."""
+    from gymnasium.vector import AutoresetMode
+
+    from gordon_client.maniskill.goal_end import EndOnGoal
+    from gordon_client.maniskill.sb3_vec_env import SB3VecEnv
+
+    fns = [lambda: _NoTermination(gym.make("gordon/StubPlace1-v0", max_episode_steps=200))] * 2
+    venv = gym.vector.SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+    client = RewardClient(server.target)
+    scored = LearnedRewardVector(venv, client, "stub-place1", episode_prefix="goal-end")
+    env = EndOnGoal(SB3VecEnv(scored), gamma=0.8)
+    env.seed(3)
+    env.reset()
+    base: StubPlaceEnv = venv.envs[0].unwrapped
+    rng = np.random.default_rng(3)
+    placer = ScriptedPlacer(base, success_plan(base, rng), rng)
+    for _ in range(150):
+        frames_before, episodes_before = client.frames_scored, list(scored._episode)
+        act = placer.act() if not placer.done else np.array([0.0, 0.0, -1.0], dtype=np.float32)
+        obs, rewards, dones, infos = env.step(np.stack([act, np.zeros(3, dtype=np.float32)]))
+        assert not dones[1] and scored._episode[1] == episodes_before[1]
+        if not dones[0]:
+            assert not infos[0].get("goal", False)
+            continue
+        goal = infos[0]["final_info"]
+        assert goal["goal"] and infos[0]["goal_end"] and not infos[0]["TimeLimit.truncated"]
+        assert rewards[0] == pytest.approx(goal["learned_reward"] / (1 - 0.8), rel=1e-6)
+        assert rewards[0] != pytest.approx(goal["learned_reward"], rel=1e-3)
+        final_obs = infos[0]["terminal_observation"]
+        gripper = next(o for o in goal["scene"] if o["robot"])
+        assert np.allclose(final_obs[:2], gripper["center"], atol=1e-6), "the terminal observation is the goal frame's"
+        assert np.array_equal(obs[0], base._obs()) and not np.array_equal(obs[0], final_obs), "sub-env 0 was not reset"
+        assert scored._episode[0] != episodes_before[0]
+        assert client.frames_scored == frames_before + 3, "two step frames and sub-env 0's reset frame"
+        assert env.goal_ends == 1
+        break
+    else:
+        raise AssertionError("the served goal never fired on the placed block")
     env.close()

@@ -241,24 +241,43 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
             enc = self._encoders[key] = FrameEncoder(layout)
         return enc
 
-    @staticmethod
-    def _annotate(infos: dict[str, Any], results: list[Result]) -> None:
-        infos["learned_reward"] = np.array([r.reward for r in results], dtype=np.float32)
-        infos["goal_prob"] = np.array([r.goal_prob for r in results], dtype=np.float32)
-        infos["distance"] = np.array([r.distance for r in results], dtype=np.float32)
-        infos["goal"] = np.array([r.goal for r in results], dtype=bool)
-        infos["subtask"] = np.array([r.subtask for r in results], dtype=np.int64)
-        infos["subtask_done"] = np.array([r.subtask_done for r in results], dtype=bool)
-        infos["task_done"] = np.array([r.task_done for r in results], dtype=bool)
-        infos["model_version"] = np.array([r.version for r in results], dtype=object)
+    #: What :meth:`_annotate` adds to ``infos``: the field, the :class:`Result` attribute, the dtype.
+    _FIELDS = (
+        ("learned_reward", "reward", np.float32),
+        ("goal_prob", "goal_prob", np.float32),
+        ("distance", "distance", np.float32),
+        ("goal", "goal", bool),
+        ("subtask", "subtask", np.int64),
+        ("subtask_done", "subtask_done", bool),
+        ("task_done", "task_done", bool),
+        ("model_version", "version", object),
+    )
+
+    def _annotate(self, infos: dict[str, Any], results: list[Result], envs: np.ndarray | None = None) -> None:
+        """The results into ``infos``, one per sub-env, or (``envs``) for those sub-envs only,
+        masked as gymnasium masks a partial reset's fields (``_<field>``)."""
+        for field, attr, dtype in self._FIELDS:
+            values = [getattr(r, attr) for r in results]
+            if envs is None:
+                infos[field] = np.array(values, dtype=dtype)
+                continue
+            full = np.zeros(self.num_envs, dtype=dtype)
+            full[envs] = values
+            infos[field] = full
+            infos[f"_{field}"] = np.isin(np.arange(self.num_envs), envs)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        """``options["reset_mask"]`` (gymnasium's partial reset): only those sub-envs start new
+        episodes; the others run on in theirs."""
+        mask = None if options is None else options.get("reset_mask")
         # gymnasium types VectorEnv.reset's seed as int | None; its envs take a list too.
         obs, infos = self.env.reset(seed=seed, options=options)  # type: ignore[arg-type]
-        for i in range(self.num_envs):
+        which = list(range(self.num_envs)) if mask is None else [int(i) for i in np.flatnonzero(mask)]
+        for i in which:
             self._new_episode(i)
-        self._autoreset[:] = False
-        self._annotate(infos, self._score_rows([self._row(i, infos, reset=True, end=False) for i in range(self.num_envs)]))
+            self._autoreset[i] = False
+        results = self._score_rows([self._row(i, infos, reset=True, end=False) for i in which])
+        self._annotate(infos, results, None if mask is None else np.asarray(which))
         return obs, infos
 
     def _step_same_step(self, obs, env_rewards, terminated, truncated, infos):

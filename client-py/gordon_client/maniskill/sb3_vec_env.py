@@ -49,6 +49,13 @@ class SB3VecEnv(VecEnv):
         self._reset_options()
         return obs
 
+    def reset_where(self, mask: np.ndarray) -> tuple[np.ndarray, list[dict[str, Any]]]:
+        """Resets the sub-envs where ``mask`` is True mid-run (gymnasium's ``reset_mask``; their
+        RNGs run on, as in an autoreset): every sub-env's observation, the others' unchanged,
+        and one info dict per sub-env, empty for the others."""
+        obs, infos = self.env.reset(options={"reset_mask": np.asarray(mask, dtype=bool)})
+        return obs, split_infos(infos, self.num_envs)
+
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = actions
 

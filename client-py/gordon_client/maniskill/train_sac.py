@@ -93,6 +93,12 @@ def main(argv: list[str] | None = None) -> int:
         help="training episodes run to --max-episode-steps after the simulator's success (evaluation still ends on it); "
         "default: on with --reward learned, off with --reward env",
     )
+    p.add_argument(
+        "--end-on-goal",
+        action="store_true",
+        help="a training episode ends on the served goal flag, its reward paid as r / (1 - gamma) (see goal_end.py); "
+        "evaluation still ends on the simulator's success",
+    )
     p.add_argument("--qpos-noise", type=float, default=0.02, help="start-state perturbation of the robot's joints (rad)")
     p.add_argument(
         "--first-frames",
@@ -110,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         a.gradient_steps = max(1, a.num_envs // 2)
     if a.subtask is not None and a.reward != "learned":
         p.error("--subtask needs --reward learned")
+    if a.end_on_goal and a.reward != "learned":
+        p.error("--end-on-goal needs --reward learned (the goal flag is the service's)")
     if a.subtask and a.demos is None:
         p.error("--subtask M > 0 needs --demos (its start states)")
     if a.first_frames and (a.subtask != 0 or a.demos is None):
@@ -118,8 +126,10 @@ def main(argv: list[str] | None = None) -> int:
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import VecEnv
 
     from .checkpoint import keep_rows_until, latest_checkpoint
+    from .goal_end import EndOnGoal
     from .sac_callbacks import Checkpointer, EpisodeLogger, Evaluator, ProgressBar
     from .sb3_vec_env import SB3VecEnv
     from .session import worker_session
@@ -147,7 +157,9 @@ def main(argv: list[str] | None = None) -> int:
         prefix = f"sac-{a.seed}" if resume is None else f"sac-{a.seed}-r{resume.env_steps}"
         pin = a.subtask if a.start_task in (None, task) else None
         vec = session.wrap(make_vector_env(a.env, a.num_envs, **env_kwargs), subtask=pin, episode_prefix=prefix)
-        env = SB3VecEnv(vec)
+        sb3_env = SB3VecEnv(vec)
+        goal_end = EndOnGoal(sb3_env, a.gamma) if a.end_on_goal else None
+        env: VecEnv = sb3_env if goal_end is None else goal_end
         try:
             env.seed(a.seed if resume is None else a.seed + resume.env_steps)
             if resume is None:
@@ -208,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
             "start_task": a.start_task,
             "seed": a.seed,
             "ignore_terminations": a.ignore_terminations,
+            "end_on_goal": a.end_on_goal,
+            "goal_ends": goal_end.goal_ends if goal_end is not None else None,
             # Where training's and evaluation's episodes start: K start states, or the env's resets.
             "start_states": len(env_kwargs["start_states"]) if "start_states" in env_kwargs else None,
             "eval_start_states": len(eval_kwargs["start_states"]) if "start_states" in eval_kwargs else None,
