@@ -12,7 +12,8 @@ service, sets a run's speed. ``--reward learned`` (the default) wraps the
 vector in :class:`~gordon_client.wrappers.LearnedRewardVector`: each step every sub-env's scene
 goes to the service in one ``Score`` call and the service's reward is what SAC learns
 from; its training episodes run to the time limit after the simulator's success, which the
-learned reward never sees (``--no-ignore-terminations``: end there, as with the env reward).
+learned reward never sees (``--no-ignore-terminations``: end there, as with the env reward;
+``--end-on-goal``: end on the served goal flag instead, :mod:`.goal_end`).
 ``--reward env`` trains on the simulator's dense reward (the oracle baseline). Either
 way the env's own dense return and success are logged, per episode, to
 ``OUT/episodes.csv``, and SB3's progress to ``OUT/progress.csv`` and TensorBoard
