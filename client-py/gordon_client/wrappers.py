@@ -253,18 +253,18 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
         ("model_version", "version", object),
     )
 
-    def _annotate(self, infos: dict[str, Any], results: list[Result], envs: np.ndarray | None = None) -> None:
-        """The results into ``infos``, one per sub-env, or (``envs``) for those sub-envs only,
-        masked as gymnasium masks a partial reset's fields (``_<field>``)."""
+    def _annotate(self, infos: dict[str, Any], results: list[Result], mask: np.ndarray | None = None) -> None:
+        """The results into ``infos``, one per sub-env, or (``mask``) one per sub-env where it
+        is True, masked as gymnasium masks a partial reset's fields (``_<field>``)."""
         for field, attr, dtype in self._FIELDS:
             values = [getattr(r, attr) for r in results]
-            if envs is None:
+            if mask is None:
                 infos[field] = np.array(values, dtype=dtype)
                 continue
             full = np.zeros(self.num_envs, dtype=dtype)
-            full[envs] = values
+            full[mask] = values
             infos[field] = full
-            infos[f"_{field}"] = np.isin(np.arange(self.num_envs), envs)
+            infos[f"_{field}"] = mask
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         """``options["reset_mask"]`` (gymnasium's partial reset): only those sub-envs start new
@@ -277,7 +277,7 @@ class LearnedRewardVector(_ScoredByService, VectorWrapper):
             self._new_episode(i)
             self._autoreset[i] = False
         results = self._score_rows([self._row(i, infos, reset=True, end=False) for i in which])
-        self._annotate(infos, results, None if mask is None else np.asarray(which))
+        self._annotate(infos, results, None if mask is None else np.asarray(mask, dtype=bool))
         return obs, infos
 
     def _step_same_step(self, obs, env_rewards, terminated, truncated, infos):
