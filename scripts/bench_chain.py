@@ -1,0 +1,139 @@
+"""The StackCube chain as BENCHMARKS measured it (the sixth round), for any training seed,
+resumable (BENCHMARKS, not CI).
+
+    .venv/bin/python scripts/bench_chain.py --seed 1 --demos work/maniskill/stackcube/train \\
+        --out work/chain [--models models]
+
+Two subpolicies, trained side by side (one process each; on 2 cores that is ~1.15× the
+throughput of one after the other), then the chain evaluated by the executor:
+
+- subpolicy 0 (reach, grasp; subtask 0 of ``stackcube-subtasks``, pinned): ``--first-frames``
+  (the demos' first frames) to ``--sub0-curriculum`` env steps, then from the env's own
+  resets to ``--sub0-steps``;
+- subpolicy 1 (stack; start states at the discovered end of subtask 0, paid by the full-task
+  ``stackcube`` model): to ``--sub1-plain`` env steps as train_sac's default (training
+  episodes run to their time limit), then with ``--end-on-goal`` to ``--sub1-steps``;
+- the chain: ``python -m gordon_client.maniskill.evaluate --policy P0 --policy P1`` (16
+  episodes × evaluation seeds 0, 1, 2, 50 steps per subpolicy, mplib repositioning between)
+  into ``OUT/chain.json``.
+
+Every stage is ``train_sac`` on its own ``OUT/sub<M>`` and resumes from that directory's
+checkpoint (policy and replay buffer), so the same command after a cut-off goes on where it
+stopped; a stage whose ``summary.json`` has reached its steps is skipped. One
+``gordon serve --models-dir MODELS`` pays both (point ``--models`` at a directory holding
+the bundle versions a replicate must share).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import threading
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PY = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").exists() else sys.executable
+sys.path.insert(0, str(ROOT / "tests"))
+
+from conftest import serve  # noqa: E402
+
+ENV, TASK = "StackCube-v1", "stackcube"
+CHILD_ENV = {**os.environ, "PYTHONPATH": str(ROOT / "client-py")}
+
+
+def reached(out: pathlib.Path, steps: int) -> bool:
+    """Whether the run in ``out`` has finished at ``steps`` env steps or more."""
+    summary = out / "summary.json"
+    return summary.is_file() and json.loads(summary.read_text()).get("env_steps", 0) >= steps
+
+
+def train(out: pathlib.Path, steps: int, args: list[str], log: pathlib.Path) -> None:
+    """One train_sac stage (resuming ``out``), skipped when it has already reached ``steps``."""
+    if reached(out, steps):
+        return
+    cmd = [PY, "-m", "gordon_client.maniskill.train_sac", "--env", ENV, "--steps", str(steps), "--out", str(out), *args]
+    with log.open("a") as f:
+        print(f"# {' '.join(cmd)}", file=f, flush=True)
+        subprocess.run(cmd, check=True, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=CHILD_ENV)
+
+
+def subpolicy_0(a: argparse.Namespace, server: str) -> None:
+    out = a.out / "sub0"
+    common = ["--server", server, "--task", f"{TASK}-subtasks", "--subtask", "0", "--seed", str(a.seed), *a.common]
+    train(out, a.sub0_curriculum, [*common, "--first-frames", "--demos", str(a.demos)], a.out / "sub0.log")
+    train(out, a.sub0_steps, common, a.out / "sub0.log")
+
+
+def subpolicy_1(a: argparse.Namespace, server: str) -> None:
+    out = a.out / "sub1"
+    common = ["--server", server, "--task", TASK, "--start-task", f"{TASK}-subtasks", "--subtask", "1"]
+    common += ["--demos", str(a.demos), "--seed", str(a.seed), *a.common]
+    train(out, a.sub1_plain, common, a.out / "sub1.log")
+    train(out, a.sub1_steps, [*common, "--end-on-goal"], a.out / "sub1.log")
+
+
+def chain(a: argparse.Namespace, server: str) -> dict:
+    report = a.out / "chain.json"
+    if not report.is_file():
+        cmd = [PY, "-m", "gordon_client.maniskill.evaluate", "--env", ENV, "--server", server, "--task", f"{TASK}-subtasks"]
+        cmd += ["--policy", str(a.out / "sub0" / "sac_final.zip"), "--policy", str(a.out / "sub1" / "sac_final.zip")]
+        cmd += ["--demos", str(a.demos), "--episodes", str(a.episodes), "--seeds", *map(str, a.eval_seeds)]
+        cmd += ["--max-episode-steps", str(a.max_episode_steps), "--out", str(report), "--no-progress"]
+        with (a.out / "chain.log").open("a") as f:
+            subprocess.run(cmd, check=True, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=CHILD_ENV)
+    return json.loads(report.read_text())
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seed", type=int, required=True, help="training seed of both subpolicies")
+    p.add_argument("--demos", type=pathlib.Path, required=True, help="the StackCube demo collection (demos.jsonl + states.npz)")
+    p.add_argument("--out", type=pathlib.Path, required=True)
+    p.add_argument("--models", type=pathlib.Path, default=ROOT / "models")
+    p.add_argument("--sub0-curriculum", type=int, default=200_000, help="subpolicy 0's env steps from the demos' first frames")
+    p.add_argument("--sub0-steps", type=int, default=400_000)
+    p.add_argument("--sub1-plain", type=int, default=300_000, help="subpolicy 1's env steps before --end-on-goal")
+    p.add_argument("--sub1-steps", type=int, default=700_000)
+    p.add_argument("--max-episode-steps", type=int, default=50, help="per subpolicy, in training and in the chain")
+    p.add_argument("--eval-every", type=int, default=50_000)
+    p.add_argument("--num-envs", type=int, default=8, help="train_sac's sub-envs per subpolicy (its default setting otherwise)")
+    p.add_argument("--checkpoint-every", type=int, default=10_000, help="must divide each subpolicy's first stage")
+    p.add_argument("--episodes", type=int, default=16, help="chain episodes per evaluation seed")
+    p.add_argument("--eval-seeds", type=int, nargs="+", default=[0, 1, 2])
+    a = p.parse_args()
+    if not a.sub0_curriculum <= a.sub0_steps or not a.sub1_plain <= a.sub1_steps:
+        p.error("each subpolicy's first stage must end at or before its last")
+    if a.checkpoint_every <= 0 or a.sub0_curriculum % a.checkpoint_every or a.sub1_plain % a.checkpoint_every:
+        # The next stage resumes from the checkpoint at the first stage's last step.
+        p.error("--checkpoint-every must divide --sub0-curriculum and --sub1-plain")
+    a.out = a.out.resolve()
+    a.demos = a.demos.resolve()
+    a.out.mkdir(parents=True, exist_ok=True)
+    a.common = ["--max-episode-steps", str(a.max_episode_steps), "--eval-every", str(a.eval_every)]
+    a.common += ["--checkpoint-every", str(a.checkpoint_every), "--num-envs", str(a.num_envs), "--no-progress"]
+    with serve(a.models.resolve()) as server:
+        errors: list[BaseException] = []
+
+        def run(stage) -> None:
+            try:
+                stage(a, server.target)
+            except BaseException as e:  # noqa: BLE001 (reported below, after both stop)
+                errors.append(e)
+
+        threads = [threading.Thread(target=run, args=(s,)) for s in (subpolicy_0, subpolicy_1)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        if errors:
+            raise SystemExit(f"a subpolicy failed: {errors[0]} (see {a.out}/sub0.log, sub1.log)")
+        report = chain(a, server.target)
+    print(json.dumps({"seed": a.seed, "out": str(a.out), "stages": report["stages"]}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
