@@ -33,6 +33,7 @@ import pathlib
 import subprocess
 import sys
 import threading
+from collections.abc import Callable
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PY = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").exists() else sys.executable
@@ -117,7 +118,7 @@ def main() -> int:
     with serve(a.models.resolve()) as server:
         errors: list[BaseException] = []
 
-        def run(stage) -> None:
+        def run(stage: Callable[[argparse.Namespace, str], None]) -> None:
             try:
                 stage(a, server.target)
             except BaseException as e:  # noqa: BLE001 (reported below, after both stop)

@@ -25,7 +25,7 @@ from tqdm import tqdm
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "client-py"))
 
-from gordon_client.maniskill.envs import make_env  # noqa: E402
+from gordon_client.maniskill.envs import ManiSkillEnv, make_env  # noqa: E402
 
 
 def episode_ids(path: pathlib.Path) -> list[str]:
@@ -37,7 +37,7 @@ def episode_ids(path: pathlib.Path) -> list[str]:
     return list(seen)
 
 
-def oracle_return(env, states: np.ndarray) -> float:
+def oracle_return(env: ManiSkillEnv, states: np.ndarray) -> float:
     """Sum over the episode's frames of the normalised dense reward minus 1."""
     import torch
 
