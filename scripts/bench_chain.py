@@ -36,8 +36,12 @@ import threading
 from collections.abc import Callable
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-PY = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").exists() else sys.executable
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "client-py"))
+
+from stages import PY  # noqa: E402
+
+from gordon_client.ray.grid import summary_of  # noqa: E402
 
 from conftest import serve  # noqa: E402
 
@@ -47,8 +51,8 @@ CHILD_ENV = {**os.environ, "PYTHONPATH": str(ROOT / "client-py")}
 
 def reached(out: pathlib.Path, steps: int) -> bool:
     """Whether the run in ``out`` has finished at ``steps`` env steps or more."""
-    summary = out / "summary.json"
-    return summary.is_file() and json.loads(summary.read_text()).get("env_steps", 0) >= steps
+    summary = summary_of(out)
+    return summary is not None and summary.get("env_steps", 0) >= steps
 
 
 def train(out: pathlib.Path, steps: int, args: list[str], log: pathlib.Path) -> None:

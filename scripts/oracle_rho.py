@@ -26,15 +26,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "client-py"))
 
 from gordon_client.maniskill.envs import ManiSkillEnv, make_env  # noqa: E402
-
-
-def episode_ids(path: pathlib.Path) -> list[str]:
-    """Episode ids in file order (a JSONL of frames)."""
-    seen: dict[str, None] = {}
-    with path.open() as f:
-        for line in f:
-            seen.setdefault(json.loads(line)["episode"], None)
-    return list(seen)
+from gordon_client.maniskill.starts import read_episodes  # noqa: E402
 
 
 def oracle_return(env: ManiSkillEnv, states: np.ndarray) -> float:
@@ -69,7 +61,7 @@ def main() -> int:
         raise SystemExit(f"--env {a.env}: the task defines no dense reward, so there is no oracle to score")
     returns: dict[str, list[float]] = {}
     for kind, file in (("success", "demos.jsonl"), ("failure", "failures.jsonl")):
-        ids = episode_ids(a.data / file)
+        ids = list(read_episodes(a.data / file))
         returns[kind] = [oracle_return(env, states[e]) for e in tqdm(ids, desc=kind)]
     mean = {k: float(np.mean(v)) for k, v in returns.items()}
     rho = mean["success"] / mean["failure"]
