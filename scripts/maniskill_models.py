@@ -11,7 +11,9 @@ Per task, each stage resumable (skipped when its output exists):
    kind that applies to the task), 8 per kind, seeds 500000…;
 4. ``gordon train`` with ``models/maniskill.train.json`` (PushCube-v1:
    ``models/maniskill-progress.train.json``; PickCube-v1: ``models/maniskill-grip.train.json``,
-   the same with the approach term's grip part) → ``models/<task>/<version>/``;
+   the same with the approach term's grip part and the placement gate; StackCube-v1:
+   ``models/maniskill-stack.train.json``; PlugCharger-v1: ``models/maniskill-place.train.json``,
+   the base with the placement gate) → ``models/<task>/<version>/``;
 5. ``gordon eval --model … --negatives …`` (ours, robot included, GraphIRL-style, or the
    ``--variants`` asked for; clean and with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``;
 6. StackCube-v1 also: ``gordon train --subtasks auto`` with ``models/maniskill-subtasks.train.json``
@@ -50,10 +52,13 @@ CONFIG = ROOT / "models" / "maniskill.train.json"
 # StackCube takes the same term at half PushCube's margin, near displaced goals (3.5 cm and
 # more from cubeB, just past where success ends) and raised ones: its goal classifier fired
 # on cubeA held beside or over cubeB (BENCHMARKS, "StackCube: cube A held beside cube B").
+# PlugCharger and PickCube add the placement gate: the embedding does not resolve the charger
+# 1.4 cm short of plugged, nor a cube held just off the goal (BENCHMARKS, "The placement gate").
 TASK_CONFIGS = {
     "StackCube-v1": ROOT / "models" / "maniskill-stack.train.json",
     "PushCube-v1": ROOT / "models" / "maniskill-progress.train.json",
     "PickCube-v1": ROOT / "models" / "maniskill-grip.train.json",
+    "PlugCharger-v1": ROOT / "models" / "maniskill-place.train.json",
 }
 #: Long-horizon tasks that also get a subtask bundle (`models/<task>-subtasks/<version>/`,
 #: `gordon train --subtasks auto`) for the sequential executor's chain: the base config with

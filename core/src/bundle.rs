@@ -214,6 +214,17 @@ fn check_manifest(manifest: &Manifest) -> Result<(), String> {
         return Err("classifier.embedding differs from encoder.embedding".into());
     }
     manifest.activity.validate()?;
+    let stages = std::iter::once(("reward", &manifest.reward)).chain(
+        manifest
+            .subtasks
+            .iter()
+            .map(|st| ("subtasks[].reward", &st.reward)),
+    );
+    for (field, reward) in stages {
+        if let Some(p) = &reward.placement {
+            check_placement(s, p).map_err(|e| format!("{field}.placement: {e}"))?;
+        }
+    }
     for (i, st) in manifest.subtasks.iter().enumerate() {
         let simple = !st.dir.is_empty()
             && st
@@ -226,6 +237,26 @@ fn check_manifest(manifest: &Manifest) -> Result<(), String> {
                 st.dir
             ));
         }
+    }
+    Ok(())
+}
+
+/// A placement gate's objects are slots whose centres the scene's batches carry, and its
+/// offset and tolerance have one entry per axis.
+fn check_placement(
+    s: &crate::SceneSpec,
+    p: &crate::placement::PlacementGate,
+) -> Result<(), String> {
+    if !s.slot_centres {
+        return Err("the scene does not carry slot centres (scene.slot_centres)".into());
+    }
+    for id in [&p.object, &p.target] {
+        if s.slot(id).is_none() {
+            return Err(format!("{id:?} is not one of the scene's slots"));
+        }
+    }
+    if p.offset.len() != s.box_dim || p.tolerance.len() != s.box_dim {
+        return Err(format!("offset and tolerance need {} entries", s.box_dim));
     }
     Ok(())
 }

@@ -9,6 +9,7 @@ use crate::activity::ActivityConfig;
 use crate::approach::ApproachSettings;
 use crate::discovery::DiscoveryConfig;
 use crate::loss::{ReconWeights, TccVariant};
+use crate::placement::PlacementSettings;
 use crate::rest::RestSettings;
 use crate::scene::GraphFeatures;
 
@@ -237,6 +238,8 @@ pub struct TrainConfig {
     pub approach: ApproachSettings,
     /// The goal bonus's rest gate (`crate::rest`; off by default).
     pub rest: RestSettings,
+    /// The goal's placement gate (`crate::placement`; off by default).
+    pub placement: PlacementSettings,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -275,6 +278,7 @@ impl Default for TrainConfig {
             compact_batches: true,
             approach: ApproachSettings::default(),
             rest: RestSettings::default(),
+            placement: PlacementSettings::default(),
         }
     }
 }
@@ -359,6 +363,7 @@ impl TrainConfig {
         }
         self.activity.validate()?;
         self.rest.validate()?;
+        self.placement.validate()?;
         self.approach.validate()
     }
 }

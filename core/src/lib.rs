@@ -21,6 +21,7 @@ pub mod metrics;
 pub mod model;
 pub mod noise;
 pub mod object;
+pub mod placement;
 pub mod progression;
 pub mod rest;
 pub mod reward;

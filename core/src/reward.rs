@@ -10,6 +10,7 @@ use crate::approach::Approach;
 use crate::dataset::ObjectBox;
 use crate::fast::{self, FastClassifier, FastEncoder};
 use crate::model::{GoalClassifier, GraphEncoder, GraphInput};
+use crate::placement::PlacementGate;
 use crate::rest::RestGate;
 use crate::scene::{GraphBatch, SceneSpec};
 
@@ -41,6 +42,9 @@ pub struct RewardParams {
     /// The bonus's rest gate (`crate::rest`); none: the bonus ignores motion.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rest: Option<RestGate>,
+    /// The goal's placement gate (`crate::placement`); none: anywhere the classifier fires.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placement: Option<PlacementGate>,
 }
 
 /// One frame's scores.
@@ -53,8 +57,10 @@ pub struct FrameScore {
     /// The goal fires: `goal_prob ≥ τ_c`, with a release gap the fingers released
     /// (`crate::approach::Grip::released`), with a least clearance the hand clear of the
     /// object (`crate::approach::Approach::clears`), and with a rest gate the robot slower
-    /// than `τ_r`.
+    /// than `τ_r`, and with a placement gate the object placed.
     pub goal: bool,
+    /// The placement gate lets the goal fire (`crate::placement`; always without one).
+    pub placed: bool,
     /// The approach term's share of `reward` (0 without one; ≤ 0): the reach part
     /// [`crate::approach::Approach::term`] times `min(s·distance, 1)`.
     pub approach: f32,
@@ -154,10 +160,17 @@ impl RewardModel {
     /// fingers released (graded: it grows with their opening, the goal needs them released);
     /// with a rest gate it shrinks with the episode's `motion` to its
     /// floor at `τ_r` (`crate::rest`).
-    fn frame_score(&self, z: &[f32], goal_prob: f32, hand: Hand, motion: f32) -> FrameScore {
+    fn frame_score(
+        &self,
+        z: &[f32],
+        goal_prob: f32,
+        hand: Hand,
+        motion: f32,
+        placed: bool,
+    ) -> FrameScore {
         let distance = l2(z, &self.goal_embedding);
         let approach = hand.reach * (self.params.distance_scale * distance).clamp(0.0, 1.0);
-        let classified = goal_prob >= self.params.goal_threshold;
+        let classified = goal_prob >= self.params.goal_threshold && placed;
         let (share, at_rest) = self
             .params
             .rest
@@ -175,8 +188,23 @@ impl RewardModel {
             distance,
             goal_prob,
             goal,
+            placed,
             approach,
         }
+    }
+
+    /// Whether each row of `batch` passes the placement gate (always without one; never
+    /// without the batch's slot centres, or where the frame lacks either object).
+    fn placements<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = bool> + 'b {
+        let gate = self.params.placement.as_ref().map(|g| {
+            let slot = |id: &str| self.scene.slot(id);
+            (g, slot(&g.object).zip(slot(&g.target)))
+        });
+        (0..batch.len).map(move |row| {
+            gate.is_none_or(|(g, slots)| {
+                slots.is_some_and(|(o, t)| g.holds(batch.centre(row, o), batch.centre(row, t)))
+            })
+        })
     }
 
     /// What the effector gives each row of `batch`: the approach term's reach part (0
@@ -229,8 +257,8 @@ impl RewardModel {
         flat.chunks(d)
             .zip(probs)
             .zip(self.hands(batch))
-            .zip(&batch.motion)
-            .map(|(((z, goal_prob), h), &m)| self.frame_score(z, goal_prob, h, m))
+            .zip(batch.motion.iter().zip(self.placements(batch)))
+            .map(|(((z, goal_prob), h), (&m, p))| self.frame_score(z, goal_prob, h, m, p))
             .collect()
     }
 
@@ -260,8 +288,8 @@ impl RewardModel {
             z.chunks(d)
                 .zip(&probs)
                 .zip(self.hands(batch))
-                .zip(&batch.motion)
-                .map(|(((z, &goal_prob), h), &m)| self.frame_score(z, goal_prob, h, m)),
+                .zip(batch.motion.iter().zip(self.placements(batch)))
+                .map(|(((z, &goal_prob), h), (&m, p))| self.frame_score(z, goal_prob, h, m, p)),
         );
         scratch.z = z;
         scratch.probs = probs;

@@ -130,6 +130,10 @@ pub struct SceneSpec {
     /// carry it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hand: Option<String>,
+    /// Batches carry each slot's centre ([`GraphBatch::centres`]): a stage has a placement
+    /// gate (`crate::placement`), which reads them.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub slot_centres: bool,
     #[serde(skip)]
     class_index: HashMap<String, usize>,
     #[serde(skip)]
@@ -156,6 +160,7 @@ impl SceneSpec {
             effector: None,
             grip: None,
             hand: None,
+            slot_centres: false,
             class_index: HashMap::new(),
             slot_index: HashMap::new(),
         };
@@ -365,6 +370,11 @@ pub struct GraphBatch {
     /// Read by the approach term's clearance gate.
     pub clearance: Vec<f32>,
     pub clearance_width: usize,
+    /// `[B, S·dim]` each slot's object's centre (`NaN` where the frame lacks it); `S·dim` =
+    /// [`Self::centre_width`], 0 unless the spec asks for them (`SceneSpec::slot_centres`).
+    /// Read by the placement gate.
+    pub centres: Vec<f32>,
+    pub centre_width: usize,
     /// `[B]` the episode's motion as of the frame ([`crate::rest`]; `NaN` where the graph
     /// was built without its episode); read by the rest gate.
     pub motion: Vec<f32>,
@@ -383,6 +393,11 @@ impl GraphBatch {
             },
             clearance_width: if spec.hand.is_some() {
                 spec.slots.len()
+            } else {
+                0
+            },
+            centre_width: if spec.slot_centres {
+                spec.slots.len() * spec.box_dim
             } else {
                 0
             },
@@ -413,6 +428,7 @@ impl GraphBatch {
         self.reach.clear();
         self.gap.clear();
         self.clearance.clear();
+        self.centres.clear();
         self.motion.clear();
     }
 
@@ -502,6 +518,7 @@ impl GraphBatch {
         }
         self.push_reach(spec, objects);
         self.push_clearance(spec, objects);
+        self.push_centres(spec, objects);
         self.motion.push(motion);
         self.len += 1;
     }
@@ -537,6 +554,29 @@ impl GraphBatch {
                 self.reach[base + s] = approach::distance_from(&at, o);
             }
         }
+    }
+
+    /// The frame's row of [`Self::centres`].
+    fn push_centres(&mut self, spec: &SceneSpec, objects: &[ObjectBox]) {
+        let (base, d) = (self.centres.len(), spec.box_dim);
+        self.centres.resize(base + self.centre_width, f32::NAN);
+        if self.centre_width == 0 {
+            return;
+        }
+        for o in objects.iter().filter(|o| !o.robot) {
+            if let Some(s) = spec.slot(&o.id) {
+                self.centres[base + s * d..base + (s + 1) * d].copy_from_slice(&o.center);
+            }
+        }
+    }
+
+    /// The centre of slot `slot`'s object in row `row` (empty without centres).
+    pub fn centre(&self, row: usize, slot: usize) -> &[f32] {
+        if self.centre_width == 0 {
+            return &[];
+        }
+        let at = row * self.centre_width + slot * self.box_dim;
+        &self.centres[at..at + self.box_dim]
     }
 
     /// The frame's row of [`Self::clearance`].
@@ -630,6 +670,10 @@ impl GraphBatch {
         self.clearance_width = c;
         self.clearance
             .extend_from_slice(&other.clearance[row * c..(row + 1) * c]);
+        let w = other.centre_width;
+        self.centre_width = w;
+        self.centres
+            .extend_from_slice(&other.centres[row * w..(row + 1) * w]);
         self.motion.push(other.motion[row]);
         self.len += 1;
     }

@@ -420,6 +420,7 @@ fn reward_model_with(m: Model, approach: Option<Approach>) -> RewardModel {
         goal_fraction: 0.1,
         approach,
         rest: None,
+        placement: None,
     };
     RewardModel::new(
         m.spec,

@@ -174,6 +174,7 @@ fn manifest(spec: &SceneSpec, cfg: &GraphEncoderConfig) -> Manifest {
             goal_fraction: 0.03,
             approach: None,
             rest: None,
+            placement: None,
         },
         subtasks: vec![],
         discovery: None,

@@ -316,6 +316,69 @@ fn the_approach_term_rises_while_the_finger_reaches_and_every_frame_must_carry_t
     assert!(err.reason.contains("'finger'"), "{err}");
 }
 
+#[test]
+fn the_placement_gate_fires_only_with_the_cube_where_the_demos_leave_it_against_the_disc() {
+    let _one = one_at_a_time();
+    let (train, successes, misplaced) = region_data();
+    let mut cfg = config_with(json!({}));
+    cfg.placement.enabled = true;
+    let (model, _) = train_model(&train, &cfg, "t", false).unwrap();
+    assert!(model.scene.slot_centres);
+    let g = model.params.placement.clone().expect("fitted");
+    // The disc, not the table: the cube ends 9 cm short of the disc's centre in x wherever
+    // the disc is, while the table stays put under discs drawn 10 cm apart.
+    assert_eq!(
+        (g.object.as_str(), g.target.as_str()),
+        ("cube", "disc"),
+        "{g:?}"
+    );
+    assert!(
+        (g.offset[0] + 0.09).abs() < 0.005 && g.offset[1].abs() < 1e-6,
+        "{g:?}"
+    );
+    // The demos stop within ±5 mm: x's tolerance is 1.5 times their largest deviation from
+    // the median (under 1 cm) plus 3 mm, y's and z's the 3 mm alone.
+    assert!(g.tolerance[0] > 0.003 && g.tolerance[0] <= 0.018, "{g:?}");
+    assert!((g.tolerance[1] - 0.003).abs() < 1e-6, "{g:?}");
+    for ep in &successes.episodes {
+        let scores = model.score_episode(ep);
+        // At rest on its place from frame 23; 3 cm short of it at frame 20.
+        assert!(scores[23..].iter().all(|s| s.placed), "{}", ep.id);
+        assert!(scores[..21].iter().all(|s| !s.placed), "{}", ep.id);
+        assert!(scores.iter().all(|s| s.placed || !s.goal));
+    }
+    // Stopped 5 cm short: never placed, so the goal never fires whatever the classifier says.
+    for ep in &misplaced.episodes {
+        let scores = model.score_episode(ep);
+        assert!(scores.iter().all(|s| !s.placed && !s.goal), "{}", ep.id);
+        let s = model.params.distance_scale;
+        assert!(scores.iter().all(|x| x.reward == x.dense(s)), "{}", ep.id);
+    }
+    // The bundle keeps the gate and the scene's slot centres: the loaded model scores the same.
+    let dir = std::env::temp_dir().join(format!("gordon-placement-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = train::train(&train, "placement", &dir, &cfg, false).unwrap();
+    let loaded = Bundle::load(&out.bundle_dir, &device::inference()).unwrap();
+    assert!(loaded.model.scene.slot_centres);
+    assert_eq!(loaded.model.params.placement, model.params.placement);
+    let ep = &successes.episodes[0];
+    assert_eq!(loaded.model.score_episode(ep), model.score_episode(ep));
+    // A gate naming an object the scene has no slot for is refused at load, naming it.
+    let manifest = out.bundle_dir.join("manifest.json");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    std::fs::write(
+        &manifest,
+        text.replace("\"target\": \"disc\"", "\"target\": \"lid\""),
+    )
+    .unwrap();
+    let err = Bundle::load(&out.bundle_dir, &device::inference()).unwrap_err();
+    assert!(
+        err.to_string().contains("reward.placement: \"lid\""),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 /// A success whose cube is then lifted `lift` in place over its last frames (from 26 on),
 /// as a policy holding it above the disc would leave it.
 fn push_then_lift(name: &str, lift: f32, rng: &mut ChaCha8Rng) -> String {

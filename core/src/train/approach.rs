@@ -31,6 +31,23 @@ fn first_motion(seg: &Segment, onset: f32) -> Option<(usize, usize)> {
     })
 }
 
+/// The object most of `segments` move first (ties: the first id in order, as in [`fit`]);
+/// `None` when no segment moves one.
+pub(crate) fn moved_first(segments: &[Segment], onset: f32) -> Option<String> {
+    let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+    for seg in segments {
+        if let Some((t, i)) = first_motion(seg, onset) {
+            *counts
+                .entry(&seg.episode.frames[t].objects[i].id)
+                .or_default() += 1;
+        }
+    }
+    counts
+        .into_iter()
+        .max_by(|a, b| a.1.cmp(&b.1).then_with(|| b.0.cmp(a.0)))
+        .map(|(id, _)| id.to_string())
+}
+
 fn median(mut v: Vec<f32>) -> f32 {
     v.sort_by(f32::total_cmp);
     v[v.len() / 2]

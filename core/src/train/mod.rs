@@ -32,6 +32,7 @@ use crate::dataset::{Dataset, Episode};
 use crate::device;
 use crate::discovery::{self, DemoSegmentation, Discovery, Method, UvdConfig};
 use crate::model::{GoalClassifier, GoalClassifierConfig, GraphEncoder};
+use crate::placement::PlacementGate;
 use crate::rest::{RestGate, SceneMotion};
 use crate::reward::{RewardModel, RewardParams};
 use crate::scene::SceneSpec;
@@ -120,6 +121,8 @@ struct Stage<'s, 'a> {
     approach: Option<Approach>,
     /// The stage's rest gate, fitted on `train` (none when off).
     rest: Option<RestGate>,
+    /// The stage's placement gate, fitted on `train` (none when off).
+    placement: Option<PlacementGate>,
 }
 
 /// The approach term of a stage trained on `train` (none when the config has it off).
@@ -148,6 +151,21 @@ fn stage_rest(train: &[Segment], cfg: &TrainConfig) -> Option<RestGate> {
     fitted
 }
 
+/// The placement gate of a stage trained on `train`: the object its segments move first,
+/// placed as at their last frames (none when the config has it off).
+fn stage_placement(train: &[Segment], cfg: &TrainConfig) -> Option<PlacementGate> {
+    if !cfg.placement.enabled {
+        return None;
+    }
+    let object = approach::moved_first(train, cfg.approach.onset)?;
+    let ends = train
+        .iter()
+        .map(|s| s.episode.frames[s.end].objects.as_slice());
+    let fitted = PlacementGate::fit(ends, &object, &cfg.placement);
+    tracing::info!(placement = ?fitted, "placement gate");
+    fitted
+}
+
 impl Stage<'_, '_> {
     fn params(&self, distance_scale: f32, goal_threshold: f32, rule: &str) -> RewardParams {
         RewardParams {
@@ -158,6 +176,7 @@ impl Stage<'_, '_> {
             goal_fraction: self.cfg.classifier.goal_fraction,
             approach: self.approach.clone(),
             rest: self.rest,
+            placement: self.placement.clone(),
         }
     }
 
@@ -282,6 +301,7 @@ fn fit_full<'a>(
         progress,
         approach: stage_approach(&train_whole, &split.spec, cfg),
         rest: stage_rest(&train_whole, cfg),
+        placement: stage_placement(&train_whole, cfg),
     };
     let full = fit_stage(&stage, &mut rng);
     Ok(FullFit { split, rng, full })
@@ -446,6 +466,7 @@ fn fit_subtask_models(
                 progress,
                 approach: stage_approach(&tr, &split.spec, cfg),
                 rest: stage_rest(&tr, cfg),
+                placement: stage_placement(&tr, cfg),
             };
             fit_stage(&stage, rng)
         })

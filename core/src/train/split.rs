@@ -62,6 +62,7 @@ pub(crate) fn split<'a>(
             .flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice())),
     )
     .with_graph(cfg.graph);
+    spec.slot_centres = cfg.placement.enabled;
     if cfg.approach.enabled() {
         let none = || {
             TrainError::Data(

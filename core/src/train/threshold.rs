@@ -25,11 +25,13 @@ fn next_up(x: f32) -> f32 {
     }
 }
 
-/// The largest goal probability of `scores` (`-∞` when empty).
+/// The largest goal probability of `scores` (`-∞` when empty), a frame the placement gate
+/// stops counting as 0: no threshold fires on it, and its trajectory still counts as a
+/// negative.
 fn peak<'a>(scores: impl IntoIterator<Item = &'a FrameScore>) -> f32 {
-    scores
-        .into_iter()
-        .fold(f32::NEG_INFINITY, |m, x| m.max(x.goal_prob))
+    scores.into_iter().fold(f32::NEG_INFINITY, |m, x| {
+        m.max(if x.placed { x.goal_prob } else { 0.0 })
+    })
 }
 
 /// Per `select` segment, the largest goal probability before `negative_fraction` of it

@@ -115,6 +115,7 @@ fn walk(
                     distance: 0.0,
                     goal_prob: 0.0,
                     goal: false,
+                    placed: false,
                     approach: 0.0,
                 },
                 advance: Advance {
