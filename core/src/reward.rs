@@ -159,7 +159,8 @@ impl RewardModel {
     /// withdrawn after the release costs nothing). With a release gap the bonus needs the
     /// fingers released (graded: it grows with their opening, the goal needs them released);
     /// with a rest gate it shrinks with the episode's `motion` to its
-    /// floor at `τ_r` (`crate::rest`).
+    /// floor at `τ_r` (`crate::rest`). With a placement gate neither fires unless the frame
+    /// is `placed` (`crate::placement`).
     fn frame_score(
         &self,
         z: &[f32],

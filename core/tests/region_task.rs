@@ -1,5 +1,5 @@
 //! The training levers on a synthetic region task shaped like PushCube (the displaced-goal
-//! encoder term `augment.encoder_displaced`, the progress ordering, the raised-goal term, the approach term): a cube pushed into a 10 cm disc stops 9 cm from its centre; a
+//! encoder term `augment.encoder_displaced`, the progress ordering, the raised-goal term, the approach term, the placement gate): a cube pushed into a 10 cm disc stops 9 cm from its centre; a
 //! "misplaced" push stops 14 cm short. TCC alone sees *that* the cube moved; the term has
 //! to make the embedding say *where* it ended relative to the disc.
 
