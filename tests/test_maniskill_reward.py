@@ -256,7 +256,9 @@ def test_subtask_models_switch_at_the_grasp_and_finish_only_on_the_stack(subtask
     cube A is in hand on fresh successes and never while the arm moves alone or when the
     other cube is the one picked up; the task is done (and the last subtask's goal fires at
     the end) on fresh successes, never on a cube lifted and held or the arm moving alone;
-    the last subtask's reward ends successes closer than either."""
+    the last subtask's reward ends successes closer than either; and the placement gate
+    keeps the last subtask's goal off the stack in the wrong order (cube B on A), even with
+    the last subtask pinned, where the classifier alone fired on most of them."""
     fresh, kinds = subtask_report["fresh"], subtask_report
     assert fresh["switch"]["0"]["rate"] >= 0.75 and fresh["switch"]["0"]["stages"]["is_cubeA_grasped"] >= 0.9, fresh["switch"]
     assert kinds["arm_only"]["switch"]["0"]["rate"] == 0.0 and kinds["wrong_order"]["switch"]["0"]["rate"] == 0.0
@@ -265,3 +267,4 @@ def test_subtask_models_switch_at_the_grasp_and_finish_only_on_the_stack(subtask
         assert kinds[kind]["task_done"] == 0.0 and kinds[kind]["last_goal_final"] == 0.0, (kind, kinds[kind])
         assert kinds[kind]["last_end_win"] >= 0.9, (kind, kinds[kind])
     assert kinds["arm_only"]["last_goal_ever"] == 0.0, kinds["arm_only"]
+    assert kinds["wrong_order"]["last_goal_ever"] == 0.0, kinds["wrong_order"]
