@@ -20,6 +20,12 @@ fn ranks(x: &[f64]) -> Vec<f64> {
     r
 }
 
+/// The upper median of `v` (the middle element after sorting; `v` must not be empty).
+pub fn median(mut v: Vec<f32>) -> f32 {
+    v.sort_by(f32::total_cmp);
+    v[v.len() / 2]
+}
+
 /// Spearman rank correlation; 0 when either side is constant.
 pub fn spearman(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len());

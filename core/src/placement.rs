@@ -18,6 +18,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::metrics::median;
 use crate::object::ObjectBox;
 
 /// Training settings of the gate.
@@ -74,11 +75,6 @@ pub struct PlacementGate {
     pub tolerance: Vec<f32>,
 }
 
-fn median(mut v: Vec<f32>) -> f32 {
-    v.sort_by(f32::total_cmp);
-    v[v.len() / 2]
-}
-
 impl PlacementGate {
     /// Whether an object at centre `object` sits where the demos leave it from a target at
     /// `target` (false when either is unknown, NaN).
@@ -107,10 +103,9 @@ impl PlacementGate {
                 frames.push((o, end));
             }
         }
-        let (first, _) = frames.first()?;
+        let &(first, first_end) = frames.first()?;
         let dim = first.center.len();
-        let mut candidates: Vec<&str> = frames[0]
-            .1
+        let mut candidates: Vec<&str> = first_end
             .iter()
             .filter(|t| !t.robot && t.id != object)
             .map(|t| t.id.as_str())

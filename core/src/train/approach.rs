@@ -10,6 +10,7 @@ use super::Segment;
 use crate::approach::{centre_distance, Approach, ApproachSettings, Effector, Grip};
 use crate::dataset::Episode;
 use crate::geometry::clearance_above;
+use crate::metrics::median;
 use crate::object::ObjectBox;
 
 /// The first frame of `seg` at which a non-robot object's centre is `onset` from where it
@@ -46,11 +47,6 @@ pub(crate) fn moved_first(segments: &[Segment], onset: f32) -> Option<String> {
         .into_iter()
         .max_by(|a, b| a.1.cmp(&b.1).then_with(|| b.0.cmp(a.0)))
         .map(|(id, _)| id.to_string())
-}
-
-fn median(mut v: Vec<f32>) -> f32 {
-    v.sort_by(f32::total_cmp);
-    v[v.len() / 2]
 }
 
 /// The robot node closest (median over the demos) to the object that moves first, at the
