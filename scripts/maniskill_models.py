@@ -13,7 +13,8 @@ Per task, each stage resumable (skipped when its output exists):
    ``models/maniskill-progress.train.json``; PickCube-v1: ``models/maniskill-grip.train.json``,
    the same with the approach term's grip part and the placement gate; StackCube-v1:
    ``models/maniskill-stack.train.json``; PlugCharger-v1: ``models/maniskill-place.train.json``,
-   the base with the placement gate) → ``models/<task>/<version>/``;
+   the base with the placement gate; StackPyramid-v1: ``models/maniskill-pyramid.train.json``,
+   the base with the approach term's sequence and planar gates) → ``models/<task>/<version>/``;
 5. ``gordon eval --model … --negatives …`` (ours, robot included, GraphIRL-style, or the
    ``--variants`` asked for; clean and with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``;
 6. StackCube-v1 also: ``gordon train --subtasks auto`` with ``models/maniskill-subtasks.train.json``
@@ -59,6 +60,7 @@ TASK_CONFIGS = {
     "PushCube-v1": ROOT / "models" / "maniskill-progress.train.json",
     "PickCube-v1": ROOT / "models" / "maniskill-grip.train.json",
     "PlugCharger-v1": ROOT / "models" / "maniskill-place.train.json",
+    "StackPyramid-v1": ROOT / "models" / "maniskill-pyramid.train.json",
 }
 #: Long-horizon tasks that also get a subtask bundle (`models/<task>-subtasks/<version>/`,
 #: `gordon train --subtasks auto`) for the sequential executor's chain: the base config with

@@ -39,11 +39,24 @@
 //! released, at rest and on its place, a cube with the palm pressed down on it is no goal
 //! (SAC's rest-gated StackCube subpolicy did that for the bonus, the hand box 0.7–2.7 cm
 //! into cube A's where the demos' ends 1.6–2.4 cm above it; BENCHMARKS).
+//!
+//! With `sequence` on, the term follows every object the demos move, in the order they move
+//! them (legs `0..n`, leg 0 the object above): leg `k > 0` is the current one once the
+//! objects of legs `0..k` sit where the demos leave them when leg `k`'s object starts to
+//! move (each a `crate::placement::PlacementGate`, with the placement settings' margin,
+//! floor and frame), and with the current leg `i` and its reach part `r_i`,
+//! `a = −w · ((n − 1 − i) + r_i) / n · min(s·‖z − z_g‖, 1)`. Each leg's start distance is the
+//! effector's at the moment the previous leg's gate first holds, so the term is continuous
+//! where the demos switch. Why: StackPyramid's demos place cube A beside B and then fetch C;
+//! with A's term alone, the walk to C was charged as walking away from A, and the reward fell
+//! by a third of its rise on every success (BENCHMARKS, "StackPyramid: an approach per
+//! cube").
 
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::l2;
 use crate::object::ObjectBox;
+use crate::placement::PlacementGate;
 
 /// Training settings of the term.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -64,6 +77,8 @@ pub struct ApproachSettings {
     /// The goal bonus needs the hand clear of the object by this fraction (in [0, 1]) of the
     /// demos' clearance (module docs); needs `release`. None: off.
     pub clearance: Option<f32>,
+    /// Follow every object the demos move, in order (module docs).
+    pub sequence: bool,
 }
 
 impl Default for ApproachSettings {
@@ -75,6 +90,7 @@ impl Default for ApproachSettings {
             release: false,
             graded: false,
             clearance: None,
+            sequence: false,
         }
     }
 }
@@ -136,6 +152,24 @@ pub struct Approach {
     /// ([`Self::clears`]); none: the bonus ignores the hand.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clearance: Option<f32>,
+    /// The later legs, in order ([`ApproachSettings::sequence`]); empty: this object alone.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub then: Vec<Leg>,
+}
+
+/// A later leg of the term: the object the demos move next, approached once the previous
+/// legs' objects are placed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Leg {
+    /// The object (a non-robot id of the scene).
+    pub object: String,
+    /// Median effector–object distance when it started to move (m).
+    pub contact: f32,
+    /// Median distance when `after` first held (m); > `contact`.
+    pub start: f32,
+    /// Where the previous leg's object sits when this one starts to move.
+    pub after: PlacementGate,
 }
 
 /// The fingers' centre gaps (m) the grip part runs between.
@@ -184,18 +218,58 @@ impl Approach {
     /// factor; the gap is read only with a grip part); an absent object or finger (`NaN`)
     /// costs all of `w`.
     pub fn term(&self, distance: f32, gap: f32) -> f32 {
+        -self.weight * self.share(self.contact, self.start, distance, gap)
+    }
+
+    /// How much of `w` a leg with these distances charges, in [0, 1] (module docs).
+    fn share(&self, contact: f32, start: f32, distance: f32, gap: f32) -> f32 {
         if distance.is_nan() {
-            return -self.weight;
+            return 1.0;
         }
-        let reach = ((distance - self.contact) / (self.start - self.contact)).clamp(0.0, 1.0);
+        let reach = ((distance - contact) / (start - contact)).clamp(0.0, 1.0);
         let Some(g) = self.grip else {
-            return -self.weight * reach;
+            return reach;
         };
         if gap.is_nan() {
-            return -self.weight;
+            return 1.0;
         }
         let open = ((gap - g.closed).abs() / (g.open - g.closed).abs()).clamp(0.0, 1.0);
-        -self.weight * (reach + 1.0 - (1.0 - open) * (1.0 - reach)) / 2.0
+        (reach + 1.0 - (1.0 - open) * (1.0 - reach)) / 2.0
+    }
+
+    /// How many legs the term has (1 without a sequence).
+    pub fn legs(&self) -> usize {
+        1 + self.then.len()
+    }
+
+    /// The object leg `leg` approaches (0: [`Self::object`]).
+    pub fn leg_object(&self, leg: usize) -> &str {
+        match leg {
+            0 => &self.object,
+            k => &self.then[k - 1].object,
+        }
+    }
+
+    /// The term with leg `leg` current, for the effector's distance to that leg's object
+    /// and the fingers' gap (module docs); with one leg, [`Self::term`].
+    pub fn leg_term(&self, leg: usize, distance: f32, gap: f32) -> f32 {
+        if self.then.is_empty() {
+            return self.term(distance, gap);
+        }
+        let n = self.legs();
+        let leg = leg.min(n - 1);
+        let (contact, start) = match leg.checked_sub(1) {
+            None => (self.contact, self.start),
+            Some(k) => (self.then[k].contact, self.then[k].start),
+        };
+        let ahead = (n - 1 - leg) as f32;
+        -self.weight * (ahead + self.share(contact, start, distance, gap)) / n as f32
+    }
+
+    /// The current leg: how many of the later legs' gates hold, counted from the first
+    /// (`holds` reads a gate on the frame; module docs).
+    pub fn current_leg(&self, mut holds: impl FnMut(&PlacementGate) -> bool) -> usize {
+        self.then.iter().take_while(|l| holds(&l.after)).count()
     }
 
     /// Whether the fingers' gap lets the goal fire ([`Grip::released`]; always without a grip).
@@ -286,6 +360,7 @@ mod tests {
             weight: 0.5,
             grip: None,
             clearance: None,
+            then: vec![],
         };
         let nan = f32::NAN;
         assert_eq!(a.term(0.5, nan), -0.5);
@@ -294,6 +369,55 @@ mod tests {
         assert_eq!(a.term(0.04, 0.1), 0.0);
         assert_eq!(a.term(0.0, nan), 0.0);
         assert_eq!(a.term(nan, nan), -0.5);
+    }
+
+    #[test]
+    fn a_sequence_charges_the_legs_ahead_and_the_current_ones_reach() {
+        use crate::placement::PlacementGate;
+        let gate = PlacementGate {
+            object: "a".into(),
+            target: "b".into(),
+            offset: vec![0.05, 0.0],
+            tolerance: vec![0.01, 0.003],
+            planar: true,
+        };
+        let mut a = Approach {
+            object: "a".into(),
+            contact: 0.04,
+            start: 0.24,
+            weight: 0.5,
+            grip: None,
+            clearance: None,
+            then: vec![],
+        };
+        // One leg: the term itself, bit for bit.
+        for d in [0.5, 0.14, 0.04, f32::NAN] {
+            assert_eq!(
+                a.leg_term(0, d, f32::NAN).to_bits(),
+                a.term(d, f32::NAN).to_bits()
+            );
+        }
+        a.then.push(Leg {
+            object: "c".into(),
+            contact: 0.03,
+            start: 0.13,
+            after: gate,
+        });
+        assert_eq!((a.legs(), a.leg_object(0), a.leg_object(1)), (2, "a", "c"));
+        let nan = f32::NAN;
+        // Leg 0: all of w far from `a`, half at it (leg 1 still ahead).
+        assert_eq!(a.leg_term(0, 0.3, nan), -0.5);
+        assert!((a.leg_term(0, 0.04, nan) + 0.25).abs() < 1e-6);
+        // Leg 1 starts where leg 0 ended and falls to 0 at `c`.
+        assert!((a.leg_term(1, 0.13, nan) + 0.25).abs() < 1e-6);
+        assert!((a.leg_term(1, 0.08, nan) + 0.125).abs() < 1e-6);
+        assert_eq!(a.leg_term(1, 0.03, nan), 0.0);
+        // A leg past the last is the last; a lost object costs its whole leg.
+        assert_eq!(a.leg_term(5, 0.03, nan), 0.0);
+        assert!((a.leg_term(1, nan, nan) + 0.25).abs() < 1e-6);
+        // The current leg: how many gates hold, from the first.
+        assert_eq!(a.current_leg(|_| false), 0);
+        assert_eq!(a.current_leg(|g| g.object == "a"), 1);
     }
 
     #[test]
@@ -310,6 +434,7 @@ mod tests {
                 graded: false,
             }),
             clearance: None,
+            then: vec![],
         };
         // Far away: all of w, open or closed.
         assert_eq!(a.term(0.3, 0.106), -1.0);
@@ -376,6 +501,7 @@ mod tests {
             weight: 1.0,
             grip: None,
             clearance: Some(0.005),
+            then: vec![],
         };
         // Pressed into the cube or short of the least clearance: no goal; clear of it, or
         // beside the cube (no shared footprint): the hand does not matter.
@@ -427,6 +553,7 @@ mod tests {
             release: false,
             graded: false,
             clearance: None,
+            sequence: false,
         };
         assert!(bad.validate().unwrap_err().contains("approach.onset"));
         let bad = ApproachSettings {

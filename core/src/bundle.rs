@@ -224,6 +224,20 @@ fn check_manifest(manifest: &Manifest) -> Result<(), String> {
         if let Some(p) = &reward.placement {
             check_placement(s, p).map_err(|e| format!("{field}.placement: {e}"))?;
         }
+        for (k, leg) in reward
+            .approach
+            .iter()
+            .flat_map(|a| a.then.iter().enumerate())
+        {
+            let at = format!("{field}.approach.then[{k}]");
+            if s.slot(&leg.object).is_none() {
+                return Err(format!(
+                    "{at}.object: {:?} is not one of the scene's slots",
+                    leg.object
+                ));
+            }
+            check_placement(s, &leg.after).map_err(|e| format!("{at}.after: {e}"))?;
+        }
     }
     for (i, st) in manifest.subtasks.iter().enumerate() {
         let simple = !st.dir.is_empty()
@@ -255,8 +269,9 @@ fn check_placement(
             return Err(format!("{id:?} is not one of the scene's slots"));
         }
     }
-    if p.offset.len() != s.box_dim || p.tolerance.len() != s.box_dim {
-        return Err(format!("offset and tolerance need {} entries", s.box_dim));
+    let n = crate::placement::offset_len(p.planar, s.box_dim);
+    if p.offset.len() != n || p.tolerance.len() != n {
+        return Err(format!("offset and tolerance need {n} entries"));
     }
     Ok(())
 }

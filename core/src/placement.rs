@@ -7,7 +7,10 @@
 //! `goal ⇐ |(c_object − c_target)_k − m_k| ≤ t_k` on every axis `k`,
 //! `t_k = margin · max_demos |(c_object − c_target)_k − m_k| + floor`,
 //!
-//! with `m` the median offset at the demos' last frames. Offsets are on the world axes.
+//! with `m` the median offset at the demos' last frames. Offsets are on the world axes, or,
+//! with `planar` on, the pair (horizontal distance, height difference): the last axis is up,
+//! and a placement *beside* another object in any direction (StackPyramid's cube A next to
+//! B, anywhere around it) has a steady planar offset where its world offset has none.
 //!
 //! Why: the frozen embedding does not resolve the last centimetre. On PlugCharger the
 //! planner's failed insertions stop 1.4 cm short of plugged, the goal classifier scores them
@@ -31,6 +34,8 @@ pub struct PlacementSettings {
     /// …plus this (scene units: 3 mm by default), so that demos that all end alike do not
     /// leave a zero tolerance.
     pub floor: f32,
+    /// Offsets as (horizontal distance, height difference) instead of per world axis.
+    pub planar: bool,
 }
 
 impl Default for PlacementSettings {
@@ -39,6 +44,7 @@ impl Default for PlacementSettings {
             enabled: false,
             margin: 1.5,
             floor: 0.003,
+            planar: false,
         }
     }
 }
@@ -69,23 +75,50 @@ pub struct PlacementGate {
     pub object: String,
     /// The object it is placed relative to.
     pub target: String,
-    /// `m`: the median `c_object − c_target` at the demos' last frames, per axis.
+    /// `m`: the median `c_object − c_target` at the demos' last frames, per axis (planar:
+    /// horizontal distance and height difference).
     pub offset: Vec<f32>,
     /// `t`: how far from `m` each axis may be.
     pub tolerance: Vec<f32>,
+    /// The offsets are planar ([`PlacementSettings::planar`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub planar: bool,
+}
+
+/// Entry `k` of the offset from `target` to `object`: `object_k − target_k`, or planar, the
+/// distance over every axis but the last (`k = 0`) and the last axis's difference (`k = 1`).
+fn relation(planar: bool, object: &[f32], target: &[f32], k: usize) -> f32 {
+    let last = object.len() - 1;
+    match (planar, k) {
+        (false, _) => object[k] - target[k],
+        (true, 0) => crate::geometry::l2(&object[..last], &target[..last]),
+        (true, _) => object[last] - target[last],
+    }
+}
+
+/// How many entries an offset has: one per axis, planar two.
+pub fn offset_len(planar: bool, box_dim: usize) -> usize {
+    if planar {
+        2
+    } else {
+        box_dim
+    }
 }
 
 impl PlacementGate {
     /// Whether an object at centre `object` sits where the demos leave it from a target at
     /// `target` (false when either is unknown, NaN).
     pub fn holds(&self, object: &[f32], target: &[f32]) -> bool {
-        self.offset.len() == object.len().min(target.len())
+        let dim = object.len();
+        dim > 0
+            && dim == target.len()
+            && self.offset.len() == offset_len(self.planar, dim)
             && self
                 .offset
                 .iter()
                 .zip(&self.tolerance)
-                .zip(object.iter().zip(target))
-                .all(|((m, t), (o, g))| (o - g - m).abs() <= *t)
+                .enumerate()
+                .all(|(k, (m, t))| (relation(self.planar, object, target, k) - m).abs() <= *t)
     }
 
     /// The gate from the demos' last frames and the object they move first: of the other
@@ -104,7 +137,8 @@ impl PlacementGate {
             }
         }
         let &(first, first_end) = frames.first()?;
-        let dim = first.center.len();
+        let planar = settings.planar;
+        let dim = offset_len(planar, first.center.len());
         let mut candidates: Vec<&str> = first_end
             .iter()
             .filter(|t| !t.robot && t.id != object)
@@ -122,7 +156,9 @@ impl PlacementGate {
                 .iter()
                 .map(|(o, end)| {
                     let t = end.iter().find(|t| !t.robot && t.id == target).unwrap();
-                    (0..dim).map(|k| o.center[k] - t.center[k]).collect()
+                    (0..dim)
+                        .map(|k| relation(planar, &o.center, &t.center, k))
+                        .collect()
                 })
                 .collect();
             let offset: Vec<f32> = (0..dim)
@@ -150,6 +186,7 @@ impl PlacementGate {
                 .iter()
                 .map(|s| settings.margin * s + settings.floor)
                 .collect(),
+            planar,
         })
     }
 }
@@ -212,6 +249,58 @@ mod tests {
         assert!(!g.holds(&[0.5, 0.51, 0.06], &base));
         assert!(!g.holds(&[f32::NAN, 0.5, 0.06], &base));
         assert!(!g.holds(&on, &base[..2]));
+    }
+
+    #[test]
+    fn a_planar_gate_holds_beside_the_target_in_any_direction() {
+        // Cube `a` set down 5 cm (±4 mm) from `base`, in a different direction each time.
+        let ends: Vec<Vec<ObjectBox>> = [(0.0f32, 0.05), (2.0, 0.054), (4.0, 0.046)]
+            .iter()
+            .map(|&(angle, r)| {
+                let base = [0.1, -0.1, 0.02];
+                vec![
+                    node("table", false, [0.0, 0.0, -0.5]),
+                    node(
+                        "a",
+                        false,
+                        [base[0] + r * angle.cos(), base[1] + r * angle.sin(), 0.02],
+                    ),
+                    node("base", false, base),
+                ]
+            })
+            .collect();
+        let settings = PlacementSettings {
+            enabled: true,
+            planar: true,
+            ..Default::default()
+        };
+        let g = PlacementGate::fit(ends.iter().map(Vec::as_slice), "a", &settings).unwrap();
+        assert_eq!((g.target.as_str(), g.planar), ("base", true));
+        assert_eq!(g.offset.len(), 2);
+        assert!(
+            (g.offset[0] - 0.05).abs() < 1e-6 && g.offset[1].abs() < 1e-6,
+            "{g:?}"
+        );
+        // 1.5 · 4 mm + 3 mm around 5 cm; the height the floor alone.
+        assert!((g.tolerance[0] - 0.009).abs() < 1e-6, "{g:?}");
+        let base = [0.0, 0.0, 0.02];
+        assert!(g.holds(&[0.0, -0.055, 0.02], &base));
+        assert!(g.holds(&[0.035, 0.035, 0.02], &base));
+        // Too near, too far, or lifted: no.
+        assert!(!g.holds(&[0.0, 0.03, 0.02], &base));
+        assert!(!g.holds(&[0.07, 0.0, 0.02], &base));
+        assert!(!g.holds(&[0.05, 0.0, 0.03], &base));
+        // Per world axis, the same ends leave no steady offset: the tolerance spans them all.
+        let world = PlacementGate::fit(
+            ends.iter().map(Vec::as_slice),
+            "a",
+            &PlacementSettings {
+                planar: false,
+                ..settings
+            },
+        )
+        .unwrap();
+        assert!(world.tolerance[0] > 0.05, "{world:?}");
     }
 
     #[test]

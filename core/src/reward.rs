@@ -197,19 +197,20 @@ impl RewardModel {
     /// Whether each row of `batch` passes the placement gate (always without one; never
     /// without the batch's slot centres, or where the frame lacks either object).
     fn placements<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = bool> + 'b {
-        let gate = self.params.placement.as_ref().map(|g| {
-            let slot = |id: &str| self.scene.slot(id);
-            (g, slot(&g.object).zip(slot(&g.target)))
-        });
-        (0..batch.len).map(move |row| {
-            gate.is_none_or(|(g, slots)| {
-                slots.is_some_and(|(o, t)| g.holds(batch.centre(row, o), batch.centre(row, t)))
-            })
-        })
+        let gate = self.params.placement.as_ref();
+        (0..batch.len).map(move |row| gate.is_none_or(|g| self.gate_holds(g, batch, row)))
+    }
+
+    /// Whether a gate holds on row `row` of `batch` (never without its slots' centres).
+    fn gate_holds(&self, g: &PlacementGate, batch: &GraphBatch, row: usize) -> bool {
+        let slot = |id: &str| self.scene.slot(id);
+        slot(&g.object)
+            .zip(slot(&g.target))
+            .is_some_and(|(o, t)| g.holds(batch.centre(row, o), batch.centre(row, t)))
     }
 
     /// What the effector gives each row of `batch`: the approach term's reach part (0
-    /// without one), whether its fingers and the hand let the goal fire (always without a
+    /// without one; with a sequence, the current leg's, `crate::approach`), whether its fingers and the hand let the goal fire (always without a
     /// release gap and a least clearance) and the share of the bonus they let through.
     fn hands<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = Hand> + 'b {
         let (w, c) = (batch.reach_width, batch.clearance_width);
@@ -229,7 +230,14 @@ impl RewardModel {
                 })
             });
             Hand {
-                reach: term.map_or(0.0, |(a, slot)| a.term(batch.reach[row * w + slot], gap)),
+                reach: term.map_or(0.0, |(a, slot)| {
+                    if a.then.is_empty() {
+                        return a.term(batch.reach[row * w + slot], gap);
+                    }
+                    let leg = a.current_leg(|g| self.gate_holds(g, batch, row));
+                    let at = self.scene.slot(a.leg_object(leg));
+                    a.leg_term(leg, at.map_or(f32::NAN, |s| batch.reach[row * w + s]), gap)
+                }),
                 released: clear && approach.is_none_or(|a| a.released(gap)),
                 share: if clear {
                     approach.map_or(1.0, |a| a.opening(gap))

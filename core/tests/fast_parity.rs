@@ -507,6 +507,7 @@ fn score_fast_matches_score_with_the_approach_term() {
         weight: 0.5,
         grip: None,
         clearance: None,
+        then: vec![],
     };
     let mut rm = reward_model_with(m, Some(approach.clone()));
     let mut rng = ChaCha8Rng::seed_from_u64(7);
@@ -610,6 +611,7 @@ fn a_graded_release_scales_the_bonus_by_the_opening_on_both_paths() {
         weight: 0.5,
         grip: Some(grip),
         clearance: None,
+        then: vec![],
     };
     let mut rm = reward_model_with(m, Some(approach));
     // Every frame's classifier fires, so the bonus is the fingers' share of β.

@@ -7,11 +7,12 @@
 use std::collections::BTreeMap;
 
 use super::Segment;
-use crate::approach::{centre_distance, Approach, ApproachSettings, Effector, Grip};
+use crate::approach::{centre_distance, Approach, ApproachSettings, Effector, Grip, Leg};
 use crate::dataset::Episode;
 use crate::geometry::clearance_above;
 use crate::metrics::median;
 use crate::object::ObjectBox;
+use crate::placement::{PlacementGate, PlacementSettings};
 
 /// The first frame of `seg` at which a non-robot object's centre is `onset` from where it
 /// was at the segment's start, and the index of that object in the frame (the one that
@@ -210,7 +211,135 @@ pub(crate) fn fit(
         weight: settings.weight,
         grip,
         clearance,
+        then: Vec::new(),
     })
+}
+
+/// The non-robot objects of `seg` the effector moves, in the order they first move (`onset`
+/// from where they were at the segment's start; ties: id order), each with that frame. An
+/// object is moved by the effector when none is nearer to it then: StackPyramid's cube B,
+/// nudged by A as A is set down beside it, is not a leg of its own.
+fn motion_order<'e>(
+    seg: &Segment<'e>,
+    effector: Effector<'_>,
+    onset: f32,
+) -> Vec<(usize, &'e str)> {
+    let start = &seg.episode.frames[seg.start].objects;
+    let mut order: Vec<(usize, &str)> = start
+        .iter()
+        .filter(|o| !o.robot)
+        .filter_map(|s| {
+            let moved = (seg.start..=seg.end).find(|&t| {
+                seg.episode.frames[t]
+                    .objects
+                    .iter()
+                    .find(|o| !o.robot && o.id == s.id)
+                    .is_some_and(|o| centre_distance(o, s) >= onset)
+            })?;
+            let objects = &seg.episode.frames[moved].objects;
+            let reach = |id: &str| {
+                let o = objects.iter().find(|o| !o.robot && o.id == id)?;
+                effector.measure(objects, o).map(|(d, _)| d)
+            };
+            let own = reach(&s.id)?;
+            let nearest = objects
+                .iter()
+                .filter(|o| !o.robot && o.id != s.id)
+                .filter_map(|o| reach(&o.id))
+                .all(|d| d >= own);
+            nearest.then_some((moved, s.id.as_str()))
+        })
+        .collect();
+    order.sort_unstable();
+    order
+}
+
+/// The term's later legs (`ApproachSettings::sequence`; `crate::approach` docs): the objects
+/// the segments' effector moves after `first`, in the order most of them move them (ties: the first in
+/// id order), each with the gate on the previous object at the frames where it starts to move
+/// (`placement`'s margin, floor and frame), its median effector distance there (contact) and
+/// where that gate first holds (start). Legs stop at the first that has no gate or whose
+/// start is no further than contact.
+pub(crate) fn fit_legs(
+    segments: &[Segment],
+    effector: Effector<'_>,
+    first: &str,
+    settings: &ApproachSettings,
+    placement: &PlacementSettings,
+) -> Vec<Leg> {
+    let orders: Vec<Vec<(usize, &str)>> = segments
+        .iter()
+        .map(|s| motion_order(s, effector, settings.onset))
+        .collect();
+    let mut counts: BTreeMap<Vec<&str>, usize> = BTreeMap::new();
+    for order in &orders {
+        let ids: Vec<&str> = order.iter().map(|(_, id)| *id).collect();
+        if ids.first() == Some(&first) {
+            *counts.entry(ids).or_default() += 1;
+        }
+    }
+    let Some((chosen, _)) = counts
+        .into_iter()
+        .max_by(|a, b| a.1.cmp(&b.1).then_with(|| b.0.cmp(&a.0)))
+    else {
+        return Vec::new();
+    };
+    let following: Vec<(&Segment, &Vec<(usize, &str)>)> = segments
+        .iter()
+        .zip(&orders)
+        .filter(|(_, o)| o.iter().map(|(_, id)| *id).eq(chosen.iter().copied()))
+        .collect();
+    fn frame<'e>(seg: &Segment<'e>, t: usize) -> &'e [ObjectBox] {
+        &seg.episode.frames[t].objects
+    }
+    let centre = |objects: &[ObjectBox], id: &str| {
+        objects
+            .iter()
+            .find(|o| !o.robot && o.id == id)
+            .map(|o| o.center.clone())
+    };
+    let mut legs = Vec::new();
+    for k in 1..chosen.len() {
+        let (previous, object) = (chosen[k - 1], chosen[k]);
+        let onsets = following.iter().map(|(seg, o)| frame(seg, o[k].0));
+        let Some(after) = PlacementGate::fit(onsets, previous, placement) else {
+            break;
+        };
+        let measure = |objects: &[ObjectBox]| {
+            let o = objects.iter().find(|o| !o.robot && o.id == object)?;
+            effector.measure(objects, o).map(|(d, _)| d)
+        };
+        let contacts: Vec<f32> = following
+            .iter()
+            .filter_map(|(seg, o)| measure(frame(seg, o[k].0)))
+            .collect();
+        let starts: Vec<f32> = following
+            .iter()
+            .filter_map(|(seg, o)| {
+                let placed = (o[k - 1].0..=o[k].0).find(|&t| {
+                    let objects = frame(seg, t);
+                    centre(objects, previous)
+                        .zip(centre(objects, &after.target))
+                        .is_some_and(|(p, g)| after.holds(&p, &g))
+                })?;
+                measure(frame(seg, placed))
+            })
+            .collect();
+        if contacts.is_empty() || starts.is_empty() {
+            break;
+        }
+        let (contact, start) = (median(contacts), median(starts));
+        if start <= contact + settings.onset {
+            break;
+        }
+        legs.push(Leg {
+            object: object.to_string(),
+            contact,
+            start,
+            after,
+        });
+    }
+    legs
 }
 
 #[cfg(test)]

@@ -128,7 +128,10 @@ struct Stage<'s, 'a> {
 /// The approach term of a stage trained on `train` (none when the config has it off).
 fn stage_approach(train: &[Segment], spec: &SceneSpec, cfg: &TrainConfig) -> Option<Approach> {
     let effector = spec.effector_point()?;
-    let fitted = approach::fit(train, effector, spec.hand.as_deref(), &cfg.approach);
+    let mut fitted = approach::fit(train, effector, spec.hand.as_deref(), &cfg.approach);
+    if let Some(a) = fitted.as_mut().filter(|_| cfg.approach.sequence) {
+        a.then = approach::fit_legs(train, effector, &a.object, &cfg.approach, &cfg.placement);
+    }
     tracing::info!(?effector, approach = ?fitted, "approach term");
     fitted
 }

@@ -62,7 +62,8 @@ pub(crate) fn split<'a>(
             .flat_map(|e| e.frames.iter().map(|f| f.objects.as_slice())),
     )
     .with_graph(cfg.graph);
-    spec.slot_centres = cfg.placement.enabled;
+    // The placement gate and the approach sequence's gates read slot centres.
+    spec.slot_centres = cfg.placement.enabled || cfg.approach.sequence;
     if cfg.approach.enabled() {
         let none = || {
             TrainError::Data(
