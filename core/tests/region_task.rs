@@ -3,10 +3,10 @@
 //! "misplaced" push stops 14 cm short. TCC alone sees *that* the cube moved; the term has
 //! to make the embedding say *where* it ended relative to the disc.
 
-use std::path::Path;
-use std::sync::{Mutex, MutexGuard};
+mod common;
 
-use gordon_core::dataset::{Dataset, Reader};
+use common::{dataset, mean_spearman, object, one_at_a_time};
+use gordon_core::dataset::Dataset;
 use gordon_core::eval::negatives::MaskedBound;
 use gordon_core::eval::{evaluate, EvalInput, Variant};
 use gordon_core::metrics::spearman_with_time;
@@ -53,20 +53,6 @@ fn push(name: &str, stop: f32, success: bool, rng: &mut ChaCha8Rng) -> String {
     lines.join("\n")
 }
 
-/// A box whose class is its id; the finger is the robot.
-fn object(id: &str, center: [f32; 3], half_extents: [f32; 3]) -> serde_json::Value {
-    let robot = id == "finger";
-    json!({"id": id, "class": id, "robot": robot, "center": center, "half_extents": half_extents})
-}
-
-fn dataset(episodes: &[String]) -> Dataset {
-    let mut reader = Reader::default();
-    reader
-        .read_str(Path::new("synthetic.jsonl"), &episodes.join("\n"))
-        .unwrap();
-    reader.finish(Path::new("synthetic.jsonl")).unwrap()
-}
-
 fn config(encoder_displaced: usize) -> TrainConfig {
     config_with(json!({"displaced_copies": 2, "displace_away": true,
                        "encoder_displaced": encoder_displaced, "encoder_margin": 1.0}))
@@ -99,13 +85,6 @@ fn end_distances(model: &RewardModel, data: &Dataset) -> Vec<f32> {
 
 /// Training pushes (10 into the disc, 3 stopped far short) and, from another stream,
 /// fresh successes and misplaced pushes (stopped 14 cm from the disc's centre).
-/// burn's random generator is global to the process: trainings in parallel test threads
-/// would draw from it in turn and differ from run to run, so these tests train one at a time.
-fn one_at_a_time() -> MutexGuard<'static, ()> {
-    static TRAINING: Mutex<()> = Mutex::new(());
-    TRAINING.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 fn region_data() -> (Dataset, Dataset, Dataset) {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut train: Vec<String> = (0..10)
@@ -239,22 +218,6 @@ fn the_approach_term_rises_while_the_finger_reaches_and_every_frame_must_carry_t
     // The finger touches the cube's back face (4 cm between centres) when it moves.
     assert!((a.contact - 0.04).abs() < 1e-3, "{a:?}");
     assert!(a.start > 0.25, "{a:?}");
-    let mean_spearman = |m: &RewardModel| {
-        let s = m.params.distance_scale;
-        successes
-            .episodes
-            .iter()
-            .map(|ep| {
-                let dense: Vec<f64> = m
-                    .score_episode(ep)
-                    .iter()
-                    .map(|x| f64::from(x.dense(s)))
-                    .collect();
-                spearman_with_time(&dense)
-            })
-            .sum::<f64>()
-            / successes.episodes.len() as f64
-    };
     for ep in &successes.episodes {
         let (with, without) = (model.score_episode(ep), masked.score_episode(ep));
         // Robot masked: nothing in the graph changes while the finger reaches (frames 0–12).
@@ -302,7 +265,10 @@ fn the_approach_term_rises_while_the_finger_reaches_and_every_frame_must_carry_t
     // Without the term the reward is tied over the reach, so its Spearman is at most the
     // masked bound; the term is what lets it past.
     let bound = MaskedBound::of(&successes).spearman_mean;
-    let (on, off) = (mean_spearman(&model), mean_spearman(&masked));
+    let (on, off) = (
+        mean_spearman(&model, &successes),
+        mean_spearman(&masked, &successes),
+    );
     assert!(
         off <= bound + 1e-9 && on > bound && on > 0.95,
         "Spearman with the term {on}, without {off}, masked bound {bound}"

@@ -4,11 +4,10 @@
 //! cube `c` from across the table and sets it on top of the pair. With `a`'s term alone the
 //! walk to `c` is charged as walking away from `a`; the sequence's second leg pays for it.
 
-use std::path::Path;
-use std::sync::{Mutex, MutexGuard};
+mod common;
 
-use gordon_core::dataset::{Dataset, Reader};
-use gordon_core::metrics::spearman_with_time;
+use common::{dataset, mean_spearman, object, one_at_a_time};
+use gordon_core::dataset::Dataset;
 use gordon_core::reward::RewardModel;
 use gordon_core::train::{self, train_model};
 use gordon_core::{device, Bundle, TrainConfig};
@@ -69,20 +68,6 @@ fn pyramid(name: &str, rng: &mut ChaCha8Rng) -> String {
     lines.join("\n")
 }
 
-/// A box whose class is its id; the finger is the robot.
-fn object(id: &str, center: [f32; 3], half_extents: [f32; 3]) -> serde_json::Value {
-    let robot = id == "finger";
-    json!({"id": id, "class": id, "robot": robot, "center": center, "half_extents": half_extents})
-}
-
-fn dataset(episodes: &[String]) -> Dataset {
-    let mut reader = Reader::default();
-    reader
-        .read_str(Path::new("synthetic.jsonl"), &episodes.join("\n"))
-        .unwrap();
-    reader.finish(Path::new("synthetic.jsonl")).unwrap()
-}
-
 fn config(sequence: bool) -> TrainConfig {
     serde_json::from_value(json!({
         "seed": 0,
@@ -99,13 +84,6 @@ fn config(sequence: bool) -> TrainConfig {
         "placement": {"planar": true}
     }))
     .unwrap()
-}
-
-/// burn's random generator is global to the process: trainings in parallel test threads
-/// would draw from it in turn and differ from run to run, so these tests train one at a time.
-fn one_at_a_time() -> MutexGuard<'static, ()> {
-    static TRAINING: Mutex<()> = Mutex::new(());
-    TRAINING.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 fn data(seed: u64, n: usize) -> Dataset {
@@ -180,23 +158,10 @@ fn the_sequence_pays_for_the_walk_to_the_next_cube_where_the_first_cubes_term_ch
             "{with:?}"
         );
     }
-    let spearman = |m: &RewardModel| {
-        let s = m.params.distance_scale;
-        fresh
-            .episodes
-            .iter()
-            .map(|ep| {
-                let dense: Vec<f64> = m
-                    .score_episode(ep)
-                    .iter()
-                    .map(|x| f64::from(x.dense(s)))
-                    .collect();
-                spearman_with_time(&dense)
-            })
-            .sum::<f64>()
-            / fresh.episodes.len() as f64
-    };
-    let (on, off) = (spearman(&model), spearman(&single));
+    let (on, off) = (
+        mean_spearman(&model, &fresh),
+        mean_spearman(&single, &fresh),
+    );
     assert!(on > off, "Spearman with the sequence {on}, without {off}");
 
     // The bundle keeps the legs: the loaded model scores the same.
