@@ -210,8 +210,9 @@ impl RewardModel {
     }
 
     /// What the effector gives each row of `batch`: the approach term's reach part (0
-    /// without one; with a sequence, the current leg's, `crate::approach`), whether its fingers and the hand let the goal fire (always without a
-    /// release gap and a least clearance) and the share of the bonus they let through.
+    /// without one; with a sequence, the current leg's, `crate::approach`), whether its
+    /// fingers and the hand let the goal fire (always without a release gap and a least
+    /// clearance) and the share of the bonus they let through.
     fn hands<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = Hand> + 'b {
         let (w, c) = (batch.reach_width, batch.clearance_width);
         let approach = self.params.approach.as_ref();

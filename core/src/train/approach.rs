@@ -255,11 +255,11 @@ fn motion_order<'e>(
 }
 
 /// The term's later legs (`ApproachSettings::sequence`; `crate::approach` docs): the objects
-/// the segments' effector moves after `first`, in the order most of them move them (ties: the first in
-/// id order), each with the gate on the previous object at the frames where it starts to move
-/// (`placement`'s margin, floor and frame), its median effector distance there (contact) and
-/// where that gate first holds (start). Legs stop at the first that has no gate or whose
-/// start is no further than contact.
+/// the segments' effector moves after `first`, in the order most of them move them (ties:
+/// the first in id order), each with the gate on the previous object at the frames where it
+/// starts to move (`placement`'s margin, floor and frame), its median effector distance
+/// there (contact) and where that gate first holds (start). Legs stop at the first that has
+/// no gate or whose start is no further than contact.
 pub(crate) fn fit_legs(
     segments: &[Segment],
     effector: Effector<'_>,
