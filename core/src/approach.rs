@@ -48,9 +48,9 @@
 //! `a = −w · ((n − 1 − i) + r_i) / n · min(s·‖z − z_g‖, 1)`. Each leg's start distance is the
 //! effector's at the moment the previous leg's gate first holds, so the term is continuous
 //! where the demos switch. Why: StackPyramid's demos place cube A beside B and then fetch C;
-//! with A's term alone, the walk to C was charged as walking away from A, and the reward fell
-//! by a third of its rise on every success (BENCHMARKS, "StackPyramid: an approach per
-//! cube").
+//! with A's term alone, the walk to C was charged as walking away from A, and on a fresh
+//! success the reward gave back up to a third of its rise there (Spearman as low as 0.53;
+//! BENCHMARKS, "StackPyramid: an approach per cube").
 
 use serde::{Deserialize, Serialize};
 
