@@ -351,17 +351,22 @@ pub fn centre_distance(a: &ObjectBox, b: &ObjectBox) -> f32 {
 mod tests {
     use super::*;
 
-    #[test]
-    fn the_term_falls_from_minus_w_to_zero_between_start_and_contact() {
-        let a = Approach {
-            object: "cube".into(),
+    /// A reach-only term on `object`: contact 4 cm, start 24 cm, `w = 0.5`.
+    fn reach_only(object: &str) -> Approach {
+        Approach {
+            object: object.into(),
             contact: 0.04,
             start: 0.24,
             weight: 0.5,
             grip: None,
             clearance: None,
             then: vec![],
-        };
+        }
+    }
+
+    #[test]
+    fn the_term_falls_from_minus_w_to_zero_between_start_and_contact() {
+        let a = reach_only("cube");
         let nan = f32::NAN;
         assert_eq!(a.term(0.5, nan), -0.5);
         assert_eq!(a.term(0.24, nan), -0.5);
@@ -381,15 +386,7 @@ mod tests {
             tolerance: vec![0.01, 0.003],
             planar: true,
         };
-        let mut a = Approach {
-            object: "a".into(),
-            contact: 0.04,
-            start: 0.24,
-            weight: 0.5,
-            grip: None,
-            clearance: None,
-            then: vec![],
-        };
+        let mut a = reach_only("a");
         // One leg: the term itself, bit for bit.
         for d in [0.5, 0.14, 0.04, f32::NAN] {
             assert_eq!(

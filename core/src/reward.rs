@@ -86,6 +86,17 @@ struct Hand {
     share: f32,
 }
 
+/// Whether gate `g`, its object and target in `slots`, holds on row `row` of `batch` (never
+/// without the slots or the batch's centres).
+fn holds_on(
+    g: &PlacementGate,
+    slots: Option<(usize, usize)>,
+    batch: &GraphBatch,
+    row: usize,
+) -> bool {
+    slots.is_some_and(|(o, t)| g.holds(batch.centre(row, o), batch.centre(row, t)))
+}
+
 /// A frozen encoder, goal embedding and classifier on the inference device.
 #[derive(Debug, Clone)]
 pub struct RewardModel {
@@ -197,16 +208,17 @@ impl RewardModel {
     /// Whether each row of `batch` passes the placement gate (always without one; never
     /// without the batch's slot centres, or where the frame lacks either object).
     fn placements<'b>(&'b self, batch: &'b GraphBatch) -> impl Iterator<Item = bool> + 'b {
-        let gate = self.params.placement.as_ref();
-        (0..batch.len).map(move |row| gate.is_none_or(|g| self.gate_holds(g, batch, row)))
+        let gate = self
+            .params
+            .placement
+            .as_ref()
+            .map(|g| (g, self.gate_slots(g)));
+        (0..batch.len).map(move |row| gate.is_none_or(|(g, slots)| holds_on(g, slots, batch, row)))
     }
 
-    /// Whether a gate holds on row `row` of `batch` (never without its slots' centres).
-    fn gate_holds(&self, g: &PlacementGate, batch: &GraphBatch, row: usize) -> bool {
-        let slot = |id: &str| self.scene.slot(id);
-        slot(&g.object)
-            .zip(slot(&g.target))
-            .is_some_and(|(o, t)| g.holds(batch.centre(row, o), batch.centre(row, t)))
+    /// The slots of a gate's object and target (none when the scene lacks either).
+    fn gate_slots(&self, g: &PlacementGate) -> Option<(usize, usize)> {
+        self.scene.slot(&g.object).zip(self.scene.slot(&g.target))
     }
 
     /// What the effector gives each row of `batch`: the approach term's reach part (0
@@ -235,7 +247,7 @@ impl RewardModel {
                     if a.then.is_empty() {
                         return a.term(batch.reach[row * w + slot], gap);
                     }
-                    let leg = a.current_leg(|g| self.gate_holds(g, batch, row));
+                    let leg = a.current_leg(|g| holds_on(g, self.gate_slots(g), batch, row));
                     let at = self.scene.slot(a.leg_object(leg));
                     a.leg_term(leg, at.map_or(f32::NAN, |s| batch.reach[row * w + s]), gap)
                 }),

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{dataset, mean_spearman, object, one_at_a_time};
+use common::{dataset, episode_lines, mean_spearman, object, one_at_a_time, small_config};
 use gordon_core::dataset::Dataset;
 use gordon_core::eval::negatives::MaskedBound;
 use gordon_core::eval::{evaluate, EvalInput, Variant};
@@ -29,28 +29,24 @@ fn push(name: &str, stop: f32, success: bool, rng: &mut ChaCha8Rng) -> String {
         disc[0] - 0.2,
         disc[0] - stop + rng.random_range(-0.005..0.005),
     );
-    let mut lines = Vec::new();
-    for t in 0..FRAMES {
-        let s = ((t as f32 - 12.0) / 11.0).clamp(0.0, 1.0);
-        let x = from + s * (to - from);
-        let finger = if t < 12 {
-            -0.5 + (t as f32 / 12.0) * (from - 0.04 + 0.5)
-        } else {
-            x - 0.04
-        };
-        let objects = vec![
-            object("table", [0.0, 0.0, -0.4], [0.6, 1.2, 0.4]),
-            object("cube", [x, y, 0.02], [0.02; 3]),
-            object("disc", [disc[0], disc[1], 0.001], [0.1, 0.1, 1e-4]),
-            object("finger", [finger, y, 0.02], [0.01, 0.02, 0.02]),
-        ];
-        let mut frame = json!({"episode": name, "step": t, "objects": objects});
-        if t == FRAMES - 1 {
-            frame["success"] = json!(success);
-        }
-        lines.push(frame.to_string());
-    }
-    lines.join("\n")
+    let frames = (0..FRAMES)
+        .map(|t| {
+            let s = ((t as f32 - 12.0) / 11.0).clamp(0.0, 1.0);
+            let x = from + s * (to - from);
+            let finger = if t < 12 {
+                -0.5 + (t as f32 / 12.0) * (from - 0.04 + 0.5)
+            } else {
+                x - 0.04
+            };
+            vec![
+                object("table", [0.0, 0.0, -0.4], [0.6, 1.2, 0.4]),
+                object("cube", [x, y, 0.02], [0.02; 3]),
+                object("disc", [disc[0], disc[1], 0.001], [0.1, 0.1, 1e-4]),
+                object("finger", [finger, y, 0.02], [0.01, 0.02, 0.02]),
+            ]
+        })
+        .collect();
+    episode_lines(name, frames, success)
 }
 
 fn config(encoder_displaced: usize) -> TrainConfig {
@@ -59,20 +55,7 @@ fn config(encoder_displaced: usize) -> TrainConfig {
 }
 
 fn config_with(augment: serde_json::Value) -> TrainConfig {
-    serde_json::from_value(json!({
-        "seed": 0,
-        "steps": 300,
-        "log_every": 50,
-        "temperature": 0.1,
-        "batch_demos": 4,
-        "frames_per_demo": 8,
-        "encoder": {"layers": 1, "hidden": 32, "heads": 2, "class_embedding": 8, "embedding": 16},
-        "classifier": {"steps": 50},
-        "lambda_rec": 0.05,
-        "graph": {"edges": "relational", "position": "height", "scale": 0.1},
-        "augment": augment
-    }))
-    .unwrap()
+    small_config(300, json!({"augment": augment}))
 }
 
 /// Final-frame distance to the goal embedding of each episode in `data`.

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{dataset, mean_spearman, object, one_at_a_time};
+use common::{dataset, episode_lines, mean_spearman, object, one_at_a_time, small_config};
 use gordon_core::dataset::Dataset;
 use gordon_core::reward::RewardModel;
 use gordon_core::train::{self, train_model};
@@ -39,51 +39,36 @@ fn pyramid(name: &str, rng: &mut ChaCha8Rng) -> String {
     let a1 = [nudge[0] + 0.05 * dx, nudge[1] + 0.05 * dy, 0.02];
     let top = [(a1[0] + nudge[0]) / 2.0, (a1[1] + nudge[1]) / 2.0, 0.06];
     let hand0 = [a0[0] - 0.3, a0[1], 0.3];
-    let mut lines = Vec::new();
-    for t in 0..FRAMES {
-        let tf = t as f32;
-        let a = lerp(a0, a1, (tf - 10.0) / 9.0);
-        let b = lerp(b0, nudge, (tf - 17.0) / 2.0);
-        let c = lerp(c0, top, (tf - 30.0) / 9.0);
-        let above = |o: [f32; 3]| [o[0], o[1], o[2] + 0.03];
-        let finger = match t {
-            0..=9 => lerp(hand0, above(a0), tf / 9.0),
-            10..=19 => above(a),
-            20..=29 => lerp(above(a1), above(c0), (tf - 19.0) / 10.0),
-            _ => above(c),
-        };
-        let objects = vec![
-            object("table", [0.0, 0.0, -0.4], [0.6, 1.2, 0.4]),
-            object("a", a, [0.02; 3]),
-            object("b", b, [0.02; 3]),
-            object("c", c, [0.02; 3]),
-            object("finger", finger, [0.01, 0.02, 0.02]),
-        ];
-        let mut frame = json!({"episode": name, "step": t, "objects": objects});
-        if t == FRAMES - 1 {
-            frame["success"] = json!(true);
-        }
-        lines.push(frame.to_string());
-    }
-    lines.join("\n")
+    let frames = (0..FRAMES)
+        .map(|t| {
+            let tf = t as f32;
+            let a = lerp(a0, a1, (tf - 10.0) / 9.0);
+            let b = lerp(b0, nudge, (tf - 17.0) / 2.0);
+            let c = lerp(c0, top, (tf - 30.0) / 9.0);
+            let above = |o: [f32; 3]| [o[0], o[1], o[2] + 0.03];
+            let finger = match t {
+                0..=9 => lerp(hand0, above(a0), tf / 9.0),
+                10..=19 => above(a),
+                20..=29 => lerp(above(a1), above(c0), (tf - 19.0) / 10.0),
+                _ => above(c),
+            };
+            vec![
+                object("table", [0.0, 0.0, -0.4], [0.6, 1.2, 0.4]),
+                object("a", a, [0.02; 3]),
+                object("b", b, [0.02; 3]),
+                object("c", c, [0.02; 3]),
+                object("finger", finger, [0.01, 0.02, 0.02]),
+            ]
+        })
+        .collect();
+    episode_lines(name, frames, true)
 }
 
 fn config(sequence: bool) -> TrainConfig {
-    serde_json::from_value(json!({
-        "seed": 0,
-        "steps": 200,
-        "log_every": 50,
-        "temperature": 0.1,
-        "batch_demos": 4,
-        "frames_per_demo": 8,
-        "encoder": {"layers": 1, "hidden": 32, "heads": 2, "class_embedding": 8, "embedding": 16},
-        "classifier": {"steps": 50},
-        "lambda_rec": 0.05,
-        "graph": {"edges": "relational", "position": "height", "scale": 0.1},
-        "approach": {"weight": 0.5, "sequence": sequence},
-        "placement": {"planar": true}
-    }))
-    .unwrap()
+    small_config(
+        200,
+        json!({"approach": {"weight": 0.5, "sequence": sequence}, "placement": {"planar": true}}),
+    )
 }
 
 fn data(seed: u64, n: usize) -> Dataset {

@@ -215,6 +215,18 @@ pub(crate) fn fit(
     })
 }
 
+/// The non-robot object `id` of a frame.
+fn non_robot<'e>(objects: &'e [ObjectBox], id: &str) -> Option<&'e ObjectBox> {
+    objects.iter().find(|o| !o.robot && o.id == id)
+}
+
+/// The effector's distance to the non-robot object `id` in a frame (none without either).
+fn reach(effector: Effector<'_>, objects: &[ObjectBox], id: &str) -> Option<f32> {
+    effector
+        .measure(objects, non_robot(objects, id)?)
+        .map(|(d, _)| d)
+}
+
 /// The non-robot objects of `seg` the effector moves, in the order they first move (`onset`
 /// from where they were at the segment's start; ties: id order), each with that frame. An
 /// object is moved by the effector when none is nearer to it then: StackPyramid's cube B,
@@ -230,22 +242,15 @@ fn motion_order<'e>(
         .filter(|o| !o.robot)
         .filter_map(|s| {
             let moved = (seg.start..=seg.end).find(|&t| {
-                seg.episode.frames[t]
-                    .objects
-                    .iter()
-                    .find(|o| !o.robot && o.id == s.id)
+                non_robot(&seg.episode.frames[t].objects, &s.id)
                     .is_some_and(|o| centre_distance(o, s) >= onset)
             })?;
             let objects = &seg.episode.frames[moved].objects;
-            let reach = |id: &str| {
-                let o = objects.iter().find(|o| !o.robot && o.id == id)?;
-                effector.measure(objects, o).map(|(d, _)| d)
-            };
-            let own = reach(&s.id)?;
+            let own = reach(effector, objects, &s.id)?;
             let nearest = objects
                 .iter()
                 .filter(|o| !o.robot && o.id != s.id)
-                .filter_map(|o| reach(&o.id))
+                .filter_map(|o| reach(effector, objects, &o.id))
                 .all(|d| d >= own);
             nearest.then_some((moved, s.id.as_str()))
         })
@@ -292,12 +297,9 @@ pub(crate) fn fit_legs(
     fn frame<'e>(seg: &Segment<'e>, t: usize) -> &'e [ObjectBox] {
         &seg.episode.frames[t].objects
     }
-    let centre = |objects: &[ObjectBox], id: &str| {
-        objects
-            .iter()
-            .find(|o| !o.robot && o.id == id)
-            .map(|o| o.center.clone())
-    };
+    fn centre<'e>(objects: &'e [ObjectBox], id: &str) -> Option<&'e [f32]> {
+        non_robot(objects, id).map(|o| o.center.as_slice())
+    }
     let mut legs = Vec::new();
     for k in 1..chosen.len() {
         let (previous, object) = (chosen[k - 1], chosen[k]);
@@ -305,10 +307,7 @@ pub(crate) fn fit_legs(
         let Some(after) = PlacementGate::fit(onsets, previous, placement) else {
             break;
         };
-        let measure = |objects: &[ObjectBox]| {
-            let o = objects.iter().find(|o| !o.robot && o.id == object)?;
-            effector.measure(objects, o).map(|(d, _)| d)
-        };
+        let measure = |objects: &[ObjectBox]| reach(effector, objects, object);
         let contacts: Vec<f32> = following
             .iter()
             .filter_map(|(seg, o)| measure(frame(seg, o[k].0)))
@@ -320,7 +319,7 @@ pub(crate) fn fit_legs(
                     let objects = frame(seg, t);
                     centre(objects, previous)
                         .zip(centre(objects, &after.target))
-                        .is_some_and(|(p, g)| after.holds(&p, &g))
+                        .is_some_and(|(p, g)| after.holds(p, g))
                 })?;
                 measure(frame(seg, placed))
             })
