@@ -80,10 +80,19 @@ def main() -> int:
         rewards=a.rewards,
         server="set below" if "learned" in a.rewards else None,
         args=[
-            "--num-envs", str(a.num_envs), "--gradient-steps", str(a.gradient_steps),
-            "--max-episode-steps", str(a.max_episode_steps), "--eval-every", str(a.eval_every),
-            "--checkpoint-every", str(a.checkpoint_every), "--no-progress",
-        ] + (["--ignore-terminations"] if a.ignore_terminations else [])
+            "--num-envs",
+            str(a.num_envs),
+            "--gradient-steps",
+            str(a.gradient_steps),
+            "--max-episode-steps",
+            str(a.max_episode_steps),
+            "--eval-every",
+            str(a.eval_every),
+            "--checkpoint-every",
+            str(a.checkpoint_every),
+            "--no-progress",
+        ]
+        + (["--ignore-terminations"] if a.ignore_terminations else [])
         + ["--net", *map(str, a.net)],  # fmt: skip
         retries=0,
         archive=a.archive.resolve(),

@@ -1,9 +1,9 @@
 """Throughput-vs-batch plot (SVG, no plotting library needed) from a JSON file:
 
-    {"title": "...", "x_label": "batch", "y_label": "graphs/s", "x": [1, 32, 256, 1024],
-     "series": {"fast": [...], "burn": [...]}, "lines": {"roofline": 16800}}
+{"title": "...", "x_label": "batch", "y_label": "graphs/s", "x": [1, 32, 256, 1024],
+ "series": {"fast": [...], "burn": [...]}, "lines": {"roofline": 16800}}
 
-    python scripts/plot_bench.py docs/bench-encoder.json docs/bench-encoder.svg
+python scripts/plot_bench.py docs/bench-encoder.json docs/bench-encoder.svg
 """
 
 from __future__ import annotations
@@ -32,7 +32,9 @@ def main(src: str, dst: str) -> None:
     out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" font-family="sans-serif" font-size="12">']
     out.append(f'<rect width="{W}" height="{H}" fill="white"/>')
     out.append(f'<text x="{W / 2}" y="22" text-anchor="middle" font-size="14">{d.get("title", "")}</text>')
-    out.append(f'<line x1="{L}" y1="{H - B}" x2="{W - R}" y2="{H - B}" stroke="black"/><line x1="{L}" y1="{T}" x2="{L}" y2="{H - B}" stroke="black"/>')
+    out.append(
+        f'<line x1="{L}" y1="{H - B}" x2="{W - R}" y2="{H - B}" stroke="black"/><line x1="{L}" y1="{T}" x2="{L}" y2="{H - B}" stroke="black"/>'
+    )
     for x in xs:
         out.append(f'<text x="{px(x)}" y="{H - B + 16}" text-anchor="middle">{x}</text>')
     for i in range(6):
@@ -40,7 +42,9 @@ def main(src: str, dst: str) -> None:
         out.append(f'<text x="{L - 6}" y="{py(y) + 4}" text-anchor="end">{y:,.0f}</text>')
         out.append(f'<line x1="{L}" y1="{py(y)}" x2="{W - R}" y2="{py(y)}" stroke="#ddd"/>')
     out.append(f'<text x="{(L + W - R) / 2}" y="{H - 12}" text-anchor="middle">{d.get("x_label", "")} (log scale)</text>')
-    out.append(f'<text x="18" y="{(T + H - B) / 2}" transform="rotate(-90 18 {(T + H - B) / 2})" text-anchor="middle">{d.get("y_label", "")}</text>')
+    out.append(
+        f'<text x="18" y="{(T + H - B) / 2}" transform="rotate(-90 18 {(T + H - B) / 2})" text-anchor="middle">{d.get("y_label", "")}</text>'
+    )
     for k, (name, value) in enumerate(d.get("lines", {}).items()):
         out.append(f'<line x1="{L}" y1="{py(value)}" x2="{W - R}" y2="{py(value)}" stroke="#888" stroke-dasharray="5,4"/>')
         out.append(f'<text x="{W - R + 6}" y="{py(value) + 4 + 14 * k}" fill="#555">{name}</text>')

@@ -27,7 +27,7 @@ cargo fmt --all --check
 # --release: clippy reuses the release build's build scripts and proc macros (~40 s).
 cargo clippy --release --locked --workspace --all-targets -- -D warnings
 cargo test --release --locked --workspace
-"$PY" -m ruff check client-py tests
-"$PY" -m ruff format --check client-py tests
+"$PY" -m ruff check client-py scripts tests
+"$PY" -m ruff format --check client-py scripts tests
 "$PY" -m mypy --config-file client-py/pyproject.toml client-py/gordon_client
 "$PY" -m pytest tests -q -p no:cacheprovider "${pytest_filter[@]}" "$@"
