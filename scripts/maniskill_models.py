@@ -10,8 +10,9 @@ Per task, each stage resumable (skipped when its output exists):
 3. negatives a learning policy would produce (``gordon_client.maniskill.negatives``, every
    kind that applies to the task), 8 per kind, seeds 500000…;
 4. ``gordon train`` with ``models/maniskill.train.json`` (PushCube-v1:
-   ``models/maniskill-progress.train.json``; PickCube-v1: ``models/maniskill-grip.train.json``,
-   the same with the approach term's grip part and the placement gate; StackCube-v1:
+   ``models/maniskill-push.train.json``, the progress config with the standardised
+   classifier behind a planar placement gate; PickCube-v1: ``models/maniskill-grip.train.json``,
+   the progress config with the approach term's grip part and the placement gate; StackCube-v1:
    ``models/maniskill-stack.train.json``; PlugCharger-v1: ``models/maniskill-place.train.json``,
    the base with the placement gate; StackPyramid-v1: ``models/maniskill-pyramid.train.json``,
    the base with the approach term's sequence and planar gates) → ``models/<task>/<version>/``;
@@ -57,7 +58,7 @@ CONFIG = ROOT / "models" / "maniskill.train.json"
 # 1.4 cm short of plugged, nor a cube held just off the goal (BENCHMARKS, "The placement gate").
 TASK_CONFIGS = {
     "StackCube-v1": ROOT / "models" / "maniskill-stack.train.json",
-    "PushCube-v1": ROOT / "models" / "maniskill-progress.train.json",
+    "PushCube-v1": ROOT / "models" / "maniskill-push.train.json",
     "PickCube-v1": ROOT / "models" / "maniskill-grip.train.json",
     "PlugCharger-v1": ROOT / "models" / "maniskill-place.train.json",
     "StackPyramid-v1": ROOT / "models" / "maniskill-pyramid.train.json",
