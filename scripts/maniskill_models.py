@@ -56,6 +56,9 @@ CONFIG = ROOT / "models" / "maniskill.train.json"
 # on cubeA held beside or over cubeB (BENCHMARKS, "StackCube: cube A held beside cube B").
 # PlugCharger and PickCube add the placement gate: the embedding does not resolve the charger
 # 1.4 cm short of plugged, nor a cube held just off the goal (BENCHMARKS, "The placement gate").
+# PushCube's standardised classifier needs a planar gate (cube on the table near the disc's
+# centre): ungated it fired with the cube held outside the disc; plain, its floor (0.885) is
+# above the goal frames of today's demos (BENCHMARKS, "PushCube on the recollected data").
 TASK_CONFIGS = {
     "StackCube-v1": ROOT / "models" / "maniskill-stack.train.json",
     "PushCube-v1": ROOT / "models" / "maniskill-push.train.json",
