@@ -267,9 +267,11 @@ impl Approach {
     }
 
     /// The current leg: how many of the later legs' gates hold, counted from the first
-    /// (`holds` reads a gate on the frame; module docs).
-    pub fn current_leg(&self, mut holds: impl FnMut(&PlacementGate) -> bool) -> usize {
-        self.then.iter().take_while(|l| holds(&l.after)).count()
+    /// (`holds` reads the gate of `then[k]` on the frame; module docs).
+    pub fn current_leg(&self, mut holds: impl FnMut(usize, &PlacementGate) -> bool) -> usize {
+        (self.then.iter().enumerate())
+            .take_while(|(k, l)| holds(*k, &l.after))
+            .count()
     }
 
     /// Whether the fingers' gap lets the goal fire ([`Grip::released`]; always without a grip).
@@ -413,8 +415,8 @@ mod tests {
         assert_eq!(a.leg_term(5, 0.03, nan), 0.0);
         assert!((a.leg_term(1, nan, nan) + 0.25).abs() < 1e-6);
         // The current leg: how many gates hold, from the first.
-        assert_eq!(a.current_leg(|_| false), 0);
-        assert_eq!(a.current_leg(|g| g.object == "a"), 1);
+        assert_eq!(a.current_leg(|_, _| false), 0);
+        assert_eq!(a.current_leg(|_, g| g.object == "a"), 1);
     }
 
     #[test]

@@ -233,6 +233,17 @@ impl RewardModel {
         // A bundle whose term has a least clearance always has a hand (`SceneSpec::hand`);
         // without its column the gate cannot be read, and no goal fires.
         let hand = slot.filter(|(a, _)| a.clearance.is_some());
+        // A sequence's slots, resolved once per batch: each later leg's gate, each leg's object.
+        let (gates, objects): (Vec<_>, Vec<_>) = term
+            .filter(|(a, _)| !a.then.is_empty())
+            .map(|(a, _)| {
+                let gates = a.then.iter().map(|l| self.gate_slots(&l.after)).collect();
+                let objects = (0..a.legs())
+                    .map(|k| self.scene.slot(a.leg_object(k)))
+                    .collect();
+                (gates, objects)
+            })
+            .unwrap_or_default();
         (0..batch.len).map(move |row| {
             let gap = batch.gap[row];
             let clear = hand.is_none_or(|(a, slot)| {
@@ -247,8 +258,8 @@ impl RewardModel {
                     if a.then.is_empty() {
                         return a.term(batch.reach[row * w + slot], gap);
                     }
-                    let leg = a.current_leg(|g| holds_on(g, self.gate_slots(g), batch, row));
-                    let at = self.scene.slot(a.leg_object(leg));
+                    let leg = a.current_leg(|k, g| holds_on(g, gates[k], batch, row));
+                    let at = objects[leg];
                     a.leg_term(leg, at.map_or(f32::NAN, |s| batch.reach[row * w + s]), gap)
                 }),
                 released: clear && approach.is_none_or(|a| a.released(gap)),
