@@ -70,7 +70,11 @@ TASK_CONFIGS = {
 #: `gordon train --subtasks auto`) for the sequential executor's chain: the base config with
 #: the approach term's grip part, since the first subtask ends at the grasp, which the
 #: masked graph barely sees.
-SUBTASK_CONFIGS = {"StackCube-v1": ROOT / "models" / "maniskill-subtasks.train.json"}
+#: StackPyramid's gates are planar (its demos set cube A down beside B in any direction).
+SUBTASK_CONFIGS = {
+    "StackCube-v1": ROOT / "models" / "maniskill-subtasks.train.json",
+    "StackPyramid-v1": ROOT / "models" / "maniskill-pyramid-subtasks.train.json",
+}
 TASKS = ["StackCube-v1", "StackPyramid-v1", "PushCube-v1", "PickCube-v1", "PegInsertionSide-v1", "PlugCharger-v1"]
 CONFIG_COPY = "train-config.json"
 #: Beside each bundle: the digest of the demos it was trained on (a new solution or seed
