@@ -1,17 +1,17 @@
 """The StackCube chain as BENCHMARKS measured it (the sixth round), for any training seed,
-resumable (BENCHMARKS, not CI).
+resumable (BENCHMARKS, not CI); the same recipe on StackPyramid with ``--env``.
 
     .venv/bin/python scripts/bench_chain.py --seed 1 --demos work/maniskill/stackcube/train \\
-        --out work/chain [--models models]
+        --out work/chain [--models models] [--env StackPyramid-v1]
 
 Two subpolicies, trained side by side (one process each; on 2 cores that is ~1.15× the
 throughput of one after the other), then the chain evaluated by the executor:
 
-- subpolicy 0 (reach, grasp; subtask 0 of ``stackcube-subtasks``, pinned): ``--first-frames``
+- subpolicy 0 (subtask 0 of ``<task>-subtasks``, pinned; StackCube: reach, grasp): ``--first-frames``
   (the demos' first frames) to ``--sub0-curriculum`` env steps, then from the env's own
   resets to ``--sub0-steps``;
-- subpolicy 1 (stack; start states at the discovered end of subtask 0, paid by the full-task
-  ``stackcube`` model): to ``--sub1-plain`` env steps as train_sac's default (training
+- subpolicy 1 (start states at the discovered end of subtask 0, paid by the full-task
+  ``<task>`` model; StackCube: stack): to ``--sub1-plain`` env steps as train_sac's default (training
   episodes run to their time limit), then with ``--end-on-goal`` to ``--sub1-steps``;
 - the chain: ``python -m gordon_client.maniskill.evaluate --policy P0 --policy P1`` (16
   episodes × evaluation seeds 0, 1, 2, 50 steps per subpolicy, mplib repositioning between)
@@ -41,12 +41,24 @@ sys.path.insert(0, str(ROOT / "client-py"))
 
 from stages import PY  # noqa: E402
 
+from gordon_client.maniskill.envs import task_name  # noqa: E402
 from gordon_client.ray.grid import summary_of  # noqa: E402
 
 from conftest import serve  # noqa: E402
 
-ENV, TASK = "StackCube-v1", "stackcube"
+#: The tasks whose subtask bundle discovers two subtasks, one per subpolicy here.
+ENVS = ["StackCube-v1", "StackPyramid-v1"]
 CHILD_ENV = {**os.environ, "PYTHONPATH": str(ROOT / "client-py")}
+
+
+def subtasks(models: pathlib.Path, task: str) -> int | None:
+    """How many subtasks the newest ``<task>-subtasks`` bundle under ``models`` has (the one
+    ``gordon serve`` loads; None without one)."""
+    versions = [p for p in (models / f"{task}-subtasks").glob("*/manifest.json") if p.parent.name.isdigit()]
+    if not versions:
+        return None
+    newest = max(versions, key=lambda p: int(p.parent.name))
+    return len(json.loads(newest.read_text()).get("subtasks", []))
 
 
 def reached(out: pathlib.Path, steps: int) -> bool:
@@ -55,11 +67,11 @@ def reached(out: pathlib.Path, steps: int) -> bool:
     return summary is not None and summary.get("env_steps", 0) >= steps
 
 
-def train(out: pathlib.Path, steps: int, args: list[str], log: pathlib.Path) -> None:
+def train(env: str, out: pathlib.Path, steps: int, args: list[str], log: pathlib.Path) -> None:
     """One train_sac stage (resuming ``out``), skipped when it has already reached ``steps``."""
     if reached(out, steps):
         return
-    cmd = [PY, "-m", "gordon_client.maniskill.train_sac", "--env", ENV, "--steps", str(steps), "--out", str(out), *args]
+    cmd = [PY, "-m", "gordon_client.maniskill.train_sac", "--env", env, "--steps", str(steps), "--out", str(out), *args]
     with log.open("a") as f:
         print(f"# {' '.join(cmd)}", file=f, flush=True)
         subprocess.run(cmd, check=True, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=CHILD_ENV)
@@ -67,23 +79,23 @@ def train(out: pathlib.Path, steps: int, args: list[str], log: pathlib.Path) -> 
 
 def subpolicy_0(a: argparse.Namespace, server: str) -> None:
     out = a.out / "sub0"
-    common = ["--server", server, "--task", f"{TASK}-subtasks", "--subtask", "0", "--seed", str(a.seed), *a.common]
-    train(out, a.sub0_curriculum, [*common, "--first-frames", "--demos", str(a.demos)], a.out / "sub0.log")
-    train(out, a.sub0_steps, common, a.out / "sub0.log")
+    common = ["--server", server, "--task", f"{a.task}-subtasks", "--subtask", "0", "--seed", str(a.seed), *a.common]
+    train(a.env, out, a.sub0_curriculum, [*common, "--first-frames", "--demos", str(a.demos)], a.out / "sub0.log")
+    train(a.env, out, a.sub0_steps, common, a.out / "sub0.log")
 
 
 def subpolicy_1(a: argparse.Namespace, server: str) -> None:
     out = a.out / "sub1"
-    common = ["--server", server, "--task", TASK, "--start-task", f"{TASK}-subtasks", "--subtask", "1"]
+    common = ["--server", server, "--task", a.task, "--start-task", f"{a.task}-subtasks", "--subtask", "1"]
     common += ["--demos", str(a.demos), "--seed", str(a.seed), *a.common]
-    train(out, a.sub1_plain, common, a.out / "sub1.log")
-    train(out, a.sub1_steps, [*common, "--end-on-goal"], a.out / "sub1.log")
+    train(a.env, out, a.sub1_plain, common, a.out / "sub1.log")
+    train(a.env, out, a.sub1_steps, [*common, "--end-on-goal"], a.out / "sub1.log")
 
 
 def chain(a: argparse.Namespace, server: str) -> dict:
     report = a.out / "chain.json"
     if not report.is_file():
-        cmd = [PY, "-m", "gordon_client.maniskill.evaluate", "--env", ENV, "--server", server, "--task", f"{TASK}-subtasks"]
+        cmd = [PY, "-m", "gordon_client.maniskill.evaluate", "--env", a.env, "--server", server, "--task", f"{a.task}-subtasks"]
         cmd += ["--policy", str(a.out / "sub0" / "sac_final.zip"), "--policy", str(a.out / "sub1" / "sac_final.zip")]
         cmd += ["--demos", str(a.demos), "--episodes", str(a.episodes), "--seeds", *map(str, a.eval_seeds)]
         cmd += ["--max-episode-steps", str(a.max_episode_steps), "--out", str(report), "--no-progress"]
@@ -94,8 +106,9 @@ def chain(a: argparse.Namespace, server: str) -> dict:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default=ENVS[0], choices=ENVS)
     p.add_argument("--seed", type=int, required=True, help="training seed of both subpolicies")
-    p.add_argument("--demos", type=pathlib.Path, required=True, help="the StackCube demo collection (demos.jsonl + states.npz)")
+    p.add_argument("--demos", type=pathlib.Path, required=True, help="the task's demo collection (demos.jsonl + states.npz)")
     p.add_argument("--out", type=pathlib.Path, required=True)
     p.add_argument("--models", type=pathlib.Path, default=ROOT / "models")
     p.add_argument("--sub0-curriculum", type=int, default=200_000, help="subpolicy 0's env steps from the demos' first frames")
@@ -114,6 +127,11 @@ def main() -> int:
     if a.checkpoint_every <= 0 or a.sub0_curriculum % a.checkpoint_every or a.sub1_plain % a.checkpoint_every:
         # The next stage resumes from the checkpoint at the first stage's last step.
         p.error("--checkpoint-every must divide --sub0-curriculum and --sub1-plain")
+    a.task = task_name(a.env)
+    found = subtasks(a.models.resolve(), a.task)
+    if found != 2:
+        held = "no bundle" if found is None else f"a bundle of {found} subtasks"
+        p.error(f"{a.models}/{a.task}-subtasks: {held}; this chain trains two subpolicies, one per subtask")
     a.out = a.out.resolve()
     a.demos = a.demos.resolve()
     a.out.mkdir(parents=True, exist_ok=True)
