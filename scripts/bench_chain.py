@@ -35,12 +35,15 @@ import sys
 import threading
 from collections.abc import Callable
 
+import grpc
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "client-py"))
 
 from stages import PY  # noqa: E402
 
+from gordon_client.client import RewardClient  # noqa: E402
 from gordon_client.maniskill.envs import task_name  # noqa: E402
 from gordon_client.ray.grid import summary_of  # noqa: E402
 
@@ -49,16 +52,6 @@ from conftest import serve  # noqa: E402
 #: The tasks whose subtask bundle discovers two subtasks, one per subpolicy here.
 ENVS = ["StackCube-v1", "StackPyramid-v1"]
 CHILD_ENV = {**os.environ, "PYTHONPATH": str(ROOT / "client-py")}
-
-
-def subtasks(models: pathlib.Path, task: str) -> int | None:
-    """How many subtasks the newest ``<task>-subtasks`` bundle under ``models`` has (the one
-    ``gordon serve`` loads; None without one)."""
-    versions = [p for p in (models / f"{task}-subtasks").glob("*/manifest.json") if p.parent.name.isdigit()]
-    if not versions:
-        return None
-    newest = max(versions, key=lambda p: int(p.parent.name))
-    return len(json.loads(newest.read_text()).get("subtasks", []))
 
 
 def reached(out: pathlib.Path, steps: int) -> bool:
@@ -128,16 +121,19 @@ def main() -> int:
         # The next stage resumes from the checkpoint at the first stage's last step.
         p.error("--checkpoint-every must divide --sub0-curriculum and --sub1-plain")
     a.task = task_name(a.env)
-    found = subtasks(a.models.resolve(), a.task)
-    if found != 2:
-        held = "no bundle" if found is None else f"a bundle of {found} subtasks"
-        p.error(f"{a.models}/{a.task}-subtasks: {held}; this chain trains two subpolicies, one per subtask")
     a.out = a.out.resolve()
     a.demos = a.demos.resolve()
     a.out.mkdir(parents=True, exist_ok=True)
     a.common = ["--max-episode-steps", str(a.max_episode_steps), "--eval-every", str(a.eval_every)]
     a.common += ["--checkpoint-every", str(a.checkpoint_every), "--num-envs", str(a.num_envs), "--no-progress"]
     with serve(a.models.resolve()) as server:
+        try:
+            with RewardClient(server.target, resume=False) as client:
+                found = len(client.describe(f"{a.task}-subtasks").subtasks)
+        except grpc.RpcError as e:
+            p.error(f"{a.models}: {e.details()}")
+        if found != 2:
+            p.error(f"{a.task}-subtasks is served with {found} subtasks; this chain trains two subpolicies, one per subtask")
         errors: list[BaseException] = []
 
         def run(stage: Callable[[argparse.Namespace, str], None]) -> None:
