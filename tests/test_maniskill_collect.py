@@ -139,6 +139,54 @@ def test_reset_frame_has_no_reconfigure_flag_and_no_grasp_left_over():
         env.close()
 
 
+def test_stackpyramid_demo_passes_every_stage_in_order_and_replays_with_the_same_predicates():
+    """StackPyramid-v1's motion-planned solution pushes cube A beside B (it never grasps
+    it), then stacks C on both: the cumulative stages count that episode as S1 (A beside
+    B) → S2 (C grasped) → S3 (C on A and B) → success. Replayed in ManiSkillEnv, whose step
+    asks the contact query once per object, every frame's predicates are the recorder's."""
+    from gordon_client.maniskill.collect import DemoRecorder, attempt, make_demo_env, solutions
+    from gordon_client.maniskill.envs import make_env
+    from gordon_client.maniskill.stages import cumulative_stages
+
+    pyramid = "StackPyramid-v1"
+    actions: list[np.ndarray] = []
+
+    class Recording(DemoRecorder):
+        def step(self, action):
+            out = super().step(action)
+            actions.append(np.asarray(action, dtype=np.float32))
+            return out
+
+    rec = Recording(make_demo_env(pyramid).env)
+    try:
+        # The planner fails on some seeds (collect.py retries on the next): the first that solves.
+        for seed in range(6):
+            actions.clear()
+            ok, why = attempt(rec, solutions()[pyramid], seed, "demo")
+            if ok:
+                break
+        assert ok, why
+        frames = list(rec.frames)
+    finally:
+        rec.close()
+    stages = [f["stages"] for f in frames]
+    assert not any(s["is_cubeA_grasped"] for s in stages), "this solution pushes cube A"
+    assert cumulative_stages(pyramid, stages, [f["success"] for f in frames]) == [True] * 4
+    assert any(s["is_cubeC_grasped"] for s in stages)
+
+    env = make_env(pyramid, control_mode="pd_joint_pos")
+    try:
+        _, info = env.reset(seed=seed)
+        assert info["stages"] == stages[0]
+        for t, a in enumerate(actions, start=1):
+            _, _, _, _, info = env.step(a)
+            assert info["stages"] == stages[t], t
+            assert info["success"] == frames[t]["success"], t
+        assert "is_grasping" not in vars(env.unwrapped.agent), "the per-step memo is gone after the step"
+    finally:
+        env.close()
+
+
 def test_pushcube_demos_push_the_cube_well_inside_the_disc():
     """The project's PushCube solution (solutions.py) ends the push at the disc's centre, or
     as deep as the arm reaches, not on the disc's edge as ManiSkill3's does (8.2-9.7 cm out

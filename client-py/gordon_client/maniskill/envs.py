@@ -20,7 +20,7 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode, VectorWrapper
 
 from .scene import SceneExtractor
 from .scene import as_numpy as _np
-from .stages import stage_predicates
+from .stages import one_grasp_query_per_object, stage_predicates
 
 #: The tasks with motion-planning solutions, and the model name each one's bundle is served as.
 TASKS = {
@@ -127,8 +127,11 @@ class ManiSkillEnv(gym.Wrapper):
         return u.get_obs()
 
     def step(self, action: Any):
-        obs, reward, terminated, truncated, raw = self.env.step(np.asarray(action, dtype=np.float32))
-        info = self._info(raw, reward)
+        # The step's contacts are fixed from its physics on, so the env's evaluate() and the
+        # predicates read one grasp query per object.
+        with one_grasp_query_per_object(self.base):
+            obs, reward, terminated, truncated, raw = self.env.step(np.asarray(action, dtype=np.float32))
+            info = self._info(raw, reward)
         return (
             _np(obs).reshape(-1).astype(np.float32),
             info["env_reward"],

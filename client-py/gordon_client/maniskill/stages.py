@@ -26,21 +26,23 @@ def _stack_pyramid(env: Any) -> dict[str, Any]:
 
     pa, pb, pc = env.cubeA.pose.p, env.cubeB.pose.p, env.cubeC.pose.p
     reach = torch.linalg.norm(2 * env.cube_half_size[:2]) + 0.005
+    # Each contact query once per step: ``is_grasping`` reads the pairwise contact forces
+    # (~2.5 ms each on the CPU backend), and asking it per predicate doubled the step.
+    grasped_a, grasped_c = env.agent.is_grasping(env.cubeA), env.agent.is_grasping(env.cubeC)
+    released_a = env.cubeA.is_static(lin_thresh=1e-2, ang_thresh=0.5) & ~grasped_a
+    released_c = env.cubeC.is_static(lin_thresh=1e-2, ang_thresh=0.5) & ~grasped_c
 
-    def placed(offset: Any, cube: Any, on_top: bool) -> Any:
-        ok = torch.linalg.norm(offset[..., :2], axis=1) <= reach
-        if on_top:
-            ok = ok & (torch.abs(offset[..., 2]) > 0.02)
-        return ok & cube.is_static(lin_thresh=1e-2, ang_thresh=0.5) & ~env.agent.is_grasping(cube)
+    def beside(offset: Any) -> Any:
+        return torch.linalg.norm(offset[..., :2], axis=1) <= reach
 
-    a_next_b = placed(pa - pb, env.cubeA, False)
-    c_on_b = placed(pb - pc, env.cubeC, True)
-    c_on_a = placed(pa - pc, env.cubeC, True)
+    def on_top(offset: Any) -> Any:
+        return beside(offset) & (torch.abs(offset[..., 2]) > 0.02)
+
     return {
-        "is_cubeA_grasped": env.agent.is_grasping(env.cubeA),
-        "is_cubeA_next_to_cubeB": a_next_b,
-        "is_cubeC_grasped": env.agent.is_grasping(env.cubeC),
-        "is_cubeC_on_cubeA_and_cubeB": c_on_a & c_on_b,
+        "is_cubeA_grasped": grasped_a,
+        "is_cubeA_next_to_cubeB": beside(pa - pb) & released_a,
+        "is_cubeC_grasped": grasped_c,
+        "is_cubeC_on_cubeA_and_cubeB": on_top(pa - pc) & on_top(pb - pc) & released_c,
     }
 
 
@@ -101,6 +103,29 @@ def _no_contacts(u: Any, env_idx: Any) -> Iterator[None]:
         scene.__dict__.pop("get_contacts", None)
 
 
+@contextlib.contextmanager
+def one_grasp_query_per_object(u: Any) -> Iterator[None]:
+    """Inside, ``u.agent.is_grasping`` answers each (object, thresholds) once: for one
+    simulator step, between the physics and the next step or state change. StackPyramid's
+    ``evaluate()`` asks it three times and its hidden stages twice more, each a pairwise
+    contact query (~2.5 ms on the CPU backend, half of a step's wall time)."""
+    agent = u.agent
+    original = agent.is_grasping
+    memo: dict[tuple[Any, ...], Any] = {}
+
+    def is_grasping(obj: Any, *args: Any, **kwargs: Any) -> Any:
+        key = (id(obj), args, tuple(sorted(kwargs.items())))
+        if key not in memo:
+            memo[key] = original(obj, *args, **kwargs)
+        return memo[key]
+
+    agent.is_grasping = is_grasping  # an instance attribute shadows the method
+    try:
+        yield
+    finally:
+        agent.__dict__.pop("is_grasping", None)
+
+
 def stage_predicates(
     env: Any, evaluation: dict[str, Any] | None = None, *, just_reset: Any = False
 ) -> tuple[list[dict[str, bool]], np.ndarray]:
@@ -133,7 +158,8 @@ def stage_predicates(
 #: Each task's stages in the order a solution passes them (success is the last stage).
 STAGE_ORDER = {
     "StackCube-v1": ["is_cubeA_grasped", "is_cubeA_on_cubeB"],
-    "StackPyramid-v1": ["is_cubeA_grasped", "is_cubeA_next_to_cubeB", "is_cubeC_grasped", "is_cubeC_on_cubeA_and_cubeB"],
+    # Cube A need not be lifted: ManiSkill3's own solution pushes it beside B.
+    "StackPyramid-v1": ["is_cubeA_next_to_cubeB", "is_cubeC_grasped", "is_cubeC_on_cubeA_and_cubeB"],
     "PegInsertionSide-v1": ["is_peg_grasped"],
     "PlugCharger-v1": ["is_charger_grasped"],
     "PullCubeTool-v1": ["is_l_shape_tool_grasped"],
