@@ -19,7 +19,9 @@ throughput of one after the other), then the chain evaluated by the executor:
 
 Every stage is ``train_sac`` on its own ``OUT/sub<M>`` and resumes from that directory's
 checkpoint (policy and replay buffer), so the same command after a cut-off goes on where it
-stopped; a stage whose ``summary.json`` has reached its steps is skipped. One
+stopped; a stage whose ``summary.json`` has reached its steps is skipped. Stopping it
+(SIGTERM or Ctrl-C) stops each stage's whole process group (its vector-env workers
+too) and the server, so nothing is left running. One
 ``gordon serve --models-dir MODELS`` pays both (point ``--models`` at a directory holding
 the bundle versions a replicate must share).
 """
@@ -27,9 +29,11 @@ the bundle versions a replicate must share).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
+import signal
 import subprocess
 import sys
 import threading
@@ -52,6 +56,34 @@ from conftest import serve  # noqa: E402
 #: The tasks whose subtask bundle discovers two subtasks, one per subpolicy here.
 ENVS = ["StackCube-v1", "StackPyramid-v1"]
 CHILD_ENV = {**os.environ, "PYTHONPATH": str(ROOT / "client-py")}
+#: The stages running now, each in its own session (its vector-env workers with it).
+RUNNING: set[subprocess.Popen] = set()
+STOPPING = threading.Event()
+
+
+def run_logged(cmd: list[str], log: pathlib.Path) -> None:
+    """``cmd`` to its end, its output appended to ``log``; stopped with this script."""
+    if STOPPING.is_set():
+        raise SystemExit("stopped")
+    with log.open("a") as f:
+        print(f"# {' '.join(cmd)}", file=f, flush=True)
+        child = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=CHILD_ENV, start_new_session=True)
+        RUNNING.add(child)
+        try:
+            rc = child.wait()
+        finally:
+            RUNNING.discard(child)
+    if rc != 0:
+        raise subprocess.CalledProcessError(rc, cmd)
+
+
+def stop(signum: int, _frame: object) -> None:
+    """Stop every running stage's process group, then this script (the server with it)."""
+    STOPPING.set()
+    for child in list(RUNNING):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(child.pid, signal.SIGTERM)
+    raise SystemExit(128 + signum)
 
 
 def reached(out: pathlib.Path, steps: int) -> bool:
@@ -64,10 +96,7 @@ def train(env: str, out: pathlib.Path, steps: int, args: list[str], log: pathlib
     """One train_sac stage (resuming ``out``), skipped when it has already reached ``steps``."""
     if reached(out, steps):
         return
-    cmd = [PY, "-m", "gordon_client.maniskill.train_sac", "--env", env, "--steps", str(steps), "--out", str(out), *args]
-    with log.open("a") as f:
-        print(f"# {' '.join(cmd)}", file=f, flush=True)
-        subprocess.run(cmd, check=True, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=CHILD_ENV)
+    run_logged([PY, "-m", "gordon_client.maniskill.train_sac", "--env", env, "--steps", str(steps), "--out", str(out), *args], log)
 
 
 def subpolicy_0(a: argparse.Namespace, server: str) -> None:
@@ -92,8 +121,7 @@ def chain(a: argparse.Namespace, server: str) -> dict:
         cmd += ["--policy", str(a.out / "sub0" / "sac_final.zip"), "--policy", str(a.out / "sub1" / "sac_final.zip")]
         cmd += ["--demos", str(a.demos), "--episodes", str(a.episodes), "--seeds", *map(str, a.eval_seeds)]
         cmd += ["--max-episode-steps", str(a.max_episode_steps), "--out", str(report), "--no-progress"]
-        with (a.out / "chain.log").open("a") as f:
-            subprocess.run(cmd, check=True, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT, env=CHILD_ENV)
+        run_logged(cmd, a.out / "chain.log")
     return json.loads(report.read_text())
 
 
@@ -126,6 +154,8 @@ def main() -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     a.common = ["--max-episode-steps", str(a.max_episode_steps), "--eval-every", str(a.eval_every)]
     a.common += ["--checkpoint-every", str(a.checkpoint_every), "--num-envs", str(a.num_envs), "--no-progress"]
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, stop)
     with serve(a.models.resolve()) as server:
         try:
             with RewardClient(server.target, resume=False) as client:

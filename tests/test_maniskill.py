@@ -411,6 +411,27 @@ def test_sac_run_killed_mid_way_resumes_from_its_checkpoint(tmp_path):
 SUBTASKS = "stackcube-subtasks"
 
 
+def test_resumed_evaluations_keep_older_rows_under_every_stage_column(tmp_path):
+    from gordon_client.maniskill.sac_callbacks import EVAL_FIELDS, _csv_writer, stage_fields
+
+    assert stage_fields("StackPyramid-v1") == ["stage1", "stage2", "stage3"]
+    assert stage_fields("PushCube-v1") == ["stage1"]  # no stages: stage1 is success
+    evals = tmp_path / "evals.csv"
+    # An evaluation written before the later stages had columns.
+    evals.write_text(",".join([*EVAL_FIELDS, "stage1"]) + "\n50000,0.0,0.0,0.0,0.0,48,0.5833\n")
+    fields = [*EVAL_FIELDS, *stage_fields("StackPyramid-v1")]
+    f, w = _csv_writer(evals, fields, append=True)
+    w.writerow([100000, 0.0, 0.0, 0.1, 0.0, 48, 0.7, 0.1, 0.0])
+    f.close()
+    with evals.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == fields
+    assert [(r["env_steps"], r["stage1"], r["stage2"]) for r in rows] == [("50000", "0.5833", ""), ("100000", "0.7", "0.1")]
+    # A column this version does not write is not dropped silently.
+    with pytest.raises(ValueError, match="stage3"):
+        _csv_writer(evals, [*EVAL_FIELDS, "stage1", "stage2"], append=True)
+
+
 @pytest.fixture(scope="module")
 def stackcube_subtasks(stackcube) -> dict:
     """The same StackCube demos with discovered subtasks: one model per subtask."""
@@ -488,6 +509,7 @@ def test_subtask_chain_on_the_simulator(stackcube, stackcube_subtasks):
         # env's own resets, as the chain's do).
         assert summary["start_states"] == summary["eval_start_states"] == len(starts), summary
         assert summary["eval"]["episodes"] == 2 and 0.0 <= summary["eval"]["stage1"] <= 1.0, summary["eval"]
+        assert summary["eval"]["stage2"] <= summary["eval"]["stage1"], "S1→S2 is cumulative"
         # The demos were replayed once for the boundaries; then one frame per step and reset.
         assert summary["frames_scored"] == demo_frames + summary["env_steps"] + 2 + summary["episodes"]
 

@@ -15,15 +15,34 @@ from tqdm import tqdm
 from .checkpoint import save_checkpoint
 from .envs import make_env
 from .evaluate import EPISODE_SEED_STRIDE, run_episode
+from .stages import STAGE_ORDER
 
 EPISODE_FIELDS = ["episode", "env_steps", "length", "train_return", "env_return", "success", "success_once"]
-EVAL_FIELDS = ["env_steps", "success", "success_std", "env_return", "env_return_std", "episodes", "stage1"]
+EVAL_FIELDS = ["env_steps", "success", "success_std", "env_return", "env_return_std", "episodes"]
+
+
+def stage_fields(env_id: str) -> list[str]:
+    """``stage1`` … ``stageK``: the cumulative rates of the env's stages (S1, S1→S2, …;
+    :func:`~.stages.cumulative_stages`); ``stage1`` alone (= success) for a task without."""
+    return [f"stage{k + 1}" for k in range(max(len(STAGE_ORDER.get(env_id, [])), 1))]
 
 
 def _csv_writer(path: pathlib.Path, fields: list[str], append: bool) -> tuple[Any, Any]:
     # A resumed run appends; a file it did not write before (evaluations turned on at the
-    # resume) still gets its header.
+    # resume) still gets its header, and one written with other columns (an older version's)
+    # is rewritten under these, its rows kept, a column they lack left empty.
     fresh = not append or not path.is_file() or path.stat().st_size == 0
+    if not fresh:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            rows, header = list(reader), reader.fieldnames
+        if header != fields:
+            if dropped := [c for c in header or [] if c not in fields]:
+                raise ValueError(f"{path}: columns {dropped} are not among {fields}; resuming would drop them")
+            with path.open("w", newline="") as f:
+                w = csv.DictWriter(f, fields, restval="", extrasaction="ignore")
+                w.writeheader()
+                w.writerows(rows)
     f = path.open("w" if fresh else "a", newline="")
     w = csv.writer(f)
     if fresh:
@@ -92,10 +111,10 @@ class EpisodeLogger(BaseCallback):
 
 class Evaluator(BaseCallback):
     """Every ``every`` env steps (and at the end): the policy's deterministic success, env
-    return and first stage's rate over ``episodes`` episodes for each of ``seeds`` (seeds
-    apart from the training ones), on one env in this process (started as training's are:
-    ``env_kwargs``); to ``evals.csv``, TensorBoard (``eval/success``, ``eval/env_return``,
-    ``eval/stage1``) and ``latest``."""
+    return and every stage's cumulative rate over ``episodes`` episodes for each of ``seeds``
+    (seeds apart from the training ones), on one env in this process (started as training's
+    are: ``env_kwargs``); to ``evals.csv``, TensorBoard (``eval/success``,
+    ``eval/env_return``, ``eval/stage<k>``) and ``latest``."""
 
     def __init__(
         self, out: pathlib.Path, env_id: str, env_kwargs: dict[str, Any], every: int, episodes: int, seeds: list[int], append: bool
@@ -106,7 +125,8 @@ class Evaluator(BaseCallback):
         self.next_at = every
         self.latest: dict[str, float] | None = None
         self._env: Any = None
-        self._f, self._w = _csv_writer(out / "evals.csv", EVAL_FIELDS, append=append)
+        self.stages = stage_fields(env_id)
+        self._f, self._w = _csv_writer(out / "evals.csv", [*EVAL_FIELDS, *self.stages], append=append)
 
     def _on_training_start(self) -> None:
         self.next_at = (self.num_timesteps // self.every + 1) * self.every
@@ -127,10 +147,9 @@ class Evaluator(BaseCallback):
         per_seed = []
         for s in self.seeds:
             eps = [run_episode(self._env, act, s * EPISODE_SEED_STRIDE + i) for i in range(self.episodes)]
-            per_seed.append(
-                [np.mean([e["success"] for e in eps]), np.mean([e["env_return"] for e in eps]), np.mean([e["stages"][0] for e in eps])]
-            )
-        success, ret, stage1 = np.array(per_seed).T
+            stages = [np.mean([e["stages"][k] for e in eps]) for k in range(len(self.stages))]
+            per_seed.append([np.mean([e["success"] for e in eps]), np.mean([e["env_return"] for e in eps]), *stages])
+        success, ret, *stages = np.array(per_seed).T
         row = {
             "env_steps": int(self.num_timesteps),
             "success": round(float(success.mean()), 4),
@@ -138,14 +157,14 @@ class Evaluator(BaseCallback):
             "env_return": round(float(ret.mean()), 4),
             "env_return_std": round(float(ret.std()), 4),
             "episodes": self.episodes * len(self.seeds),
-            # The first stage's rate (a subpolicy 0's own goal, e.g. StackCube's grasp).
-            "stage1": round(float(stage1.mean()), 4),
+            # stage1 is a subpolicy 0's own goal (e.g. StackCube's grasp); the later ones
+            # say how far a subpolicy 1 gets from its start states.
+            **{name: round(float(rate.mean()), 4) for name, rate in zip(self.stages, stages, strict=True)},
         }
         self._w.writerow(row.values())
         self._f.flush()
-        self.logger.record("eval/success", row["success"])
-        self.logger.record("eval/env_return", row["env_return"])
-        self.logger.record("eval/stage1", row["stage1"])
+        for key in ("success", "env_return", *self.stages):
+            self.logger.record(f"eval/{key}", row[key])
         self.latest = row
         return row
 
