@@ -83,6 +83,7 @@ def stop(signum: int, _frame: object) -> None:
     for child in list(RUNNING):
         with contextlib.suppress(ProcessLookupError):
             os.killpg(child.pid, signal.SIGTERM)
+    print(f"stopped by {signal.Signals(signum).name}: the same command resumes", file=sys.stderr, flush=True)
     raise SystemExit(128 + signum)
 
 
