@@ -40,9 +40,9 @@ def _csv_writer(path: pathlib.Path, fields: list[str], append: bool) -> tuple[An
             if dropped := [c for c in header or [] if c not in fields]:
                 raise ValueError(f"{path}: columns {dropped} are not among {fields}; resuming would drop them")
             with path.open("w", newline="") as f:
-                w = csv.DictWriter(f, fields, restval="", extrasaction="ignore")
-                w.writeheader()
-                w.writerows(rows)
+                rewrite = csv.DictWriter(f, fields, restval="")
+                rewrite.writeheader()
+                rewrite.writerows(rows)
     f = path.open("w" if fresh else "a", newline="")
     w = csv.writer(f)
     if fresh:
