@@ -87,23 +87,34 @@ def test_maniskill_env_rebuilds_the_extractor_only_when_the_scene_is_rebuilt():
         env.close()
 
 
+def action_recorder(env_id: str):
+    """A DemoRecorder on a fresh ``env_id`` demo env that keeps every action it steps (its
+    ``actions``), for a replay in ManiSkillEnv."""
+    from gordon_client.maniskill.collect import DemoRecorder, make_demo_env
+
+    class Recording(DemoRecorder):
+        actions: list[np.ndarray]
+
+        def step(self, action):
+            out = super().step(action)
+            self.actions.append(np.asarray(action, dtype=np.float32))
+            return out
+
+    rec = Recording(make_demo_env(env_id).env)
+    rec.actions = []
+    return rec
+
+
 def test_reset_frame_has_no_reconfigure_flag_and_no_grasp_left_over():
     """After an episode that ends holding cubeA, the next reset's frame is the fresh
     state's: not grasped (the simulator's contacts are still the last step's), and the
     reset's 'reconfigure' flag is no stage; in DemoRecorder and in ManiSkillEnv alike."""
-    from gordon_client.maniskill.collect import DemoRecorder, PlanInterrupted, attempt, make_demo_env, solutions
+    from gordon_client.maniskill.collect import PlanInterrupted, attempt, solutions
     from gordon_client.maniskill.envs import make_env
 
-    actions: list[np.ndarray] = []
-
-    class Recording(DemoRecorder):
-        def step(self, action):
-            out = super().step(action)
-            actions.append(np.asarray(action, dtype=np.float32))
-            return out
-
     solve = solutions()[CUBE]
-    rec = Recording(make_demo_env(CUBE).env)
+    rec = action_recorder(CUBE)
+    actions = rec.actions
     try:
         ok, why = attempt(rec, solve, 0, "demo")
         assert ok, why
@@ -144,20 +155,13 @@ def test_stackpyramid_demo_passes_every_stage_in_order_and_replays_with_the_same
     it), then stacks C on both: the cumulative stages count that episode as S1 (A beside
     B) → S2 (C grasped) → S3 (C on A and B) → success. Replayed in ManiSkillEnv, whose step
     asks the contact query once per object, every frame's predicates are the recorder's."""
-    from gordon_client.maniskill.collect import DemoRecorder, attempt, make_demo_env, solutions
+    from gordon_client.maniskill.collect import attempt, solutions
     from gordon_client.maniskill.envs import make_env
     from gordon_client.maniskill.stages import cumulative_stages
 
     pyramid = "StackPyramid-v1"
-    actions: list[np.ndarray] = []
-
-    class Recording(DemoRecorder):
-        def step(self, action):
-            out = super().step(action)
-            actions.append(np.asarray(action, dtype=np.float32))
-            return out
-
-    rec = Recording(make_demo_env(pyramid).env)
+    rec = action_recorder(pyramid)
+    actions = rec.actions
     try:
         # The planner fails on some seeds (collect.py retries on the next): the first that solves.
         for seed in range(6):
