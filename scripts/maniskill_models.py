@@ -18,7 +18,8 @@ Per task, each stage resumable (skipped when its output exists):
    the base with the approach term's sequence and planar gates) → ``models/<task>/<version>/``;
 5. ``gordon eval --model … --negatives …`` (ours, robot included, GraphIRL-style, or the
    ``--variants`` asked for; clean and with detection noise) → ``models/<task>/<version>/eval.json`` and ``eval.txt``;
-6. StackCube-v1 also: ``gordon train --subtasks auto`` with ``models/maniskill-subtasks.train.json``
+6. StackCube-v1 and StackPyramid-v1 also: ``gordon train --subtasks auto`` with ``models/maniskill-subtasks.train.json``
+   (StackPyramid: ``models/maniskill-pyramid-subtasks.train.json``)
    → ``models/<task>-subtasks/<version>/`` (the sequential executor's per-subtask models),
    checked against the same fresh episodes and negatives by
    ``gordon_client.maniskill.subtask_eval`` → ``subtasks-eval.json`` and ``.txt`` beside it.
@@ -70,7 +71,9 @@ TASK_CONFIGS = {
 #: `gordon train --subtasks auto`) for the sequential executor's chain: the base config with
 #: the approach term's grip part, since the first subtask ends at the grasp, which the
 #: masked graph barely sees.
-#: StackPyramid's gates are planar (its demos set cube A down beside B in any direction).
+#: StackPyramid's gates are planar (its demos set cube A down beside B in any direction), and
+#: it takes PushCube's progress ordering: without it subtask 0's reward paid cube A half way
+#: to B as much as beside it (BENCHMARKS, "StackPyramid: subtask 0's reward points at cube B").
 SUBTASK_CONFIGS = {
     "StackCube-v1": ROOT / "models" / "maniskill-subtasks.train.json",
     "StackPyramid-v1": ROOT / "models" / "maniskill-pyramid-subtasks.train.json",
