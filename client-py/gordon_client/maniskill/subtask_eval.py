@@ -12,11 +12,16 @@ subtask (as its subpolicy is paid): whether its goal fires on the last 3 % of th
 and ever, and ``end_win``, the fraction of (fresh success, episode) pairs whose final frame
 is closer to the last subtask's goal embedding. On the fresh successes these are recall; on
 a negative kind, false positives.
+
+Every number is reported twice: on the recorded boxes (``kinds``) and through the paper's
+detection noise (``noisy``: centre σ 1 cm per axis, half-extent σ 5 %, every frame, seeded
+per episode; ``--center-sigma 0 --scale-sigma 0`` skips it).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import pathlib
@@ -27,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..client import RewardClient
+from ..detection_noise import DetectionNoise
 from .starts import read_episodes, score_episode
 
 #: Share of an episode's last frames on which a goal counts as recalled (as ``gordon eval``).
@@ -66,6 +72,35 @@ def summarise(records: list[dict[str, Any]], subtasks: int, success_distances: l
     }
 
 
+def kind_summaries(
+    client: RewardClient, task: str, sets: dict[str, pathlib.Path], subtasks: int, tag: str, noise: DetectionNoise | None
+) -> dict[str, Any]:
+    """Per set (``fresh`` first, then each negative kind): :func:`summarise` of its episodes,
+    each perturbed by ``noise`` when given (its stream keyed by set and episode id)."""
+    records: dict[str, list[dict[str, Any]]] = {}
+    for name, path in sets.items():
+        records[name] = []
+        for k, (ep, frames) in enumerate(read_episodes(path).items()):
+            if noise is not None:
+                frames = noise.perturb_episode(frames, f"{name}/{ep}")
+            records[name].append(episode_record(client, task, frames, subtasks - 1, f"{tag}-{name}-{k}"))
+    success = [r["final_distance"] for r in records["fresh"]]
+    return {name: summarise(recs, subtasks - 1, [] if name == "fresh" else success) for name, recs in records.items()}
+
+
+def print_table(title: str, kinds: dict[str, Any], subtasks: int) -> None:
+    print(title)
+    print(
+        f"{'':14s}"
+        + "".join(f"{'switch ' + str(m):>10s}" for m in range(subtasks - 1))
+        + f"{'task_done':>11s}{'goal@end':>10s}{'goal ever':>11s}{'end_win':>9s}"
+    )
+    for name, s in kinds.items():
+        cells = "".join(f"{s['switch'][m]['rate']:>10.2f}" for m in range(subtasks - 1))
+        win = "" if s["last_end_win"] is None else f"{s['last_end_win']:.2f}"
+        print(f"{name:14s}{cells}{s['task_done']:>11.2f}{s['last_goal_final']:>10.2f}{s['last_goal_ever']:>11.2f}{win:>9s}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m gordon_client.maniskill.subtask_eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -74,36 +109,46 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", required=True, help="a served task with subtasks")
     p.add_argument("--val", type=pathlib.Path, required=True, help="fresh collection: its demos.jsonl are the successes")
     p.add_argument("--negatives", type=pathlib.Path, required=True, help="directory of <kind>.jsonl (gordon_client.maniskill.negatives)")
+    p.add_argument("--noise-seed", type=int, default=0, help="seed of the detection noise")
+    p.add_argument("--center-sigma", type=float, default=0.01, help="centre noise σ per axis (0.01 = 1 cm)")
+    p.add_argument("--scale-sigma", type=float, default=0.05, help="half-extent relative scale noise σ per axis")
+    p.add_argument(
+        "--noise-robots",
+        type=lambda v: {"true": True, "false": False}[v.lower()],
+        default=True,
+        metavar="{true,false}",
+        help="perturb the robot's boxes too (false: as from the arm's kinematics)",
+    )
     p.add_argument("--out", type=pathlib.Path)
     a = p.parse_args(argv)
+    try:
+        noise = DetectionNoise(a.center_sigma, a.scale_sigma, a.noise_seed, a.noise_robots)
+    except ValueError as e:
+        p.error(str(e))
+    noisy = a.center_sigma > 0 or a.scale_sigma > 0
     prefix = uuid.uuid4().hex[:8]
     with RewardClient(a.server, resume=False) as client:
         subtasks = len(client.describe(a.task).subtasks)
         if subtasks < 2:
             p.error(f"task {a.task!r} has {subtasks} subtasks: nothing to chain")
         sets = {"fresh": a.val / "demos.jsonl"} | {f.stem: f for f in sorted(a.negatives.glob("*.jsonl"))}
-        records = {
-            name: [
-                episode_record(client, a.task, frames, subtasks - 1, f"se-{prefix}-{name}-{k}")
-                for k, frames in enumerate(read_episodes(path).values())
-            ]
-            for name, path in sets.items()
+        report: dict[str, Any] = {
+            "task": a.task,
+            "subtasks": subtasks,
+            "kinds": kind_summaries(client, a.task, sets, subtasks, f"se-{prefix}", None),
         }
-    success = [r["final_distance"] for r in records["fresh"]]
-    report = {
-        "task": a.task,
-        "subtasks": subtasks,
-        "kinds": {name: summarise(recs, subtasks - 1, [] if name == "fresh" else success) for name, recs in records.items()},
-    }
-    print(
-        f"{'':14s}"
-        + "".join(f"{'switch ' + str(m):>10s}" for m in range(subtasks - 1))
-        + f"{'task_done':>11s}{'goal@end':>10s}{'goal ever':>11s}{'end_win':>9s}"
-    )
-    for name, s in report["kinds"].items():
-        cells = "".join(f"{s['switch'][m]['rate']:>10.2f}" for m in range(subtasks - 1))
-        win = "" if s["last_end_win"] is None else f"{s['last_end_win']:.2f}"
-        print(f"{name:14s}{cells}{s['task_done']:>11.2f}{s['last_goal_final']:>10.2f}{s['last_goal_ever']:>11.2f}{win:>9s}")
+        if noisy:
+            report["noise"] = dataclasses.asdict(noise)
+            report["noisy"] = kind_summaries(client, a.task, sets, subtasks, f"se-{prefix}-noisy", noise)
+    print_table("clean", report["kinds"], subtasks)
+    if noisy:
+        print()
+        print_table(
+            f"detection noise: centre σ {noise.center_sigma}, scale σ {noise.scale_sigma}, seed {noise.seed}"
+            + ("" if noise.robots else ", robot boxes as given"),
+            report["noisy"],
+            subtasks,
+        )
     if a.out:
         a.out.write_text(json.dumps(report, indent=2) + "\n")
     return 0
