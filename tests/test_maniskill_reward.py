@@ -236,7 +236,7 @@ def test_goal_bonus_needs_the_hand_clear_of_cube_a(data, report):
 @pytest.fixture(scope="module")
 def subtask_report(data) -> dict:
     """The shipped subtask config on the same demos, served, and
-    ``subtask_eval`` on the same fresh episodes and negatives."""
+    ``subtask_eval`` on the same fresh episodes and negatives, clean and with detection noise."""
     base = data["base"]
     models = base / "models-subtasks"
     config = ROOT / "models" / "maniskill-subtasks.train.json"
@@ -248,7 +248,7 @@ def subtask_report(data) -> dict:
             "gordon_client.maniskill.subtask_eval", "--server", s.target, "--task", SUBTASKS,
             "--val", str(data["fresh"]), "--negatives", str(data["negatives"]), "--out", str(out),
         )  # fmt: skip
-    return json.loads(out.read_text())["kinds"]
+    return json.loads(out.read_text())
 
 
 def test_subtask_models_switch_at_the_grasp_and_finish_only_on_the_stack(subtask_report):
@@ -259,7 +259,8 @@ def test_subtask_models_switch_at_the_grasp_and_finish_only_on_the_stack(subtask
     the last subtask's reward ends successes closer than either; and the placement gate
     keeps the last subtask's goal off the stack in the wrong order (cube B on A), even with
     the last subtask pinned, where the classifier alone fired on most of them."""
-    fresh, kinds = subtask_report["fresh"], subtask_report
+    kinds = subtask_report["kinds"]
+    fresh = kinds["fresh"]
     assert fresh["switch"]["0"]["rate"] >= 0.75 and fresh["switch"]["0"]["stages"]["is_cubeA_grasped"] >= 0.9, fresh["switch"]
     assert kinds["arm_only"]["switch"]["0"]["rate"] == 0.0 and kinds["wrong_order"]["switch"]["0"]["rate"] == 0.0
     assert fresh["last_goal_final"] >= 0.75 and fresh["task_done"] >= 0.75, fresh
@@ -268,3 +269,16 @@ def test_subtask_models_switch_at_the_grasp_and_finish_only_on_the_stack(subtask
         assert kinds[kind]["last_end_win"] >= 0.9, (kind, kinds[kind])
     assert kinds["arm_only"]["last_goal_ever"] == 0.0, kinds["arm_only"]
     assert kinds["wrong_order"]["last_goal_ever"] == 0.0, kinds["wrong_order"]
+
+
+def test_subtask_models_under_detection_noise_stay_off_the_arm_alone_and_rank_successes_first(subtask_report):
+    """The paper's detection noise (1 cm, 5 %, every frame) on the same episodes through the
+    served path: jitter alone never makes the executor switch or the task done while only the
+    arm moves, and the last subtask's reward still ends successes closer than a cube lifted
+    and held or the arm moving alone (issue 12's noisy end_win target, 0.85)."""
+    assert subtask_report["noise"] == {"center_sigma": 0.01, "scale_sigma": 0.05, "seed": 0, "robots": True}
+    noisy = subtask_report["noisy"]
+    assert noisy.keys() == subtask_report["kinds"].keys()
+    assert noisy["arm_only"]["switch"]["0"]["rate"] == 0.0 and noisy["arm_only"]["task_done"] == 0.0, noisy["arm_only"]
+    for kind in ("lift_hold", "arm_only"):
+        assert noisy[kind]["last_end_win"] >= 0.85, (kind, noisy[kind])

@@ -72,6 +72,13 @@ def summarise(records: list[dict[str, Any]], subtasks: int, success_distances: l
     }
 
 
+def true_or_false(value: str) -> bool:
+    """A command-line boolean, spelled as ``gordon eval``'s ``--noise-robots``."""
+    if value.lower() not in ("true", "false"):
+        raise argparse.ArgumentTypeError(f"expected true or false, got {value!r}")
+    return value.lower() == "true"
+
+
 def kind_summaries(
     client: RewardClient, task: str, sets: dict[str, pathlib.Path], subtasks: int, tag: str, noise: DetectionNoise | None
 ) -> dict[str, Any]:
@@ -114,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scale-sigma", type=float, default=0.05, help="half-extent relative scale noise σ per axis")
     p.add_argument(
         "--noise-robots",
-        type=lambda v: {"true": True, "false": False}[v.lower()],
+        type=true_or_false,
         default=True,
         metavar="{true,false}",
         help="perturb the robot's boxes too (false: as from the arm's kinematics)",
