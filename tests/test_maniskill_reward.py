@@ -276,7 +276,7 @@ def test_subtask_models_under_detection_noise_finish_no_negative(subtask_report)
     through the served path: jitter alone never makes the task done or the last subtask's
     goal fire on any negative, nor the executor switch while only the arm moves or on the
     wrong order; the successes still carry the last goal at the end and end closer than a
-    cube lifted and held or the arm alone in most pairs (0.75 of 4 × 3 here; the bundles'
+    cube lifted and held or the arm alone in at least 0.75 of the 4 × 3 pairs here (the bundles'
     target, 0.85, is on 10 × 8)."""
     assert subtask_report["noise"] == {"center_sigma": 0.01, "scale_sigma": 0.05, "seed": 0, "robots": True}
     noisy = subtask_report["noisy"]
