@@ -1,11 +1,12 @@
 """What subpolicy 1's reward pays from its start states, along the demos' own path.
 
-    PYTHONPATH=client-py .venv/bin/python sub1_reward_profile.py SERVER DEMOS [FULL_TASK] [SUBTASKS]
+    PYTHONPATH=client-py .venv/bin/python sub1_reward_profile.py SERVER DEMOS [PAYING_TASK] [SUBTASKS]
 
 Per training demo: its subtask-0 boundary t0 as the subtask bundle reports it (subpolicy 1's
 start state), then the full-task reward (what pays subpolicy 1) on the demo's frames from t0
 on, scored twice: as the tail of the whole episode, and as a fresh episode that starts at t0
-(what subpolicy 1's episodes are). The reward at t0, at the first frame with cube C grasped,
+(what subpolicy 1's episodes are). PAYING_TASK (default the full-task ``stackpyramid``) equal
+to SUBTASKS: the subtask bundle with every frame pinned to subtask 1. The reward at t0, at the first frame with cube C grasped,
 and at the end; a reward that pays the second half of the task rises from t0 to C grasped.
 """
 
@@ -32,8 +33,9 @@ with RewardClient(server, resume=False) as client:
         grasp = next((t for t in range(t0, len(frames)) if frames[t]["stages"].get("is_cubeC_grasped")), None)
         if grasp is None:
             continue
-        whole = score_episode(client, full, frames, f"prof-{tag}-{ep}-whole", label=ep)
-        tail = score_episode(client, full, frames[t0:], f"prof-{tag}-{ep}-tail", label=ep)
+        pin = 1 if full == subtasks else None
+        whole = score_episode(client, full, frames, f"prof-{tag}-{ep}-whole", subtask=pin, label=ep)
+        tail = score_episode(client, full, frames[t0:], f"prof-{tag}-{ep}-tail", subtask=pin, label=ep)
         at = [0, grasp - t0, len(frames) - 1 - t0]
         w = [whole[t0 + k].reward for k in at]
         f = [tail[k].reward for k in at]
