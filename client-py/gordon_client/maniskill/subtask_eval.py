@@ -80,14 +80,20 @@ def true_or_false(value: str) -> bool:
 
 
 def kind_summaries(
-    client: RewardClient, task: str, sets: dict[str, pathlib.Path], subtasks: int, tag: str, noise: DetectionNoise | None
+    client: RewardClient,
+    task: str,
+    sets: dict[str, dict[str, list[dict[str, Any]]]],
+    subtasks: int,
+    tag: str,
+    noise: DetectionNoise | None,
 ) -> dict[str, Any]:
-    """Per set (``fresh`` first, then each negative kind): :func:`summarise` of its episodes,
-    each perturbed by ``noise`` when given (its stream keyed by set and episode id)."""
+    """Per set of episodes (``fresh`` first, then each negative kind; episode id → frames):
+    :func:`summarise` of its episodes, each perturbed by ``noise`` when given (its stream
+    keyed by set and episode id)."""
     records: dict[str, list[dict[str, Any]]] = {}
-    for name, path in sets.items():
+    for name, episodes in sets.items():
         records[name] = []
-        for k, (ep, frames) in enumerate(read_episodes(path).items()):
+        for k, (ep, frames) in enumerate(episodes.items()):
             if noise is not None:
                 frames = noise.perturb_episode(frames, f"{name}/{ep}")
             records[name].append(episode_record(client, task, frames, subtasks - 1, f"{tag}-{name}-{k}"))
@@ -138,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         subtasks = len(client.describe(a.task).subtasks)
         if subtasks < 2:
             p.error(f"task {a.task!r} has {subtasks} subtasks: nothing to chain")
-        sets = {"fresh": a.val / "demos.jsonl"} | {f.stem: f for f in sorted(a.negatives.glob("*.jsonl"))}
+        paths = {"fresh": a.val / "demos.jsonl"} | {f.stem: f for f in sorted(a.negatives.glob("*.jsonl"))}
+        sets = {name: read_episodes(path) for name, path in paths.items()}  # read once: both passes stream them
         report: dict[str, Any] = {
             "task": a.task,
             "subtasks": subtasks,
